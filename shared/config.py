@@ -1,0 +1,459 @@
+"""One typed configuration for every LucidZero process.
+
+A run is described by a `RunConfig` made of small frozen sections. Presets give the paper's values
+(Sec. IV: Adam lr 1e-4, batch 32, discount 0.999, replay 100k, 20 simulations, temperature 0.9,
+3000 bootstrap samples, 600k training steps); a TOML file and `--set section.field=value` pairs
+override them. Facts about the environment (observation shape, actuator count, action count) are
+never written here: they are read from the environment (see `shared.envs.EnvSpec`).
+
+The resolved config is written as JSON beside every run's results together with its hash; the
+hash is what processes compare in the wire handshake.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import tomllib
+import typing
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Literal
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing, unknown or out of range. The message names the field."""
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    env_id: str = "InvertedPendulum-v5"
+    """Any gymnasium MuJoCo id (`InvertedPendulum-v5`, `Hopper-v5`, `HalfCheetah-v5`, `Humanoid-v5`)."""
+    obs_mode: Literal["pixels", "state"] = "pixels"
+    """`pixels`: rendered RGB frames (the paper); `state`: the simulator's observation vector."""
+    image_size: int = 64
+    """Side of the square rendered frame, in pixels."""
+    frame_stack: int = 3
+    """Frames stacked into one observation (pixels only; state observations use 1)."""
+    action_mode: Literal["grid", "codebook"] = "grid"
+    """`grid`: `bins` values per actuator, joint enumeration (paper Sec. IV); `codebook`: K-means
+    centres read from `codebook_path` (paper Sec. V)."""
+    bins: int = 4
+    """Values per actuator in `grid` mode, evenly spaced over the actuator's control range."""
+    max_joint_actions: int = 4096
+    """Refuse a grid whose joint action count passes this cap (Humanoid with 4 bins is 4^17)."""
+    codebook_path: str = ""
+    """File of codebook centres (`.npy`, float32 [K, act_dim]) for `codebook` mode."""
+    max_episode_steps: int = 1000
+    """Time limit of one episode (gymnasium's MuJoCo default is 1000)."""
+    action_repeat: int = 1
+    """Simulator steps per agent decision (rewards summed)."""
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    kind: Literal["lucid", "muzero"] = "lucid"
+    """`lucid`: VAE + MDN-RNN (paper Sec. III-C); `muzero`: deterministic residual dynamics, no
+    decoder (the paper's baseline, Fig. 5)."""
+    latent_dim: int = 32
+    """Size of the latent z."""
+    channels: tuple[int, ...] = (16, 32, 64, 128)
+    """Conv encoder channels per stride-2 layer (the decoder mirrors them). World Models uses
+    (32, 64, 128, 256); the light CPU default halves them (DESIGN.md Sec. 5)."""
+    state_hidden: int = 128
+    """Width of the MLP encoder/decoder for `state` observations."""
+    rnn_hidden: int = 128
+    """LSTM hidden size of the MDN-RNN (World Models: 256)."""
+    mixtures: int = 5
+    """Gaussian components of the MDN over the next latent."""
+    head_hidden: int = 128
+    """Width of the residual MLP policy/value heads."""
+    res_blocks: int = 1
+    """Residual blocks in each head (and in the `muzero` dynamics)."""
+    action_embed: int = 16
+    """Size of the learned action embedding fed to the dynamics."""
+    min_log_std: float = -4.0
+    """Floor of the MDN's per-dimension log standard deviation."""
+
+
+@dataclass(frozen=True)
+class SearchConfig:
+    simulations: int = 20
+    """MCTS simulations per move (paper Sec. IV)."""
+    max_depth: int = 50
+    """Maximum rollout length inside the tree (paper Sec. IV)."""
+    pb_c_init: float = 1.25
+    """pUCT c1 (MuZero Appendix B)."""
+    pb_c_base: float = 19652.0
+    """pUCT c2 (MuZero Appendix B)."""
+    dirichlet_alpha: float = 0.25
+    """Root Dirichlet noise concentration (MuZero Atari)."""
+    exploration_fraction: float = 0.25
+    """Weight of the root noise in the root prior."""
+    temperature: float = 0.9
+    """Visit-count temperature when acting (paper Sec. IV); evaluation uses 0 (argmax)."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    lr: float = 1e-4
+    """Adam learning rate (paper Sec. IV)."""
+    batch_size: int = 32
+    """Unrolls per update (paper Sec. IV)."""
+    discount: float = 0.999
+    """gamma of the n-step value targets and of the search backups (paper Sec. IV)."""
+    unroll_steps: int = 5
+    """K: dynamics steps unrolled per sample, trained by backpropagation through time."""
+    td_steps: int = 10
+    """n of the bootstrapped n-step value target z_t (paper Sec. III-C)."""
+    replay_capacity: int = 100_000
+    """Replay size in transitions, FIFO eviction (paper Sec. IV)."""
+    bootstrap_samples: int = 3000
+    """Random-action transitions collected before search begins (paper Sec. IV)."""
+    pretrain_steps: int = 500
+    """Updates of VAE and dynamics (l_h + l_g) on the bootstrap samples before search."""
+    training_steps: int = 600_000
+    """Learner updates in a full run (paper Sec. IV)."""
+    updates_per_env_step: float = 0.25
+    """Replay ratio of inline training: learner updates per environment transition."""
+    weight_decay: float = 0.0
+    """L2 weight decay of Adam."""
+    grad_clip: float = 5.0
+    """Global gradient-norm clip."""
+    value_loss_weight: float = 1.0
+    """Weight of l_v."""
+    policy_loss_weight: float = 1.0
+    """Weight of l_p."""
+    dynamics_loss_weight: float = 1.0
+    """Weight of l_g (latent NLL + reward NLL)."""
+    recon_loss_weight: float = 1.0
+    """Weight of the reconstruction part of l_h."""
+    kl_weight: float = 1.0
+    """Weight of the KL part of l_h."""
+    reward_loss_weight: float = 1.0
+    """Weight of the reward part of l_g inside l_g."""
+    latent_consistency_weight: float = 0.0
+    """Optional MSE between imagined latents and encoder means (0 = the paper's loss only)."""
+    value_scale: float = 1.0
+    """Values and rewards are divided by this before the Huber loss, to keep it in its quadratic part."""
+    seed: int = 0
+    """Seed of torch and numpy in the learner."""
+
+
+@dataclass(frozen=True)
+class ActorConfig:
+    num_envs: int = 8
+    """Environments stepped together by one actor process; their trees are searched together."""
+    segment_length: int = 200
+    """Transitions per trajectory segment sent to the replay (an episode is up to 1000 steps)."""
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    episodes: int = 4
+    """Test episodes per evaluation (played greedily: no noise, temperature 0)."""
+    every_updates: int = 1000
+    """Evaluate after this many learner updates."""
+    every_seconds: float = 0.0
+    """Also evaluate when this much wall time passed since the last evaluation (0 = off)."""
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    preset: str = "inverted-pendulum"
+    """Name of the preset this config started from."""
+    env: EnvConfig = field(default_factory=EnvConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    search: SearchConfig = field(default_factory=SearchConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    actor: ActorConfig = field(default_factory=ActorConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    max_env_steps: int = 0
+    """Stop inline training after this many environment transitions (0 = no limit)."""
+    max_wall_seconds: float = 0.0
+    """Stop inline training after this much wall time (0 = no limit)."""
+    checkpoint_every_updates: int = 2000
+    """Write a checkpoint after this many learner updates."""
+    keep_checkpoints: int = 3
+    """Checkpoints kept in the run directory (oldest deleted)."""
+    torch_threads: int = 1
+    """torch intra-op threads per process (several processes share 2 cores)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True, indent=2)
+
+    def config_hash(self) -> str:
+        """sha256 (first 16 hex digits) of the canonical JSON of the whole config."""
+        canon = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(canon.encode()).hexdigest()[:16]
+
+    def write(self, run_dir: str | Path) -> Path:
+        """Write `config.json` (resolved config plus its hash) into run_dir; return its path."""
+        run_dir = Path(run_dir)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        path = run_dir / "config.json"
+        body = {"config_hash": self.config_hash(), "config": self.to_dict()}
+        tmp = path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(body, sort_keys=True, indent=2) + "\n")
+        tmp.replace(path)
+        return path
+
+
+# ----------------------------------------------------------------------------------------------
+# Presets
+# ----------------------------------------------------------------------------------------------
+
+_PAPER_TRAIN = TrainConfig()  # the defaults above are the paper's values
+
+
+def _preset_hopper() -> RunConfig:
+    return RunConfig(
+        preset="hopper",
+        env=EnvConfig(env_id="Hopper-v5", obs_mode="pixels", bins=4),  # 4^3 = 64 joint actions
+        train=_PAPER_TRAIN,
+    )
+
+
+def _preset_halfcheetah() -> RunConfig:
+    return RunConfig(
+        preset="halfcheetah",
+        env=EnvConfig(env_id="HalfCheetah-v5", obs_mode="pixels", bins=4),  # 4^6 = 4096
+        train=_PAPER_TRAIN,
+    )
+
+
+def _preset_humanoid() -> RunConfig:
+    # 4 bins over 17 actuators is 4^17 joint actions: no grid can be enumerated, so Humanoid
+    # uses a K-means codebook (paper Sec. V). Build one with `lucidzero codebook`.
+    return RunConfig(
+        preset="humanoid",
+        env=EnvConfig(env_id="Humanoid-v5", obs_mode="pixels", action_mode="codebook", bins=4),
+        train=_PAPER_TRAIN,
+    )
+
+
+def _preset_inverted_pendulum() -> RunConfig:
+    # The learning check: a random policy scores 5.5, the maximum is 1000. State observations
+    # by default; `--set env.obs_mode=pixels` gives the pixel check.
+    return RunConfig(
+        preset="inverted-pendulum",
+        env=EnvConfig(env_id="InvertedPendulum-v5", obs_mode="state", bins=5, frame_stack=2),
+        model=ModelConfig(latent_dim=16, rnn_hidden=64, head_hidden=64, mixtures=3,
+                          channels=(16, 32, 32, 64), state_hidden=64, action_embed=8),
+        search=SearchConfig(simulations=20, temperature=0.9),
+        train=TrainConfig(lr=1e-3, discount=0.97, td_steps=10, replay_capacity=100_000,
+                          bootstrap_samples=3000, pretrain_steps=300, updates_per_env_step=0.25,
+                          value_scale=10.0, kl_weight=0.1),
+        actor=ActorConfig(num_envs=8, segment_length=200),
+        eval=EvalConfig(episodes=4, every_updates=500),
+        max_wall_seconds=3600.0,
+        checkpoint_every_updates=1000,
+    )
+
+
+def _preset_smoke() -> RunConfig:
+    # Tiny everything, for tests: a few hundred steps in seconds on one core.
+    return RunConfig(
+        preset="smoke",
+        env=EnvConfig(env_id="InvertedPendulum-v5", obs_mode="pixels", image_size=32,
+                      frame_stack=2, bins=3, max_episode_steps=50),
+        model=ModelConfig(latent_dim=8, channels=(8, 8, 16, 16), state_hidden=32, rnn_hidden=32,
+                          mixtures=2, head_hidden=32, action_embed=4),
+        search=SearchConfig(simulations=4, max_depth=5),
+        train=TrainConfig(lr=1e-3, batch_size=8, discount=0.97, unroll_steps=3, td_steps=3,
+                          replay_capacity=2000, bootstrap_samples=64, pretrain_steps=5,
+                          training_steps=200, updates_per_env_step=0.5),
+        actor=ActorConfig(num_envs=2, segment_length=20),
+        eval=EvalConfig(episodes=1, every_updates=100),
+        max_env_steps=400,
+        checkpoint_every_updates=100,
+    )
+
+
+PRESETS: dict[str, typing.Callable[[], RunConfig]] = {
+    "hopper": _preset_hopper,
+    "halfcheetah": _preset_halfcheetah,
+    "humanoid": _preset_humanoid,
+    "inverted-pendulum": _preset_inverted_pendulum,
+    "smoke": _preset_smoke,
+}
+
+
+def preset(name: str) -> RunConfig:
+    """The preset `name`; ConfigError listing the known presets otherwise."""
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; known presets: {', '.join(sorted(PRESETS))}")
+    return validate(PRESETS[name]())
+
+
+# ----------------------------------------------------------------------------------------------
+# Overrides
+# ----------------------------------------------------------------------------------------------
+
+_SECTIONS = {"env", "model", "search", "train", "actor", "eval"}
+
+
+def _coerce(path: str, hint: Any, value: Any) -> Any:
+    """Convert `value` (from TOML or a command-line string) to the field's declared type."""
+    origin = typing.get_origin(hint)
+    if origin is Literal:
+        allowed = typing.get_args(hint)
+        if value not in allowed:
+            raise ConfigError(f"{path}: {value!r} is not one of {', '.join(map(repr, allowed))}")
+        return value
+    if origin is tuple:
+        if isinstance(value, str):
+            value = [v for v in value.replace("(", "").replace(")", "").split(",") if v.strip()]
+        try:
+            return tuple(int(v) for v in value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{path}: expected a list of integers, got {value!r}") from None
+    if hint is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "1", "yes", "false", "0", "no"):
+            return value.lower() in ("true", "1", "yes")
+        raise ConfigError(f"{path}: expected true or false, got {value!r}")
+    if hint in (int, float, str):
+        if hint is str:
+            return str(value)
+        try:
+            if hint is int:
+                if isinstance(value, float) and not value.is_integer():
+                    raise ValueError
+                return int(float(value)) if isinstance(value, str) else int(value)
+            return float(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{path}: expected {hint.__name__}, got {value!r}") from None
+    raise ConfigError(f"{path}: unsupported field type {hint!r}")
+
+
+def apply_overrides(cfg: RunConfig, overrides: dict[str, Any]) -> RunConfig:
+    """Return a copy of cfg with dotted `section.field` (or top-level `field`) keys replaced."""
+    top_hints = typing.get_type_hints(RunConfig)
+    top_changes: dict[str, Any] = {}
+    section_changes: dict[str, dict[str, Any]] = {}
+    for key, value in overrides.items():
+        parts = key.split(".")
+        if len(parts) == 1:
+            name = parts[0]
+            if name in _SECTIONS or name not in top_hints:
+                raise ConfigError(f"unknown config field {key!r}; top-level fields: "
+                                  f"{', '.join(sorted(set(top_hints) - _SECTIONS))}")
+            top_changes[name] = _coerce(key, top_hints[name], value)
+        elif len(parts) == 2 and parts[0] in _SECTIONS:
+            section_changes.setdefault(parts[0], {})[parts[1]] = value
+        else:
+            raise ConfigError(f"unknown config field {key!r}; sections: {', '.join(sorted(_SECTIONS))}")
+    for section, changes in section_changes.items():
+        current = getattr(cfg, section)
+        hints = typing.get_type_hints(type(current))
+        coerced = {}
+        for name, value in changes.items():
+            if name not in hints:
+                raise ConfigError(f"unknown config field '{section}.{name}'; fields of {section}: "
+                                  f"{', '.join(sorted(hints))}")
+            coerced[name] = _coerce(f"{section}.{name}", hints[name], value)
+        top_changes[section] = replace(current, **coerced)
+    return validate(replace(cfg, **top_changes))
+
+
+def flatten_toml(data: dict[str, Any]) -> dict[str, Any]:
+    """TOML tables `[train] lr = 3e-4` become dotted keys `train.lr`."""
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        if isinstance(value, dict):
+            for sub, v in value.items():
+                if isinstance(v, dict):
+                    raise ConfigError(f"config file: table [{key}.{sub}] is nested too deep")
+                out[f"{key}.{sub}"] = v
+        else:
+            out[key] = value
+    return out
+
+
+def parse_set_args(pairs: list[str]) -> dict[str, str]:
+    """`["train.lr=3e-4", ...]` -> {"train.lr": "3e-4"}; ConfigError for a pair without '='."""
+    out = {}
+    for pair in pairs:
+        if "=" not in pair:
+            raise ConfigError(f"--set {pair!r}: expected section.field=value")
+        key, value = pair.split("=", 1)
+        out[key.strip()] = value.strip()
+    return out
+
+
+def load_config(preset_name: str, config_file: str | None = None,
+                sets: list[str] | None = None) -> RunConfig:
+    """Preset, then the TOML file's values, then `--set` pairs; validated."""
+    cfg = preset(preset_name)
+    if config_file:
+        path = Path(config_file)
+        if not path.is_file():
+            raise ConfigError(f"config file {config_file!r} does not exist")
+        try:
+            data = tomllib.loads(path.read_text())
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"config file {config_file!r} is not valid TOML: {e}") from None
+        data.pop("preset", None)
+        cfg = apply_overrides(cfg, flatten_toml(data))
+    if sets:
+        cfg = apply_overrides(cfg, parse_set_args(sets))
+    return cfg
+
+
+def config_from_dict(data: dict[str, Any]) -> RunConfig:
+    """Rebuild a RunConfig from `to_dict()` output (as stored in config.json / checkpoints)."""
+    kwargs: dict[str, Any] = {}
+    hints = typing.get_type_hints(RunConfig)
+    for name, value in data.items():
+        if name in _SECTIONS:
+            cls = hints[name]
+            sub_hints = typing.get_type_hints(cls)
+            unknown = set(value) - set(sub_hints)
+            if unknown:
+                raise ConfigError(f"stored config has unknown fields in {name}: {sorted(unknown)}")
+            kwargs[name] = cls(**{k: _coerce(f"{name}.{k}", sub_hints[k], v) for k, v in value.items()})
+        elif name in hints:
+            kwargs[name] = _coerce(name, hints[name], value)
+        else:
+            raise ConfigError(f"stored config has unknown field {name!r}")
+    return validate(RunConfig(**kwargs))
+
+
+def validate(cfg: RunConfig) -> RunConfig:
+    """Range checks that need no environment. Env-dependent checks live in shared.envs."""
+    def need(cond: bool, msg: str) -> None:
+        if not cond:
+            raise ConfigError(msg)
+
+    e, m, s, t, a = cfg.env, cfg.model, cfg.search, cfg.train, cfg.actor
+    need(e.image_size in (32, 64, 96, 128), f"env.image_size: {e.image_size} is not one of 32, 64, 96, 128")
+    need(1 <= e.frame_stack <= 8, f"env.frame_stack: {e.frame_stack} must be in 1..8")
+    need(e.bins >= 2, f"env.bins: {e.bins} must be at least 2")
+    need(e.max_joint_actions >= 2, "env.max_joint_actions must be at least 2")
+    need(e.max_episode_steps >= 1, "env.max_episode_steps must be positive")
+    need(e.action_repeat >= 1, "env.action_repeat must be positive")
+    need(len(m.channels) == 4 and all(c > 0 for c in m.channels),
+         f"model.channels: {m.channels} must be 4 positive integers")
+    need(m.latent_dim >= 1 and m.mixtures >= 1 and m.rnn_hidden >= 1, "model sizes must be positive")
+    need(s.simulations >= 1, f"search.simulations: {s.simulations} must be at least 1")
+    need(s.max_depth >= 1, "search.max_depth must be at least 1")
+    need(s.temperature >= 0, "search.temperature must be >= 0")
+    need(0 <= s.exploration_fraction <= 1, "search.exploration_fraction must be in [0, 1]")
+    need(t.lr > 0, "train.lr must be positive")
+    need(t.batch_size >= 1, "train.batch_size must be at least 1")
+    need(0 < t.discount <= 1, f"train.discount: {t.discount} must be in (0, 1]")
+    need(t.unroll_steps >= 1, "train.unroll_steps must be at least 1")
+    need(t.td_steps >= 1, "train.td_steps must be at least 1")
+    need(t.replay_capacity >= 100, "train.replay_capacity must be at least 100")
+    need(t.bootstrap_samples >= 0, "train.bootstrap_samples must be >= 0")
+    need(t.value_scale > 0, "train.value_scale must be positive")
+    need(a.num_envs >= 1, "actor.num_envs must be at least 1")
+    need(a.segment_length >= 1, "actor.segment_length must be at least 1")
+    need(cfg.torch_threads >= 1, "torch_threads must be at least 1")
+    return cfg

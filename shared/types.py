@@ -1,0 +1,44 @@
+"""The data that crosses a process boundary (actor -> replay -> learner), one frozen dataclass each.
+
+The wire protocol (`shared.wire`) encodes exactly these. Shapes are in the comments:
+R = rows in a segment, A = joint actions, H, W = frame size, D = state size.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Segment:
+    """A contiguous piece of one episode played by one environment of one actor.
+
+    Row i holds observation o_{start_step+i} and, unless it is the episode's final row, the action
+    taken there, the reward that followed, the search's visit distribution and root value. The
+    final row of an episode (only in the segment with `ends_episode`) carries its observation
+    with action -1: it is the target of the last transition's latent and has no decision.
+    Frames are stored once, unstacked; frame stacks are built when sampling.
+    """
+
+    actor_run_id: str  # random hex id drawn once per actor process
+    seq: int  # segment number within that actor run, from 0; (actor_run_id, seq) is unique
+    episode_id: int  # episode number within that actor run
+    start_step: int  # step index (within the episode) of row 0
+    weights_version: int  # version of the weights the actions were chosen with (-1: random)
+    obs: np.ndarray  # uint8 [R, H, W, 3] (pixels) or float32 [R, D] (state)
+    actions: np.ndarray  # int32 [R]; -1 on the episode's final row
+    rewards: np.ndarray  # float32 [R]; reward after the row's action (0 on the final row)
+    policies: np.ndarray  # float32 [R, A]; search visit distribution (uniform for random play)
+    root_values: np.ndarray  # float32 [R]; search root value, NaN where there was no search
+    ends_episode: bool  # the last row is the episode's final observation
+    terminated: bool  # the episode ended by termination (not a time limit); needs ends_episode
+
+    @property
+    def num_rows(self) -> int:
+        return int(self.actions.shape[0])
+
+    @property
+    def num_transitions(self) -> int:
+        return int(np.count_nonzero(self.actions >= 0))

@@ -81,7 +81,7 @@ setup_gl() {
     say "1/4 system GL libraries (EGL, Mesa llvmpipe): present, skipping"
     return 0
   fi
-  say "1/4 system GL libraries: missing ($missing); installing ${GL_PACKAGES[*]}"
+  say "1/4 system GL libraries: missing (packages: $missing)"
   if [[ "${LUCIDZERO_SKIP_APT:-0}" == 1 ]]; then
     say "WARNING: LUCIDZERO_SKIP_APT=1, not installing. Headless rendering (MUJOCO_GL=egl) will fail."
     say "         install them with: apt-get install ${GL_PACKAGES[*]}"
@@ -101,7 +101,7 @@ setup_gl() {
   fi
   command -v apt-get >/dev/null 2>&1 \
     || die "apt-get not found: install EGL + Mesa llvmpipe (${GL_PACKAGES[*]} on Debian/Ubuntu) by hand"
-  say "    apt-get update"
+  say "    installing ${GL_PACKAGES[*]}: apt-get update"
   "${SUDO[@]}" env DEBIAN_FRONTEND=noninteractive apt-get -qq update \
     || die "apt-get update failed"
   say "    apt-get install ${GL_PACKAGES[*]}"
@@ -139,7 +139,7 @@ setup_venv() {
 # that a pip config pointing at absent local indexes prints for every package.
 pip_q() {
   local rc=0
-  "$VPY" -m pip "$@" 2> >(grep -v "^WARNING: Location 'file:" >&2) || rc=$?
+  "$VPY" -m pip "$@" 2> >(grep -v "^WARNING: Location 'file:" >&2 || true) || rc=$?
   wait 2>/dev/null || true
   return $rc
 }

@@ -1,0 +1,290 @@
+"""shared.envs: env facts, discrete action grids, the fast renderer, LucidEnv and FrameStacker.
+
+Real MuJoCo throughout (small envs, few steps); behaviour only, no timings.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+import shared.envs as envs
+from shared.config import EnvConfig
+from shared.envs import (
+    EnvError,
+    FrameStacker,
+    LucidEnv,
+    grid_index,
+    make_spec,
+    nearest_action_index,
+)
+
+PENDULUM = "InvertedPendulum-v5"
+
+
+def _pendulum_state(**kw) -> EnvConfig:
+    return EnvConfig(env_id=PENDULUM, obs_mode="state", bins=5, **kw)
+
+
+def _make(cfg: EnvConfig, seed: int = 0) -> LucidEnv:
+    return LucidEnv(cfg, make_spec(cfg), seed=seed)
+
+
+# -- validation -------------------------------------------------------------------------------
+
+
+def test_unknown_env_id_is_refused_naming_it_and_listing_mujoco_ids():
+    with pytest.raises(EnvError) as info:
+        make_spec(EnvConfig(env_id="Hoper-v5"))
+    msg = str(info.value)
+    assert "unknown gymnasium id 'Hoper-v5'" in msg
+    assert "Hopper-v5" in msg and "Humanoid-v5" in msg  # the registered MuJoCo ids are listed
+
+
+def test_non_mujoco_env_id_is_refused():
+    with pytest.raises(EnvError, match="'CartPole-v1' is a gymnasium env but not a MuJoCo one"):
+        make_spec(EnvConfig(env_id="CartPole-v1"))
+
+
+def test_impossible_grid_is_refused_with_the_joint_count_before_any_table(monkeypatch):
+    def no_table(*args, **kwargs):
+        raise AssertionError("the grid table must not be built")
+
+    monkeypatch.setattr(envs, "grid_action_table", no_table)
+    with pytest.raises(EnvError) as info:
+        make_spec(EnvConfig(env_id="Humanoid-v5", bins=4))
+    msg = str(info.value)
+    assert "4^17 = 17179869184 joint actions exceed env.max_joint_actions=4096" in msg
+    assert "env.action_mode=codebook" in msg and "lucidzero codebook" in msg
+
+
+@pytest.mark.parametrize("field, value, text", [
+    ("obs_mode", "rgb", "env.obs_mode"),
+    ("action_mode", "bins", "env.action_mode"),
+    ("bins", 1, "env.bins"),
+])
+def test_bad_config_values_are_refused_naming_the_field(field, value, text):
+    with pytest.raises(EnvError, match=text):
+        make_spec(EnvConfig(env_id=PENDULUM, **{field: value}))
+
+
+# -- spec and grid ----------------------------------------------------------------------------
+
+
+def test_spec_facts_come_from_the_env():
+    spec = make_spec(EnvConfig(env_id="Hopper-v5", obs_mode="pixels", image_size=32,
+                               frame_stack=3, bins=3))
+    assert spec.act_dim == 3 and spec.num_actions == 27
+    assert spec.frame_shape == (32, 32, 3) and spec.frame_dtype is np.uint8
+    assert spec.stacked_shape == (9, 32, 32)
+    assert spec.action_table.dtype == np.float32 and spec.action_table.shape == (27, 3)
+    np.testing.assert_array_equal(spec.action_low, -np.ones(3, np.float32))
+    np.testing.assert_array_equal(spec.action_high, np.ones(3, np.float32))
+    assert not spec.action_table.flags.writeable  # the shared action set cannot be edited
+
+    state = make_spec(EnvConfig(env_id="Hopper-v5", obs_mode="state", frame_stack=3))
+    assert state.frame_shape == (11,) and state.frame_dtype is np.float32
+    assert state.frame_stack == 1 and state.stacked_shape == (11,)
+
+
+def test_grid_order_is_itertools_product_first_actuator_slowest():
+    spec = make_spec(EnvConfig(env_id="Hopper-v5", bins=3))
+    values = [-1.0, 0.0, 1.0]
+    expected = np.array(list(itertools.product(values, repeat=3)), np.float32)
+    np.testing.assert_allclose(spec.action_table, expected, atol=1e-6)
+    # Row 1 changes only the last actuator; row 9 only the first (bins**2 rows later).
+    np.testing.assert_allclose(spec.action_table[1], [-1, -1, 0], atol=1e-6)
+    np.testing.assert_allclose(spec.action_table[9], [0, -1, -1], atol=1e-6)
+    for bins_ in itertools.product(range(3), repeat=3):
+        row = spec.action_table[grid_index(np.array(bins_), 3)]
+        np.testing.assert_allclose(row, [values[b] for b in bins_], atol=1e-6)
+
+
+def test_grid_round_trip_and_range_ends():
+    spec = make_spec(EnvConfig(env_id=PENDULUM, bins=5))  # one actuator, range [-3, 3]
+    np.testing.assert_allclose(spec.action_table[:, 0], [-3, -1.5, 0, 1.5, 3], atol=1e-6)
+    assert spec.action_table[0, 0] == spec.action_low[0]
+    assert spec.action_table[-1, 0] == spec.action_high[0]
+    hopper = make_spec(EnvConfig(env_id="Hopper-v5", bins=4))
+    indices = np.arange(hopper.num_actions)
+    np.testing.assert_array_equal(nearest_action_index(hopper.action_table, hopper.action_table),
+                                  indices)
+    np.testing.assert_array_equal(hopper.action_table.min(0), hopper.action_low)
+    np.testing.assert_array_equal(hopper.action_table.max(0), hopper.action_high)
+
+
+# -- rendering --------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("env_id", ["InvertedPendulum-v5", "Hopper-v5"])
+def test_pixel_frames_have_the_right_shape_and_show_the_robot(env_id):
+    cfg = EnvConfig(env_id=env_id, obs_mode="pixels", image_size=64, bins=3)
+    env = _make(cfg)
+    try:
+        frame = env.reset()
+        assert frame.shape == (64, 64, 3) and frame.dtype == np.uint8
+        assert frame.std() > 8.0  # not one flat colour
+        assert (frame.max(-1) > 40).sum() > 100  # lit: many pixels well above black
+        # Moving the robot changes many pixels: the robot is drawn, not just background.
+        qpos, qvel = env.get_state()
+        moved = qpos.copy()
+        moved[0] += 0.8  # cart along the rail / hopper's torso along x
+        if env_id == "Hopper-v5":
+            moved[2] += 1.0  # the tracking camera follows x, so also tilt the torso
+        env.set_state(moved, qvel)
+        other = env.render_rgb()
+        assert (np.abs(other.astype(int) - frame).max(-1) > 30).sum() > 50
+        env.set_state(qpos, qvel)  # set_state restores the picture exactly
+        np.testing.assert_array_equal(env.render_rgb(), frame)
+        big = env.render_rgb(128)
+        assert big.shape == (128, 128, 3) and big.dtype == np.uint8 and big.std() > 8.0
+    finally:
+        env.close()
+
+
+def test_same_seed_gives_the_same_frames_and_rewards():
+    cfg = EnvConfig(env_id="Hopper-v5", obs_mode="pixels", image_size=32, bins=3)
+    spec = make_spec(cfg)
+    a, b, c = LucidEnv(cfg, spec, seed=7), LucidEnv(cfg, spec, seed=7), LucidEnv(cfg, spec, seed=8)
+    try:
+        fa, fb = a.reset(), b.reset()
+        c.reset()
+        np.testing.assert_array_equal(fa, fb)
+        assert not np.array_equal(a.get_state()[0], c.get_state()[0])  # another seed differs
+        for t in range(10):
+            oa, ra, ta, _ = a.step(t % spec.num_actions)
+            ob, rb, tb, _ = b.step(t % spec.num_actions)
+            np.testing.assert_array_equal(oa, ob)
+            assert ra == rb and ta == tb
+            if ta:
+                break
+    finally:
+        for env in (a, b, c):
+            env.close()
+
+
+def test_state_observations_are_float32_vectors_and_reproducible():
+    cfg = _pendulum_state()
+    a, b = _make(cfg, seed=3), _make(cfg, seed=3)
+    try:
+        oa, ob = a.reset(), b.reset()
+        assert oa.shape == (4,) and oa.dtype == np.float32
+        np.testing.assert_array_equal(oa, ob)
+        # Later episodes continue the seeded generator, so they are reproducible too.
+        np.testing.assert_array_equal(a.reset(), b.reset())
+    finally:
+        a.close()
+        b.close()
+
+
+# -- episode rules ----------------------------------------------------------------------------
+
+
+def test_time_limit_truncates_at_max_episode_steps():
+    env = _make(_pendulum_state(max_episode_steps=5))
+    try:
+        env.reset()
+        for t in range(1, 6):
+            _, reward, terminated, truncated = env.step(2)  # zero force: the pole stays up
+            assert not terminated and reward == 1.0
+            assert truncated == (t == 5)
+        with pytest.raises(EnvError, match="call reset"):
+            env.step(2)
+        env.reset()
+        assert env.episode_steps == 0
+    finally:
+        env.close()
+
+
+def test_action_index_out_of_range_is_refused():
+    env = _make(_pendulum_state())
+    try:
+        env.reset()
+        with pytest.raises(EnvError, match="outside 0..4"):
+            env.step(5)
+    finally:
+        env.close()
+
+
+def test_action_repeat_sums_rewards_and_stops_on_termination():
+    # Full force (index 4) topples the pendulum: gymnasium gives 1, 1, then 0 with termination
+    # at simulator step 3.
+    single = _make(_pendulum_state())
+    single.reset()
+    rewards, obs = [], []
+    terminated = False
+    while not terminated:
+        o, r, terminated, _ = single.step(4)
+        rewards.append(r)
+        obs.append(o)
+    single.close()
+    assert 2 <= len(rewards) <= 20
+
+    # Repeat 2: agent step 1 sums simulator steps 1-2, exactly as two single steps.
+    two = _make(_pendulum_state(action_repeat=2))
+    two.reset()
+    o, r, term, _ = two.step(4)
+    assert r == pytest.approx(sum(rewards[:2])) and term == (len(rewards) == 2)
+    np.testing.assert_array_equal(o, obs[1])
+    two.close()
+
+    # One agent step covering more simulator steps than the episode lasts stops at termination.
+    many = _make(_pendulum_state(action_repeat=len(rewards) + 5))
+    many.reset()
+    o, r, term, trunc = many.step(4)
+    assert term and not trunc
+    assert r == pytest.approx(sum(rewards))
+    np.testing.assert_array_equal(o, obs[-1])  # the observation at termination, not later
+    many.close()
+
+
+# -- frame stacking ---------------------------------------------------------------------------
+
+
+def _frame(value: int) -> np.ndarray:
+    f = np.zeros((4, 5, 3), np.uint8)
+    f[..., 0], f[..., 1], f[..., 2] = value, value + 1, value + 2  # channels distinguishable
+    return f
+
+
+def test_frame_stacker_fills_with_the_first_frame_and_keeps_the_last_k():
+    fs = FrameStacker(3)
+    first = _frame(10)
+    s = fs.reset(first)
+    assert s.shape == (9, 4, 5) and s.dtype == np.uint8
+    np.testing.assert_array_equal(s, np.concatenate([first.transpose(2, 0, 1)] * 3))
+    for v in (20, 30, 40):
+        s = fs.push(_frame(v))
+    # Oldest first, channels-first: rows 0-2 are frame 20's RGB, rows 6-8 frame 40's.
+    np.testing.assert_array_equal(s[0:3], _frame(20).transpose(2, 0, 1))
+    np.testing.assert_array_equal(s[6:9], _frame(40).transpose(2, 0, 1))
+    np.testing.assert_array_equal(s[:, 0, 0], [20, 21, 22, 30, 31, 32, 40, 41, 42])
+    # The stacker keeps copies: changing a pushed frame later does not change the stack.
+    f = _frame(50)
+    fs.push(f)
+    f[:] = 0
+    assert fs.stacked()[6:9].min() == 50
+
+
+def test_frame_stacker_for_state_returns_the_newest_vector():
+    fs = FrameStacker(1)
+    fs.reset(np.zeros(4, np.float32))
+    s = fs.push(np.arange(4, dtype=np.float32))
+    assert s.dtype == np.float32 and s.shape == (4,)
+    np.testing.assert_array_equal(s, np.arange(4))
+    with pytest.raises(EnvError, match="before reset"):
+        FrameStacker(2).push(np.zeros(4, np.float32))
+
+
+def test_frame_stacker_matches_spec_stacked_shape_on_real_frames():
+    cfg = EnvConfig(env_id=PENDULUM, obs_mode="pixels", image_size=32, frame_stack=2, bins=3)
+    spec = make_spec(cfg)
+    env = LucidEnv(cfg, spec, seed=0)
+    try:
+        fs = FrameStacker(spec.frame_stack)
+        assert fs.reset(env.reset()).shape == spec.stacked_shape
+        assert fs.push(env.step(1)[0]).shape == spec.stacked_shape
+    finally:
+        env.close()

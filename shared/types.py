@@ -42,3 +42,29 @@ class Segment:
     @property
     def num_transitions(self) -> int:
         return int(np.count_nonzero(self.actions >= 0))
+
+
+@dataclass(frozen=True)
+class Batch:
+    """Training samples built by the replay: K-step unrolls with their targets.
+
+    B = batch size, K = unroll steps. Step k of sample b is row t_b + k of its episode. Masks are
+    1 where a target exists: beyond the end of what the replay holds a target is masked; after a
+    termination the episode continues as an absorbing state (reward 0, value 0, no policy).
+    """
+
+    obs: np.ndarray  # uint8 [B, K+1, C, H, W] (stacked frames) or float32 [B, K+1, D]
+    obs_mask: np.ndarray  # float32 [B, K+1]; observation k exists (latent and recon targets)
+    actions: np.ndarray  # int64 [B, K]; action taken at step k (random in absorbing steps)
+    reward_target: np.ndarray  # float32 [B, K]; reward after the action of step k
+    reward_mask: np.ndarray  # float32 [B, K]
+    value_target: np.ndarray  # float32 [B, K+1]; n-step bootstrapped return z (paper Sec. III-C)
+    value_mask: np.ndarray  # float32 [B, K+1]
+    policy_target: np.ndarray  # float32 [B, K+1, A]; search visit distribution pi
+    policy_mask: np.ndarray  # float32 [B, K+1]
+    weights_version: np.ndarray  # int64 [B]; weights the row was played with (policy lag)
+    indices: np.ndarray  # int64 [B]; replay rows of step 0 (for priority updates)
+
+    @property
+    def size(self) -> int:
+        return int(self.actions.shape[0])

@@ -1,0 +1,257 @@
+"""Batched open-loop MCTS (paper Sec. III-C; Lecarpentier et al. 2018).
+
+A node stores no latent. It is identified by the action sequence from the root and keeps only
+statistics: visits, the sum of backed-up values and the sum of sampled rewards. Every simulation
+re-samples the latents by running the stochastic dynamics from the root along the node's action
+sequence, so a node's Q is an average over the model's uncertainty, not one sample of it.
+
+Selection is pUCT with MuZero's constants and min-max normalised Q (MuZero Appendix B); the root
+prior gets Dirichlet noise. Many trees (one per environment of an actor) are searched together:
+each simulation descends every tree, then runs the dynamics level by level with one network call
+per depth level across all trees, then backs up every tree.
+
+`actor.mcts_reference` is the same algorithm written plainly for one tree; the tests check that
+both give the same visits on the same seeds. Randomness per tree comes from that tree's own
+`numpy.random.Generator`, drawn in the same order in both implementations.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from shared.config import SearchConfig
+
+
+class SearchModel(Protocol):
+    """What the search needs of a model (shared.models.LucidModel implements it)."""
+
+    noise_dim: int
+
+    def dynamics_inference(self, state: torch.Tensor, action: torch.Tensor, noise: torch.Tensor
+                           ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(state [B, S], action [B], noise [B, noise_dim]) -> (next state, reward [B])."""
+        ...
+
+    def prediction_inference(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """state [B, S] -> (policy logits [B, A], value [B])."""
+        ...
+
+
+def draw_noise(rng: np.random.Generator, depth: int, noise_dim: int) -> np.ndarray:
+    """Noise for one simulation's `depth` dynamics steps: [depth, noise_dim] float32; column 0
+    uniform (mixture component), the rest standard normal. Shared by both implementations."""
+    u = rng.random(depth)
+    eps = rng.standard_normal((depth, noise_dim - 1)) if noise_dim > 1 else np.zeros((depth, 0))
+    return np.concatenate([u[:, None], eps], axis=1).astype(np.float32)
+
+
+def softmax(logits: np.ndarray) -> np.ndarray:
+    x = logits - logits.max(axis=-1, keepdims=True)
+    e = np.exp(x)
+    return e / e.sum(axis=-1, keepdims=True)
+
+
+def root_prior(logits: np.ndarray, rng: np.random.Generator, cfg: SearchConfig, add_noise: bool
+               ) -> np.ndarray:
+    """Softmax prior at the root, mixed with Dirichlet noise when exploring (MuZero)."""
+    p = softmax(logits.astype(np.float64))
+    if add_noise and cfg.exploration_fraction > 0:
+        noise = rng.dirichlet([cfg.dirichlet_alpha] * p.shape[-1])
+        p = (1 - cfg.exploration_fraction) * p + cfg.exploration_fraction * noise
+    return p
+
+
+def select_action(visits: np.ndarray, temperature: float, rng: np.random.Generator) -> int:
+    """Visit-count action selection: argmax at temperature 0 (first on ties), else sampled from
+    visits^(1/T). The root's action choice and the policy target sit behind this seam."""
+    if temperature == 0:
+        return int(np.argmax(visits))
+    logw = np.log(np.maximum(visits, 1e-12)) / temperature
+    w = np.exp(logw - logw.max())
+    w[visits == 0] = 0.0
+    if w.sum() <= 0:
+        w = np.ones_like(w)
+    return int(rng.choice(len(w), p=w / w.sum()))
+
+
+@dataclass
+class SearchResult:
+    """The outcome of searching T trees. Node arrays keep the whole trees for the pictures."""
+
+    visits: np.ndarray  # float64 [T, A] visit counts of the root's children
+    root_value: np.ndarray  # float64 [T] mean backed-up value at the root
+    q: np.ndarray  # float64 [T, A] mean Q of the root's children (NaN where unvisited)
+    root_prior: np.ndarray  # float64 [T, A] the (noised) prior the search used
+    # full trees: node 0 is the root; parent -1 for the root
+    node_parent: np.ndarray  # int32 [T, N]
+    node_action: np.ndarray  # int32 [T, N] action from parent (-1 root)
+    node_visits: np.ndarray  # int64 [T, N]
+    node_value_sum: np.ndarray  # float64 [T, N] sum of values backed up from this node on
+    node_reward_sum: np.ndarray  # float64 [T, N] sum of sampled incoming rewards
+    node_prior: np.ndarray  # float64 [T, N] prior of the node's incoming edge
+    num_nodes: np.ndarray  # int32 [T]
+
+    def policy(self) -> np.ndarray:
+        """Visit distribution [T, A]: the policy target pi_t (paper l_p)."""
+        return self.visits / np.maximum(self.visits.sum(-1, keepdims=True), 1)
+
+
+class BatchedMCTS:
+    """Open-loop MCTS over T trees at once."""
+
+    def __init__(self, cfg: SearchConfig, num_actions: int, discount: float) -> None:
+        self.cfg = cfg
+        self.A = num_actions
+        self.discount = discount
+
+    def run(self, model: SearchModel, root_state: torch.Tensor, root_logits: np.ndarray,
+            root_value: np.ndarray, rngs: list[np.random.Generator], add_noise: bool
+            ) -> SearchResult:
+        """Search T trees from their root states; `rngs[t]` drives tree t's randomness."""
+        cfg, A, gamma = self.cfg, self.A, self.discount
+        T = root_state.shape[0]
+        N = cfg.simulations + 1  # each simulation adds at most one node
+        children = np.full((T, N, A), -1, dtype=np.int32)
+        priors = np.zeros((T, N, A), dtype=np.float64)
+        visits = np.zeros((T, N), dtype=np.int64)
+        value_sum = np.zeros((T, N), dtype=np.float64)
+        reward_sum = np.zeros((T, N), dtype=np.float64)
+        net_value = np.zeros((T, N), dtype=np.float64)  # the network's value when expanded
+        parent = np.full((T, N), -1, dtype=np.int32)
+        action_in = np.full((T, N), -1, dtype=np.int32)
+        edge_prior = np.zeros((T, N), dtype=np.float64)
+        depth_of = np.zeros((T, N), dtype=np.int32)
+        num_nodes = np.ones(T, dtype=np.int32)
+        qmin = np.full(T, np.inf)
+        qmax = np.full(T, -np.inf)
+        net_value[:, 0] = root_value
+        for t in range(T):
+            priors[t, 0] = root_prior(root_logits[t], rngs[t], cfg, add_noise)
+        c1, c2 = cfg.pb_c_init, cfg.pb_c_base
+
+        for _ in range(cfg.simulations):
+            # 1. selection: descend every tree until an edge without a child (or max depth)
+            paths_nodes: list[list[int]] = []
+            paths_actions: list[list[int]] = []
+            new_leaf = np.zeros(T, dtype=bool)
+            for t in range(T):
+                nd, pn, pa = 0, [0], []
+                while True:
+                    a = self._select(t, nd, children, priors, visits, value_sum, reward_sum,
+                                     net_value, qmin, qmax, c1, c2)
+                    pa.append(a)
+                    ch = children[t, nd, a]
+                    if ch < 0:
+                        new_leaf[t] = True
+                        break
+                    pn.append(int(ch))
+                    nd = int(ch)
+                    if depth_of[t, nd] >= cfg.max_depth:  # rollout length cap
+                        break
+                paths_nodes.append(pn)
+                paths_actions.append(pa)
+
+            # 2. open-loop evaluation: run the dynamics from the root along each path, one
+            #    network call per depth level across the trees still descending, then one
+            #    prediction call over all leaves.
+            depth = np.array([len(p) for p in paths_actions])
+            noise = [draw_noise(rngs[t], int(depth[t]), model.noise_dim) for t in range(T)]
+            rewards = np.zeros((T, int(depth.max())))
+            leaf_state = [None] * T
+            state, live_prev = root_state, np.arange(T)
+            for level in range(int(depth.max())):
+                live = np.nonzero(depth > level)[0]
+                if len(live) < len(live_prev):
+                    state = state[torch.as_tensor(np.searchsorted(live_prev, live))]
+                act = torch.as_tensor([paths_actions[t][level] for t in live], dtype=torch.long)
+                nz = torch.as_tensor(np.stack([noise[t][level] for t in live]))
+                state, r = model.dynamics_inference(state, act, nz)
+                rewards[live, level] = r.numpy()
+                for j in np.nonzero(depth[live] == level + 1)[0]:
+                    leaf_state[live[j]] = state[j]
+                live_prev = live
+            leaf_logits, leaf_value = model.prediction_inference(torch.stack(leaf_state))
+            leaf_logits, leaf_value = leaf_logits.numpy(), leaf_value.numpy().astype(np.float64)
+
+            # 3. expansion and backup
+            for t in range(T):
+                path = paths_nodes[t]
+                if new_leaf[t]:
+                    leaf = int(num_nodes[t])
+                    num_nodes[t] += 1
+                    p, a = path[-1], paths_actions[t][-1]
+                    children[t, p, a] = leaf
+                    parent[t, leaf] = p
+                    action_in[t, leaf] = a
+                    edge_prior[t, leaf] = priors[t, p, a]
+                    depth_of[t, leaf] = depth_of[t, p] + 1
+                    priors[t, leaf] = softmax(leaf_logits[t].astype(np.float64))
+                    net_value[t, leaf] = leaf_value[t]
+                    path = path + [leaf]
+                g = float(leaf_value[t])
+                for i in range(len(path) - 1, 0, -1):  # path: root ... leaf
+                    nd = path[i]
+                    r = float(rewards[t, i - 1])
+                    value_sum[t, nd] += g
+                    reward_sum[t, nd] += r
+                    visits[t, nd] += 1
+                    g = r + gamma * g
+                    qv = (reward_sum[t, nd] + gamma * value_sum[t, nd]) / visits[t, nd]
+                    qmin[t] = min(qmin[t], qv)
+                    qmax[t] = max(qmax[t], qv)
+                value_sum[t, 0] += g
+                visits[t, 0] += 1
+
+        return self._result(children, visits, value_sum, reward_sum, priors, parent, action_in,
+                            edge_prior, num_nodes)
+
+    def _select(self, t, nd, children, priors, visits, value_sum, reward_sum, net_value,
+                qmin, qmax, c1, c2) -> int:
+        """pUCT over node nd's children (MuZero Appendix B) with min-max normalised Q.
+
+        An unvisited child is scored with its parent's value estimate rather than 0: with
+        rewards that barely differ between actions (a balancing task), min-max normalisation
+        stretches tiny Q differences to [0, 1], and scoring unvisited children as the worst
+        would make the search commit to whichever child it tried first.
+        """
+        ch = children[t, nd]
+        has = ch >= 0
+        chs = np.where(has, ch, 0)
+        cv = np.where(has, visits[t, chs], 0)
+        pv = visits[t, nd]
+        parent_v = value_sum[t, nd] / pv if pv > 0 else net_value[t, nd]
+        q = np.where(cv > 0, (reward_sum[t, chs] + self.discount * value_sum[t, chs])
+                     / np.maximum(cv, 1), parent_v)
+        lo, hi = min(qmin[t], parent_v), max(qmax[t], parent_v)
+        qn = (q - lo) / (hi - lo) if hi > lo else np.zeros_like(q)
+        # A node's count includes the evaluation that expanded it, so the root's first choice
+        # follows the prior instead of a tie at zero.
+        pvf = float(max(pv, 1))
+        pb = (math.log((pvf + c2 + 1) / c2) + c1) * math.sqrt(pvf)
+        score = qn + priors[t, nd] * (pb / (cv + 1))
+        return int(score.argmax())
+
+    def _result(self, children, visits, value_sum, reward_sum, priors, parent, action_in,
+                edge_prior, num_nodes) -> SearchResult:
+        T, A, gamma = children.shape[0], self.A, self.discount
+        rc = children[:, 0]
+        has = rc >= 0
+        idx = np.where(has, rc, 0)
+        tt = np.arange(T)[:, None]
+        cv = np.where(has, visits[tt, idx], 0).astype(np.float64)
+        q = np.where(cv > 0, (reward_sum[tt, idx] + gamma * value_sum[tt, idx]) / np.maximum(cv, 1),
+                     np.nan)
+        root_value = value_sum[:, 0] / np.maximum(visits[:, 0], 1)
+        return SearchResult(visits=cv, root_value=root_value, q=q, root_prior=priors[:, 0].copy(),
+                            node_parent=parent, node_action=action_in, node_visits=visits,
+                            node_value_sum=value_sum, node_reward_sum=reward_sum,
+                            node_prior=edge_prior, num_nodes=num_nodes)
+
+
+def mean_q(reward_sum: float, value_sum: float, visits: int, gamma: float) -> float:
+    return (reward_sum + gamma * value_sum) / visits if visits else math.nan

@@ -1,0 +1,104 @@
+"""Open-loop MCTS for one tree, written plainly: the reference the batched search is tested against.
+
+Same algorithm and the same order of random draws as `actor.mcts.BatchedMCTS`, but with node
+objects, one network call per dynamics step and batch size one. Slow on purpose: it is the
+readable statement of what the fast version must compute.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from actor.mcts import SearchModel, draw_noise, root_prior, softmax
+from shared.config import SearchConfig
+
+
+class Node:
+    """Statistics of one action sequence from the root. No latent is stored (open loop)."""
+
+    def __init__(self, prior: float, depth: int, net_value: float = 0.0) -> None:
+        self.prior = prior
+        self.net_value = net_value  # the network's value when the node was expanded
+        self.depth = depth
+        self.visits = 0
+        self.value_sum = 0.0  # values backed up from this node on
+        self.reward_sum = 0.0  # sampled rewards of the edge into this node
+        self.children: dict[int, Node] = {}
+        self.child_priors: np.ndarray | None = None
+
+    def q(self, gamma: float) -> float:
+        return (self.reward_sum + gamma * self.value_sum) / max(self.visits, 1)
+
+
+def search_one(model: SearchModel, root_state: torch.Tensor, root_logits: np.ndarray,
+               root_value: float, cfg: SearchConfig, discount: float, rng: np.random.Generator, add_noise: bool
+               ) -> tuple[np.ndarray, float, Node]:
+    """Search one tree. root_state [1, S]. Returns (child visits [A], root value, root node)."""
+    A = root_logits.shape[-1]
+    root = Node(1.0, 0, float(root_value))
+    root.child_priors = root_prior(root_logits, rng, cfg, add_noise)
+    qmin, qmax = math.inf, -math.inf
+
+    for _ in range(cfg.simulations):
+        node, path, actions = root, [root], []
+        leaf_parent: Node | None = None
+        while True:
+            pv = float(max(node.visits, 1))
+            pb = (math.log((pv + cfg.pb_c_base + 1) / cfg.pb_c_base) + cfg.pb_c_init) * math.sqrt(pv)
+            parent_v = node.value_sum / node.visits if node.visits > 0 else node.net_value
+            lo, hi = min(qmin, parent_v), max(qmax, parent_v)
+            best, best_a = -math.inf, 0
+            for a in range(A):
+                child = node.children.get(a)
+                cv = child.visits if child else 0
+                q = child.q(discount) if child is not None and cv > 0 else parent_v
+                qn = (q - lo) / (hi - lo) if hi > lo else 0.0
+                score = qn + node.child_priors[a] * (pb / (cv + 1))
+                if score > best:
+                    best, best_a = score, a
+            actions.append(best_a)
+            child = node.children.get(best_a)
+            if child is None:
+                leaf_parent = node
+                break
+            path.append(child)
+            node = child
+            if child.depth >= cfg.max_depth:
+                break
+
+        # open loop: re-sample the latents from the root along the action sequence
+        noise = draw_noise(rng, len(actions), model.noise_dim)
+        state, rewards = root_state, []
+        for level, a in enumerate(actions):
+            state, r = model.dynamics_inference(
+                state, torch.tensor([a], dtype=torch.long), torch.as_tensor(noise[level:level + 1]))
+            rewards.append(float(r.numpy()[0]))
+        logits, v = model.prediction_inference(state)
+        leaf_logits, leaf_value = logits.numpy()[0], float(v.numpy()[0])
+
+        if leaf_parent is not None:
+            leaf = Node(float(leaf_parent.child_priors[actions[-1]]), leaf_parent.depth + 1,
+                        leaf_value)
+            leaf.child_priors = softmax(leaf_logits.astype(np.float64))
+            leaf_parent.children[actions[-1]] = leaf
+            path.append(leaf)
+
+        g = leaf_value
+        for i in range(len(path) - 1, 0, -1):
+            nd = path[i]
+            r = rewards[i - 1]
+            nd.value_sum += g
+            nd.reward_sum += r
+            nd.visits += 1
+            g = r + discount * g
+            qv = nd.q(discount)
+            qmin, qmax = min(qmin, qv), max(qmax, qv)
+        root.value_sum += g
+        root.visits += 1
+
+    visits = np.array([root.children[a].visits if a in root.children else 0 for a in range(A)],
+                      dtype=np.float64)
+    return visits, root.value_sum / max(root.visits, 1), root

@@ -1,0 +1,180 @@
+"""Self-play: one actor steps several environments and searches all their trees together.
+
+`SelfPlay.play_move()` is the acting loop's unit: stack frames, encode all environments in one
+call, run the batched open-loop search, pick actions by visit count, step the simulators and
+record rows. Finished pieces of episodes come out as `Segment`s (shared.types), the unit the replay
+ingests. Modes: `train` (root noise, temperature), `eval` (no noise, temperature 0: the paper's
+test episodes) and `random` (uniform actions: the bootstrap phase, no model needed).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import torch
+
+from actor.mcts import BatchedMCTS, SearchResult, select_action
+from shared.config import RunConfig
+from shared.envs import EnvSpec, FrameStacker, LucidEnv
+from shared.types import Segment
+
+Mode = Literal["train", "eval", "random"]
+
+
+@dataclass
+class _EpisodeRows:
+    """Rows of the current episode not yet sent in a segment."""
+
+    start_step: int = 0
+    frames: list[np.ndarray] = field(default_factory=list)
+    actions: list[int] = field(default_factory=list)
+    rewards: list[float] = field(default_factory=list)
+    policies: list[np.ndarray] = field(default_factory=list)
+    root_values: list[float] = field(default_factory=list)
+    min_version: int = 1 << 62
+
+    def clear(self, start_step: int) -> None:
+        self.__init__(start_step=start_step)
+
+
+@dataclass
+class MoveStats:
+    finished: list[tuple[int, float, int]]  # (env index, return, length) of episodes ended now
+    env_steps: int
+    search: SearchResult | None
+
+
+class SelfPlay:
+    """N environments, their frame stacks, the batched search, and segment assembly."""
+
+    def __init__(self, cfg: RunConfig, spec: EnvSpec, model: torch.nn.Module | None, *,
+                 num_envs: int, seed: int, mode: Mode, actor_run_id: str = "inline") -> None:
+        self.cfg, self.spec, self.model, self.mode = cfg, spec, model, mode
+        self.actor_run_id = actor_run_id
+        self.num_envs = num_envs
+        self.envs = [LucidEnv(cfg.env, spec, seed=seed + i) for i in range(num_envs)]
+        self.stackers = [FrameStacker(spec.frame_stack) for _ in range(num_envs)]
+        self.rngs = [np.random.default_rng([seed, i]) for i in range(num_envs)]
+        self.mcts = BatchedMCTS(cfg.search, spec.num_actions, cfg.train.discount)
+        self.weights_version = -1
+        self.seq = 0
+        self.next_episode_id = 0
+        self.episode_ids = [0] * num_envs
+        self.episode_returns = [0.0] * num_envs
+        self.rows = [_EpisodeRows() for _ in range(num_envs)]
+        self.env_steps = 0
+        self.timing = {"env": 0.0, "search": 0.0}
+        for i in range(num_envs):
+            self._start_episode(i)
+
+    def _start_episode(self, i: int) -> None:
+        frame = self.envs[i].reset()
+        self.stackers[i].reset(frame)
+        self.episode_ids[i] = self.next_episode_id
+        self.next_episode_id += 1
+        self.episode_returns[i] = 0.0
+        self.rows[i].clear(0)
+        self.rows[i].frames.append(frame)  # the observation the next action is chosen at
+
+    def set_model(self, model: torch.nn.Module, version: int) -> None:
+        """Play with new weights from the next move on."""
+        self.model = model
+        self.weights_version = version
+
+    # ------------------------------------------------------------------------------------------
+    def search(self, add_noise: bool) -> tuple[SearchResult, np.ndarray]:
+        """Encode every env's frame stack in one call and search all trees together."""
+        obs = torch.as_tensor(np.stack([s.stacked() for s in self.stackers]))
+        state, logits, value = self.model.initial_inference(obs)
+        res = self.mcts.run(self.model, state, logits.numpy(), value.numpy(), self.rngs, add_noise)
+        return res, value.numpy()
+
+    def play_move(self) -> tuple[MoveStats, list[Segment]]:
+        """One decision in every environment; returns stats and the segments completed."""
+        A = self.spec.num_actions
+        t0 = time.perf_counter()
+        res = None
+        if self.mode == "random":
+            actions = [int(r.integers(0, A)) for r in self.rngs]
+            policies = np.full((self.num_envs, A), 1.0 / A, dtype=np.float32)
+            root_values = np.full(self.num_envs, np.nan, dtype=np.float32)
+        else:
+            train = self.mode == "train"
+            res, _ = self.search(add_noise=train)
+            temp = self.cfg.search.temperature if train else 0.0
+            actions = [select_action(res.visits[i], temp, self.rngs[i]) for i in range(self.num_envs)]
+            policies = res.policy().astype(np.float32)
+            root_values = res.root_value.astype(np.float32)
+        t1 = time.perf_counter()
+        segments: list[Segment] = []
+        finished: list[tuple[int, float, int]] = []
+        for i, env in enumerate(self.envs):
+            rows = self.rows[i]
+            rows.actions.append(actions[i])
+            rows.policies.append(policies[i])
+            rows.root_values.append(float(root_values[i]))
+            rows.min_version = min(rows.min_version, self.weights_version)
+            frame, reward, terminated, truncated = env.step(actions[i])
+            rows.rewards.append(float(reward))
+            rows.frames.append(frame)
+            self.episode_returns[i] += float(reward)
+            self.env_steps += 1
+            if terminated or truncated:
+                segments.append(self._flush(i, ends=True, terminated=terminated))
+                finished.append((i, self.episode_returns[i], env.episode_steps))
+                self._start_episode(i)
+            else:
+                self.stackers[i].push(frame)
+                if len(rows.actions) >= self.cfg.actor.segment_length:
+                    segments.append(self._flush(i, ends=False, terminated=False))
+        self.timing["search"] += t1 - t0
+        self.timing["env"] += time.perf_counter() - t1
+        return MoveStats(finished, self.num_envs, res), segments
+
+    def _flush(self, i: int, ends: bool, terminated: bool) -> Segment:
+        """Turn env i's pending rows into a Segment and start the next one."""
+        rows = self.rows[i]
+        n = len(rows.actions)  # frames holds n + 1: the last is the final / current observation
+        frames = rows.frames if ends else rows.frames[:n]
+        current = rows.frames[n]
+        actions = rows.actions + ([-1] if ends else [])
+        rewards = rows.rewards + ([0.0] if ends else [])
+        A = self.spec.num_actions
+        pol = rows.policies + ([np.zeros(A, dtype=np.float32)] if ends else [])
+        rv = rows.root_values + ([float("nan")] if ends else [])
+        seg = Segment(
+            actor_run_id=self.actor_run_id, seq=self.seq, episode_id=self.episode_ids[i],
+            start_step=rows.start_step, weights_version=int(min(rows.min_version, self.weights_version)),
+            obs=np.stack(frames).astype(self.spec.frame_dtype),
+            actions=np.asarray(actions, dtype=np.int32),
+            rewards=np.asarray(rewards, dtype=np.float32),
+            policies=np.stack(pol).astype(np.float32),
+            root_values=np.asarray(rv, dtype=np.float32),
+            ends_episode=ends, terminated=bool(terminated and ends))
+        self.seq += 1
+        rows.clear(rows.start_step + n)
+        if not ends:
+            rows.frames.append(current)
+        return seg
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+def evaluate(cfg: RunConfig, spec: EnvSpec, model: torch.nn.Module, episodes: int, seed: int
+             ) -> list[float]:
+    """Play `episodes` greedy test episodes (no noise, temperature 0) together; their returns."""
+    sp = SelfPlay(cfg, spec, model, num_envs=episodes, seed=seed, mode="eval")
+    returns: dict[int, float] = {}
+    try:
+        while len(returns) < episodes:
+            stats, _ = sp.play_move()
+            for i, ret, _length in stats.finished:
+                returns.setdefault(i, ret)  # the first episode of each env counts
+    finally:
+        sp.close()
+    return [returns[i] for i in range(episodes)]

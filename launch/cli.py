@@ -1,0 +1,132 @@
+"""The `lucidzero` command: one entry point, a subcommand per role or tool.
+
+    lucidzero train --inline --preset P [--run-dir D] [--config F.toml] [--set k=v ...]
+    lucidzero bench render|search [--json]
+    lucidzero codebook --trajectories F --k 64 --out codebook.npy
+
+Every config problem is reported before anything starts, naming the field and the allowed values.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+
+def _thread_caps(threads: int) -> None:
+    # Several processes share 2 cores: cap torch's and llvmpipe's threads per process.
+    os.environ.setdefault("LP_NUM_THREADS", str(threads))
+    os.environ.setdefault("OMP_NUM_THREADS", str(threads))
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="inverted-pendulum",
+                   help="hopper, halfcheetah, humanoid, inverted-pendulum, smoke")
+    p.add_argument("--config", help="TOML file of overrides ([train] lr = 3e-4 ...)")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="override one field, e.g. --set env.obs_mode=pixels (repeatable)")
+
+
+def _load(args):
+    from shared.config import load_config
+    return load_config(args.preset, args.config, args.sets)
+
+
+def _default_run_dir(cfg) -> Path:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return Path("runs") / f"{cfg.preset}-{cfg.env.obs_mode}-{cfg.model.kind}-{stamp}"
+
+
+def cmd_train(args) -> int:
+    cfg = _load(args)
+    from shared.envs import make_spec
+    make_spec(cfg.env)  # refuse unknown ids / impossible grids before anything starts
+    if not args.inline:
+        print("lucidzero train: only --inline is available here; the distributed roles are "
+              "started by launch/local.sh", file=sys.stderr)
+        return 2
+    from launch.inline import InlineTrainer
+    run_dir = Path(args.run_dir) if args.run_dir else _default_run_dir(cfg)
+    print(f"[train] run directory: {run_dir} (config.json, metrics.csv, checkpoints/)", flush=True)
+    trainer = InlineTrainer(cfg, run_dir, log=lambda s: print(s, flush=True))
+    summary = trainer.train()
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(json.dumps(summary), flush=True)
+    return 0
+
+
+def cmd_bench(args) -> int:
+    if args.what == "render":
+        from bench.render import bench_render
+        out = bench_render(args.env or "HalfCheetah-v5", args.size, args.steps)
+    else:
+        from bench.search import bench_search
+        out = bench_search(env_id=args.env or "HalfCheetah-v5", num_envs=args.envs,
+                           simulations=args.simulations, moves=args.moves, preset=args.preset,
+                           sets=args.sets)
+    print(json.dumps(out) if args.json else json.dumps(out, indent=2))
+    return 0
+
+
+def cmd_codebook(args) -> int:
+    from shared.codebook import build_codebook_file
+    out = build_codebook_file(args.trajectories, args.k, args.out, seed=args.seed)
+    print(json.dumps(out))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="lucidzero", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    t = sub.add_parser("train", help="train an agent (inline: everything in one process)")
+    _add_config_args(t)
+    t.add_argument("--inline", action="store_true", help="self-play and training in one process")
+    t.add_argument("--run-dir", help="where results go (default runs/<preset>-<obs>-<model>-<time>)")
+    t.set_defaults(func=cmd_train)
+
+    b = sub.add_parser("bench", help="benchmarks that print JSON")
+    b.add_argument("what", choices=["render", "search"])
+    b.add_argument("--env", default=None, help="gymnasium MuJoCo id (default HalfCheetah-v5)")
+    b.add_argument("--size", type=int, default=64, help="render: frame side")
+    b.add_argument("--steps", type=int, default=300, help="render: steps per path")
+    b.add_argument("--envs", type=int, default=8, help="search: environments per actor")
+    b.add_argument("--simulations", type=int, default=20, help="search: simulations per move")
+    b.add_argument("--moves", type=int, default=30, help="search: moves timed per variant")
+    b.add_argument("--preset", default="halfcheetah", help="search: preset of the model and env")
+    b.add_argument("--set", dest="sets", action="append", default=[], help="search: overrides")
+    b.add_argument("--json", action="store_true", help="one line of JSON")
+    b.set_defaults(func=cmd_bench)
+
+    c = sub.add_parser("codebook", help="K-means action codebook from a trajectories file")
+    c.add_argument("--trajectories", required=True, help=".npz with an 'actions' array, or .npy")
+    c.add_argument("--k", type=int, default=64, help="number of codebook actions")
+    c.add_argument("--out", required=True, help="output .npy (float32 [k, act_dim])")
+    c.add_argument("--seed", type=int, default=0)
+    c.set_defaults(func=cmd_codebook)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    _thread_caps(1)
+    from shared.config import ConfigError
+    try:
+        from shared.envs import EnvError
+    except ImportError:  # pragma: no cover
+        EnvError = ValueError  # noqa: N806
+    try:
+        return int(args.func(args) or 0)
+    except (ConfigError, EnvError) as e:
+        print(f"lucidzero {args.cmd}: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,146 @@
+"""The loss l = l_g + l_v + l_p + l_h (paper Sec. III-C), with backpropagation through the unroll.
+
+l_h: Huber reconstruction of the newest frame from a reparametrised sample of the VAE latent,
+     plus KL(q(z|o) || N(0, I)).
+l_g: negative log-likelihood of the next latent (the encoder's mean of the next observation, a
+     fixed target as in World Models) under the MDN, plus the reward term. The paper writes l_g as
+     -log g(s_{t+1}, r_t | s_t, a_t); the reward's part is a Huber loss, the NLL of a Laplace-like
+     density that stays robust to rare large rewards.
+l_v: Huber to the n-step bootstrapped target z_t.   l_p: cross-entropy to the search's visits.
+The unroll feeds the dynamics its own samples (not the encoder's latents), as the search does,
+and halves the gradient entering each recurrent step (MuZero Appendix G).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from shared.config import TrainConfig
+from shared.models import LucidModel
+from shared.types import Batch
+
+
+@dataclass
+class TorchBatch:
+    obs: torch.Tensor
+    obs_mask: torch.Tensor
+    actions: torch.Tensor
+    reward_target: torch.Tensor
+    reward_mask: torch.Tensor
+    value_target: torch.Tensor
+    value_mask: torch.Tensor
+    policy_target: torch.Tensor
+    policy_mask: torch.Tensor
+
+    @staticmethod
+    def from_batch(b: Batch, device: str | torch.device = "cpu") -> TorchBatch:
+        t = lambda a: torch.as_tensor(a, device=device)  # noqa: E731
+        return TorchBatch(obs=t(b.obs), obs_mask=t(b.obs_mask), actions=t(b.actions),
+                          reward_target=t(b.reward_target), reward_mask=t(b.reward_mask),
+                          value_target=t(b.value_target), value_mask=t(b.value_mask),
+                          policy_target=t(b.policy_target), policy_mask=t(b.policy_mask))
+
+
+@dataclass
+class LossTerms:
+    """Each term of l, averaged over the entries its mask keeps."""
+
+    total: torch.Tensor
+    latent_nll: torch.Tensor  # l_g, latent part
+    reward: torch.Tensor  # l_g, reward part
+    value: torch.Tensor  # l_v
+    policy: torch.Tensor  # l_p
+    recon: torch.Tensor  # l_h, reconstruction part
+    kl: torch.Tensor  # l_h, KL part
+    consistency: torch.Tensor  # optional latent MSE (0 weight by default)
+
+    def metrics(self) -> dict[str, float]:
+        return {f"learner/loss/{k}": float(getattr(self, k).detach())
+                for k in ("total", "latent_nll", "reward", "value", "policy", "recon", "kl",
+                          "consistency")}
+
+
+def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    return (x * mask).sum() / mask.sum().clamp_min(1.0)
+
+
+def scale_gradient(x: torch.Tensor, scale: float) -> torch.Tensor:
+    return x * scale + x.detach() * (1 - scale)
+
+
+def newest_frame(model: LucidModel, obs: torch.Tensor) -> torch.Tensor:
+    """The reconstruction target: the newest frame of a stack in [0, 1], or the state vector."""
+    if model.representation.pixels:
+        return obs[:, -3:].float() / 255.0
+    return obs.float()
+
+
+def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
+                   pretrain: bool = False) -> LossTerms:
+    """l for one batch. `pretrain` (the bootstrap phase) keeps l_h and l_g only."""
+    B, K1 = b.obs.shape[:2]
+    K = K1 - 1
+    scale = model.value_scale
+    flat = b.obs.reshape(B * K1, *b.obs.shape[2:])
+    mu_all, logvar_all = model.representation.encode(flat)
+    mu_all = mu_all.view(B, K1, -1)
+    logvar_all = logvar_all.view(B, K1, -1)
+    zero = mu_all.new_zeros(())
+    lucid = model.kind == "lucid"
+
+    mu0, logvar0 = mu_all[:, 0], logvar_all[:, 0]
+    if lucid:
+        z0 = mu0 + (0.5 * logvar0).exp() * torch.randn_like(mu0)
+        recon = model.representation.decode(z0)
+        target = newest_frame(model, b.obs[:, 0])
+        recon_loss = F.smooth_l1_loss(recon, target, reduction="none").flatten(1).sum(-1).mean()
+        kl = (-0.5 * (1 + logvar0 - mu0.pow(2) - logvar0.exp()).sum(-1)).mean()
+    else:
+        z0 = mu0
+        recon_loss = kl = zero
+    state = model.root_from_latent(z0)
+
+    logits, values = [], []
+    lg, lv = model.predict(state)
+    logits.append(lg)
+    values.append(lv)
+    latent_nll, reward_loss, consistency = [], [], []
+    L = model.latent_dim
+    for k in range(1, K1):
+        state = scale_gradient(state, 0.5)
+        noise = None
+        if lucid:
+            noise = torch.cat([torch.rand(B, 1), torch.randn(B, L)], -1).to(state)
+        state, r, mix = model.transition(state, b.actions[:, k - 1], noise)
+        rl = F.smooth_l1_loss(r, b.reward_target[:, k - 1] / scale, reduction="none")
+        reward_loss.append(_masked_mean(rl, b.reward_mask[:, k - 1]))
+        target_z = mu_all[:, k].detach()
+        if lucid:
+            latent_nll.append(_masked_mean(-mix.log_prob(target_z), b.obs_mask[:, k]))
+        if cfg.latent_consistency_weight > 0:
+            pred = model.latent_of(state)
+            tz = target_z if lucid else model.root_from_latent(target_z)
+            consistency.append(_masked_mean((pred - tz).pow(2).mean(-1), b.obs_mask[:, k]))
+        lg, lv = model.predict(state)
+        logits.append(lg)
+        values.append(lv)
+
+    logits_t = torch.stack(logits, 1)  # [B, K+1, A]
+    values_t = torch.stack(values, 1)  # [B, K+1]
+    v_loss = _masked_mean(F.smooth_l1_loss(values_t, b.value_target / scale, reduction="none"),
+                          b.value_mask)
+    ce = -(b.policy_target * F.log_softmax(logits_t, -1)).sum(-1)
+    p_loss = _masked_mean(ce, b.policy_mask)
+
+    mean_or_zero = lambda xs: torch.stack(xs).mean() if xs else zero  # noqa: E731
+    latent_t, reward_t, cons_t = mean_or_zero(latent_nll), mean_or_zero(reward_loss), mean_or_zero(consistency)
+    l_g = cfg.dynamics_loss_weight * (latent_t + cfg.reward_loss_weight * reward_t)
+    l_h = cfg.recon_loss_weight * recon_loss + cfg.kl_weight * kl
+    total = l_g + l_h + cfg.latent_consistency_weight * cons_t
+    if not pretrain:
+        total = total + cfg.value_loss_weight * v_loss + cfg.policy_loss_weight * p_loss
+    return LossTerms(total=total, latent_nll=latent_t, reward=reward_t, value=v_loss,
+                     policy=p_loss, recon=recon_loss, kl=kl, consistency=cons_t)

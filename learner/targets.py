@@ -1,0 +1,77 @@
+"""Training targets (paper Sec. III-C).
+
+z_t = r_t + gamma r_{t+1} + ... + gamma^{n-1} r_{t+n-1} + gamma^n v_{t+n}: the n-step bootstrapped
+value target, where v is the search's root value stored with the row (MuZero's choice without
+reanalysis). A termination inside the window ends the sum with no bootstrap; where the replay does
+not hold the rest of the episode yet (an episode still being played, or an evicted row), the sum
+stops early and bootstraps from the last row it holds; where that row has no root value (random
+bootstrap play, the final row of a truncated episode), the target is masked.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from replay.buffer import ReplayBuffer
+
+
+def nstep_value_targets(buf: ReplayBuffer, rows: np.ndarray, n: int, discount: float
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """Vectorised z for replay rows of any shape (-1 = no row). Returns (z, mask) as float64."""
+    shape = rows.shape
+    cur = rows.reshape(-1).copy()
+    acc = np.zeros(cur.shape, dtype=np.float64)
+    disc = np.ones(cur.shape, dtype=np.float64)
+    live = cur >= 0  # still summing rewards
+    done = np.zeros(cur.shape, dtype=bool)  # ended by a termination: no bootstrap
+    boot = np.full(cur.shape, -1, dtype=np.int64)  # row whose root value bootstraps
+    for _ in range(n):
+        safe = np.where(cur >= 0, cur, 0)
+        act = buf.action[safe]
+        final = live & (act == -1)
+        term = final & buf.terminated[safe]
+        done |= term
+        boot = np.where(final & ~term, cur, boot)  # truncated final row
+        live &= ~final
+        nxt = buf.next_rows(np.where(live, cur, -1))
+        stop = live & (nxt < 0)  # the replay holds no further row: bootstrap here
+        boot = np.where(stop, cur, boot)
+        live &= ~stop
+        acc = np.where(live, acc + disc * buf.reward[safe], acc)
+        disc = np.where(live, disc * discount, disc)
+        cur = np.where(live, nxt, cur)
+    # n full steps summed: bootstrap from the row reached, unless it is a terminal final row
+    safe = np.where(cur >= 0, cur, 0)
+    term_end = live & (buf.action[safe] == -1) & buf.terminated[safe]
+    done |= term_end
+    live &= ~term_end
+    boot = np.where(live, cur, boot)
+    bsafe = np.where(boot >= 0, boot, 0)
+    bv = buf.root_value[bsafe].astype(np.float64)
+    has_boot = (boot >= 0) & np.isfinite(bv)
+    z = np.where(done, acc, acc + disc * np.where(has_boot, bv, 0.0))
+    mask = (rows.reshape(-1) >= 0) & (done | has_boot)
+    return z.reshape(shape), mask.reshape(shape).astype(np.float64)
+
+
+def nstep_value_targets_loop(rewards: list[float], root_values: list[float], terminated: bool,
+                             n: int, discount: float) -> list[float]:
+    """Plain reference for one complete episode: rewards r_0..r_{T-1}, root values v_0..v_T
+    (v_T of the final observation, NaN allowed). Returns z_0..z_T (z_T = 0 if terminated)."""
+    T = len(rewards)
+    out = []
+    for t in range(T + 1):
+        z, g = 0.0, 1.0
+        i = t
+        while i < T and i < t + n:
+            z += g * rewards[i]
+            g *= discount
+            i += 1
+        if i == T and terminated:
+            out.append(z)
+        else:
+            out.append(z + g * root_values[i])
+    return out

@@ -1,0 +1,212 @@
+"""Replay storage and batch building, shared by the replay server and inline training.
+
+Rows live in one ring of `capacity` transitions (paper Sec. IV: 100k), so eviction is FIFO by
+construction and memory is allocated once. Frames are stored once, unstacked (uint8 for pixels).
+Segments of many episodes from many actors interleave in the ring, so each row records its
+episode key and step; the next/previous rows of an episode are found by links that are checked
+against (key, step) when followed, which makes an overwritten row look like the end of the data.
+
+Frame stacks, K-step unrolls and n-step value targets are built at sampling time.
+Policies are stored sparsely: a visit distribution of S simulations has at most S non-zero entries.
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+
+from learner.targets import nstep_value_targets
+from shared.types import Batch, Segment
+
+
+def episode_key(actor_run_id: str, episode_id: int) -> int:
+    """A 63-bit key naming one episode of one actor run."""
+    h = hashlib.blake2b(f"{actor_run_id}/{episode_id}".encode(), digest_size=8).digest()
+    return int.from_bytes(h, "little") & ((1 << 63) - 1)
+
+
+class ReplayBuffer:
+    """Ring of transition rows with per-episode links; samples `Batch`es."""
+
+    def __init__(self, capacity: int, frame_shape: tuple[int, ...], frame_dtype: np.dtype,
+                 num_actions: int, policy_entries: int, frame_stack: int) -> None:
+        self.capacity = int(capacity)
+        self.frame_shape = tuple(frame_shape)
+        self.frame_dtype = np.dtype(frame_dtype)
+        self.num_actions = int(num_actions)
+        self.P = max(1, min(int(policy_entries), self.num_actions))
+        self.frame_stack = int(frame_stack)
+        cap = self.capacity
+        # np.zeros maps untouched pages lazily: a 1.2 GiB ring costs only what is filled.
+        self.frames = np.zeros((cap, *self.frame_shape), dtype=self.frame_dtype)
+        self.action = np.full(cap, -2, dtype=np.int32)  # -2 empty, -1 final row of an episode
+        self.reward = np.zeros(cap, dtype=np.float32)
+        self.root_value = np.full(cap, np.nan, dtype=np.float32)
+        self.policy_idx = np.zeros((cap, self.P), dtype=np.int32)
+        self.policy_p = np.zeros((cap, self.P), dtype=np.float32)
+        self.has_policy = np.zeros(cap, dtype=bool)
+        self.terminated = np.zeros(cap, dtype=bool)  # on final rows: ended by termination
+        self.key = np.full(cap, -1, dtype=np.int64)
+        self.step = np.full(cap, -1, dtype=np.int64)
+        self.next = np.full(cap, -1, dtype=np.int64)
+        self.prev = np.full(cap, -1, dtype=np.int64)
+        self.version = np.full(cap, -1, dtype=np.int64)
+        self.cursor = 0  # next row to write
+        self.rows_written = 0  # total rows ever written
+        self._last_row: dict[int, int] = {}  # episode key -> its newest row
+
+    # ------------------------------------------------------------------------------------------
+    @property
+    def size(self) -> int:
+        """Rows held (transitions plus final rows)."""
+        return min(self.rows_written, self.capacity)
+
+    @property
+    def num_transitions(self) -> int:
+        return int(np.count_nonzero(self.action >= 0))
+
+    def add(self, seg: Segment) -> np.ndarray:
+        """Append a segment's rows; returns the ring indices written."""
+        R = seg.num_rows
+        if R > self.capacity:
+            raise ValueError(f"segment of {R} rows exceeds the replay capacity {self.capacity}")
+        if tuple(seg.obs.shape[1:]) != self.frame_shape:
+            raise ValueError(f"segment obs shape {seg.obs.shape[1:]} != replay {self.frame_shape}")
+        if seg.policies.shape[1] != self.num_actions:
+            raise ValueError(f"segment has {seg.policies.shape[1]} actions, replay {self.num_actions}")
+        rows = (self.cursor + np.arange(R)) % self.capacity
+        key = episode_key(seg.actor_run_id, seg.episode_id)
+        self.frames[rows] = seg.obs
+        self.action[rows] = seg.actions
+        self.reward[rows] = seg.rewards
+        self.root_value[rows] = seg.root_values
+        self.key[rows] = key
+        self.step[rows] = seg.start_step + np.arange(R)
+        self.version[rows] = seg.weights_version
+        self.terminated[rows] = False
+        if seg.ends_episode:
+            self.terminated[rows[-1]] = seg.terminated
+        # sparse policy: the P largest entries of each row (all non-zero ones for a search)
+        pol = seg.policies
+        searched = np.isfinite(seg.root_values) & (seg.actions >= 0)
+        top = np.argsort(-pol, axis=1, kind="stable")[:, : self.P].astype(np.int32)
+        self.policy_idx[rows] = top
+        self.policy_p[rows] = np.take_along_axis(pol, top, axis=1)
+        self.has_policy[rows] = searched
+        # links within the episode
+        self.prev[rows] = np.concatenate([[-1], rows[:-1]])
+        self.next[rows] = np.concatenate([rows[1:], [-1]])
+        last = self._last_row.get(key, -1)
+        if last >= 0 and self.key[last] == key and self.step[last] == seg.start_step - 1:
+            self.next[last] = rows[0]
+            self.prev[rows[0]] = last
+        if seg.ends_episode:
+            self._last_row.pop(key, None)
+        else:
+            self._last_row[key] = int(rows[-1])
+        if len(self._last_row) > 4096:  # forget episodes whose newest row was overwritten
+            self._last_row = {k: v for k, v in self._last_row.items() if self.key[v] == k}
+        self.cursor = int((self.cursor + R) % self.capacity)
+        self.rows_written += R
+        return rows
+
+    # ------------------------------------------------------------------------------------------
+    def _follow(self, rows: np.ndarray, links: np.ndarray, delta: int) -> np.ndarray:
+        """Row reached through `links` from each of rows, or -1 where the link is stale/absent."""
+        ok = rows >= 0
+        r = np.where(ok, rows, 0)
+        nxt = links[r]
+        n = np.where(nxt >= 0, nxt, 0)
+        valid = ok & (nxt >= 0) & (self.key[n] == self.key[r]) & (self.step[n] == self.step[r] + delta)
+        return np.where(valid, nxt, -1)
+
+    def next_rows(self, rows: np.ndarray) -> np.ndarray:
+        return self._follow(rows, self.next, +1)
+
+    def prev_rows(self, rows: np.ndarray) -> np.ndarray:
+        return self._follow(rows, self.prev, -1)
+
+    def stacked_obs(self, rows: np.ndarray) -> np.ndarray:
+        """Frame stacks for rows [...]: pixels uint8 [..., k*3, H, W] (oldest first), state
+        float32 [..., D]. Before an episode's first frame, the first frame repeats."""
+        flat = rows.reshape(-1)
+        safe = np.where(flat >= 0, flat, 0)
+        if len(self.frame_shape) == 1:
+            out = self.frames[safe].copy()
+            out[flat < 0] = 0
+            return out.reshape(*rows.shape, *self.frame_shape)
+        H, W, C = self.frame_shape
+        k = self.frame_stack
+        stack = np.zeros((flat.shape[0], k, H, W, C), dtype=self.frame_dtype)
+        cur = safe.copy()
+        for j in range(k - 1, -1, -1):
+            stack[:, j] = self.frames[cur]
+            p = self.prev_rows(cur)
+            cur = np.where(p >= 0, p, cur)
+        stack[flat < 0] = 0
+        stack = stack.transpose(0, 1, 4, 2, 3).reshape(flat.shape[0], k * C, H, W)
+        return stack.reshape(*rows.shape, k * C, H, W)
+
+    def decision_rows(self) -> np.ndarray:
+        return np.flatnonzero(self.action >= 0)
+
+    def sample(self, batch_size: int, unroll_steps: int, td_steps: int, discount: float,
+               rng: np.random.Generator, rows: np.ndarray | None = None) -> Batch:
+        """A batch of K-step unrolls starting at uniformly drawn decision rows (or `rows`)."""
+        if rows is None:
+            cand = self.decision_rows()
+            if cand.size == 0:
+                raise ValueError("replay holds no transitions yet")
+            rows = cand[rng.integers(0, cand.size, size=batch_size)]
+        rows = np.asarray(rows, dtype=np.int64)
+        B, K, A = rows.shape[0], unroll_steps, self.num_actions
+
+        # rows of the unroll: r[:, k]; absorbing after a terminal final row
+        r = np.full((B, K + 1), -1, dtype=np.int64)
+        absorbing = np.zeros((B, K + 1), dtype=bool)
+        r[:, 0] = rows
+        for k in range(1, K + 1):
+            prev = r[:, k - 1]
+            prev_ok = prev >= 0
+            pa = np.where(prev_ok, self.action[np.where(prev_ok, prev, 0)], -2)
+            is_final = prev_ok & (pa == -1)
+            term = is_final & self.terminated[np.where(prev_ok, prev, 0)]
+            absorbing[:, k] = absorbing[:, k - 1] | term
+            nxt = self.next_rows(np.where(prev_ok & (pa >= 0), prev, -1))
+            r[:, k] = nxt
+        exists = r >= 0
+        safe = np.where(exists, r, 0)
+        act = np.where(exists, self.action[safe], -1)
+
+        obs = self.stacked_obs(r)
+        obs_mask = exists.astype(np.float32)
+
+        # transitions k = 0..K-1
+        actions = np.where(act[:, :K] >= 0, act[:, :K], rng.integers(0, A, size=(B, K)))
+        trans = exists[:, :K] & (act[:, :K] >= 0) & exists[:, 1:]
+        reward_target = np.where(trans, self.reward[safe[:, :K]], 0.0).astype(np.float32)
+        reward_mask = (trans | absorbing[:, 1:]).astype(np.float32)
+        # the last real transition into a terminal row: its reward is known even without obs
+        # (exists[:, k+1] is true there because the final row is stored)
+
+        # values
+        vt, vm = nstep_value_targets(self, r, td_steps, discount)
+        value_target = np.where(absorbing, 0.0, vt).astype(np.float32)
+        value_mask = np.where(absorbing, 1.0, vm).astype(np.float32)
+
+        # policies
+        pol_ok = exists & (act >= 0) & self.has_policy[safe]
+        policy = np.zeros((B, K + 1, A), dtype=np.float32)
+        bi, ki = np.nonzero(pol_ok)
+        rr = safe[bi, ki]
+        dense = np.zeros((bi.size, A), dtype=np.float32)
+        np.put_along_axis(dense, self.policy_idx[rr].astype(np.int64), self.policy_p[rr], axis=1)
+        policy[bi, ki] = dense
+        policy_mask = pol_ok.astype(np.float32)
+
+        return Batch(obs=obs, obs_mask=obs_mask, actions=actions.astype(np.int64),
+                     reward_target=reward_target, reward_mask=reward_mask,
+                     value_target=value_target, value_mask=value_mask,
+                     policy_target=policy, policy_mask=policy_mask,
+                     weights_version=self.version[rows].astype(np.int64), indices=rows)

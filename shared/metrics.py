@@ -1,0 +1,86 @@
+"""Metrics: one CSV per run (wide, fixed columns) and plain log lines.
+
+Keys are namespaced (`learner/loss/value`, `actor/episode_return`, `eval/return_max`,
+`perf/env_steps_per_s`). A row that lacks a key leaves its cell empty.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+CSV_COLUMNS = [
+    "wall_s", "phase", "learner/step", "actor/env_steps", "actor/episodes",
+    "actor/episode_return", "eval/return_mean", "eval/return_max", "eval/return_min",
+    "eval/weights_version",
+    "learner/loss/total", "learner/loss/latent_nll", "learner/loss/reward", "learner/loss/value",
+    "learner/loss/policy", "learner/loss/recon", "learner/loss/kl", "learner/loss/consistency",
+    "learner/grad_norm", "learner/policy_lag", "replay/transitions",
+    "perf/env_steps_per_s", "perf/updates_per_s", "perf/search_frac",
+]
+
+
+class MetricsWriter:
+    """Appends rows to <run_dir>/metrics.csv (header written once; resumes append)."""
+
+    def __init__(self, run_dir: str | Path, columns: list[str] | None = None) -> None:
+        self.path = Path(run_dir) / "metrics.csv"
+        self.columns = columns or CSV_COLUMNS
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        new = not self.path.exists() or self.path.stat().st_size == 0
+        self._f = open(self.path, "a", newline="")
+        self._w = csv.DictWriter(self._f, fieldnames=self.columns, extrasaction="ignore")
+        if new:
+            self._w.writeheader()
+            self._f.flush()
+
+    def write(self, row: dict[str, Any]) -> None:
+        clean = {}
+        for k, v in row.items():
+            if isinstance(v, float):
+                clean[k] = "" if not math.isfinite(v) else f"{v:.6g}"
+            else:
+                clean[k] = v
+        self._w.writerow(clean)
+        self._f.flush()
+
+    def close(self) -> None:
+        self._f.close()
+
+
+def read_metrics(path: str | Path) -> list[dict[str, str]]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+class Progress:
+    """Progress with a time-left estimate: a rewritten line on a terminal, plain lines otherwise."""
+
+    def __init__(self, total: float, label: str, every_s: float = 10.0) -> None:
+        self.total, self.label, self.every_s = total, label, every_s
+        self.t0 = time.time()
+        self.last = 0.0
+        self.tty = sys.stderr.isatty()
+
+    def update(self, done: float, extra: str = "", force: bool = False) -> None:
+        now = time.time()
+        if not force and now - self.last < (0.5 if self.tty else self.every_s):
+            return
+        self.last = now
+        el = now - self.t0
+        frac = min(done / self.total, 1.0) if self.total > 0 else 0.0
+        eta = el * (1 - frac) / frac if frac > 0 else float("nan")
+        eta_s = f"{eta / 60:.1f} min left" if math.isfinite(eta) else "estimating"
+        msg = f"[{self.label}] {100 * frac:5.1f}% {el / 60:.1f} min, {eta_s} {extra}"
+        if self.tty:
+            print("\r" + msg[:200].ljust(120), end="", file=sys.stderr, flush=True)
+        else:
+            print(msg, file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if self.tty:
+            print(file=sys.stderr)

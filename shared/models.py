@@ -1,0 +1,366 @@
+"""The networks: representation h, dynamics g, prediction f (paper Sec. III).
+
+`lucid` (the paper's model):
+  h: a VAE. Pixels: conv encoder over a frame stack -> Gaussian latent, symmetric deconv decoder
+     that reconstructs the newest frame. State vectors: the same with MLPs.
+  g: an MDN-RNN. An LSTM over [z, action] whose output parametrises a mixture of diagonal
+     Gaussians over the next latent, plus the reward (World Models' MDN-RNN, Ha & Schmidhuber).
+  f: residual MLP heads over [z, LSTM hidden] for policy logits and value.
+`muzero` (the paper's baseline, Fig. 5): a deterministic encoder, a deterministic residual
+dynamics network over [s, action], the same heads, no decoder.
+
+Search talks to either through the same two calls (`initial_inference`, `recurrent_inference`) on
+a flat search state tensor, so the tree code never knows which model it runs.
+Actions enter the dynamics as their continuous actuator values (from the action table), so nearby
+joint actions share what the model learned about them, for grids and codebooks alike.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from shared.config import ModelConfig
+
+
+@dataclass(frozen=True)
+class ModelShapes:
+    """What the model needs to know about the environment (read from it, never typed in)."""
+
+    obs_mode: str  # "pixels" or "state"
+    stacked_shape: tuple[int, ...]  # (C, H, W) channels-first frame stack, or (D,)
+    frame_channels: int  # channels of one frame (3) or D for state
+    action_table: torch.Tensor  # float32 [A, act_dim], actuator values of each discrete action
+    action_low: torch.Tensor  # float32 [act_dim]
+    action_high: torch.Tensor  # float32 [act_dim]
+
+    @property
+    def num_actions(self) -> int:
+        return int(self.action_table.shape[0])
+
+    @property
+    def act_dim(self) -> int:
+        return int(self.action_table.shape[1])
+
+
+class ResidualBlock(nn.Module):
+    def __init__(self, width: int) -> None:
+        super().__init__()
+        self.norm = nn.LayerNorm(width)
+        self.fc1 = nn.Linear(width, width)
+        self.fc2 = nn.Linear(width, width)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.fc2(F.relu(self.fc1(self.norm(x))))
+
+
+class ResidualMLP(nn.Module):
+    """Linear in -> `blocks` residual blocks -> LayerNorm -> Linear out."""
+
+    def __init__(self, inp: int, width: int, out: int, blocks: int) -> None:
+        super().__init__()
+        self.inp = nn.Linear(inp, width)
+        self.blocks = nn.Sequential(*[ResidualBlock(width) for _ in range(blocks)])
+        self.norm = nn.LayerNorm(width)
+        self.out = nn.Linear(width, out)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.out(F.relu(self.norm(self.blocks(F.relu(self.inp(x))))))
+
+
+# ----------------------------------------------------------------------------------------------
+# h: representation
+# ----------------------------------------------------------------------------------------------
+
+
+class ConvEncoder(nn.Module):
+    """Four stride-2 4x4 convolutions (World Models' encoder, channels from the config)."""
+
+    def __init__(self, in_ch: int, size: int, channels: tuple[int, ...], out: int) -> None:
+        super().__init__()
+        layers, c = [], in_ch
+        for ch in channels:
+            layers += [nn.Conv2d(c, ch, 4, stride=2, padding=1), nn.ReLU()]
+            c = ch
+        self.net = nn.Sequential(*layers)
+        self.feat_side = size // 16
+        self.fc = nn.Linear(c * self.feat_side * self.feat_side, out)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc(self.net(x).flatten(1))
+
+
+class DeconvDecoder(nn.Module):
+    """The encoder mirrored: Linear -> four stride-2 transposed convolutions -> sigmoid image."""
+
+    def __init__(self, latent: int, size: int, channels: tuple[int, ...], out_ch: int) -> None:
+        super().__init__()
+        rev = list(reversed(channels))
+        self.side = size // 16
+        self.c0 = rev[0]
+        self.fc = nn.Linear(latent, rev[0] * self.side * self.side)
+        layers: list[nn.Module] = []
+        for i, ch in enumerate(rev):
+            nxt = rev[i + 1] if i + 1 < len(rev) else out_ch
+            layers.append(nn.ConvTranspose2d(ch, nxt, 4, stride=2, padding=1))
+            if i + 1 < len(rev):
+                layers.append(nn.ReLU())
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        x = F.relu(self.fc(z)).view(-1, self.c0, self.side, self.side)
+        return torch.sigmoid(self.net(x))
+
+
+class Representation(nn.Module):
+    """h: observation -> (mu, logvar) of the latent; decode(z) -> newest frame / state."""
+
+    def __init__(self, shapes: ModelShapes, cfg: ModelConfig, variational: bool) -> None:
+        super().__init__()
+        self.pixels = shapes.obs_mode == "pixels"
+        self.variational = variational
+        L = cfg.latent_dim
+        out = 2 * L if variational else L
+        if self.pixels:
+            c, h, _ = shapes.stacked_shape
+            self.encoder: nn.Module = ConvEncoder(c, h, cfg.channels, out)
+            self.decoder: nn.Module | None = (
+                DeconvDecoder(L, h, cfg.channels, shapes.frame_channels) if variational else None)
+        else:
+            (d,) = shapes.stacked_shape
+            w = cfg.state_hidden
+            self.encoder = nn.Sequential(nn.Linear(d, w), nn.ReLU(), nn.Linear(w, w), nn.ReLU(),
+                                         nn.Linear(w, out))
+            self.decoder = (nn.Sequential(nn.Linear(L, w), nn.ReLU(), nn.Linear(w, w), nn.ReLU(),
+                                          nn.Linear(w, shapes.frame_channels))
+                            if variational else None)
+
+    def prepare(self, obs: torch.Tensor) -> torch.Tensor:
+        """uint8 frames -> float in [0, 1]; state vectors unchanged."""
+        return obs.float() / 255.0 if self.pixels else obs.float()
+
+    def encode(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        out = self.encoder(self.prepare(obs))
+        if not self.variational:
+            return out, torch.zeros_like(out)
+        mu, logvar = out.chunk(2, dim=-1)
+        return mu, logvar.clamp(-8.0, 4.0)
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        if self.decoder is None:
+            raise RuntimeError("the muzero model has no decoder")
+        return self.decoder(z)
+
+
+# ----------------------------------------------------------------------------------------------
+# g: dynamics
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class MixtureOut:
+    """A mixture of K diagonal Gaussians over the next latent (per batch row)."""
+
+    logit_pi: torch.Tensor  # [B, K]
+    mu: torch.Tensor  # [B, K, L]
+    log_std: torch.Tensor  # [B, K, L]
+
+    def log_prob(self, target: torch.Tensor) -> torch.Tensor:
+        """log p(target) under the mixture, [B] (paper's l_g is its negative)."""
+        t = target.unsqueeze(1)
+        comp = (-0.5 * ((t - self.mu) / self.log_std.exp()) ** 2 - self.log_std
+                - 0.5 * math.log(2 * math.pi)).sum(-1)
+        return torch.logsumexp(F.log_softmax(self.logit_pi, -1) + comp, dim=-1)
+
+    def sample(self, noise: torch.Tensor) -> torch.Tensor:
+        """Draw z given noise [B, 1+L]: column 0 uniform in [0,1) picks the component, the rest
+        are standard normals. Reparametrised in mu and sigma, so gradients flow through them."""
+        u, eps = noise[:, 0], noise[:, 1:]
+        cdf = F.softmax(self.logit_pi, -1).cumsum(-1)
+        k = torch.searchsorted(cdf.detach(), u.unsqueeze(1)).clamp_max(cdf.shape[1] - 1).squeeze(1)
+        idx = k.view(-1, 1, 1).expand(-1, 1, self.mu.shape[-1])
+        mu = self.mu.gather(1, idx).squeeze(1)
+        std = self.log_std.gather(1, idx).squeeze(1).exp()
+        return mu + std * eps
+
+    def mean(self) -> torch.Tensor:
+        return (F.softmax(self.logit_pi, -1).unsqueeze(-1) * self.mu).sum(1)
+
+
+class MDNRNN(nn.Module):
+    """g (lucid): LSTM over [z, a]; MDN head over z'; reward head. State = (z, h, c)."""
+
+    def __init__(self, shapes: ModelShapes, cfg: ModelConfig) -> None:
+        super().__init__()
+        L, H, K = cfg.latent_dim, cfg.rnn_hidden, cfg.mixtures
+        self.L, self.H, self.K = L, H, K
+        self.min_log_std = cfg.min_log_std
+        self.action_in = nn.Linear(shapes.act_dim, cfg.action_embed)
+        self.cell = nn.LSTMCell(L + cfg.action_embed, H)
+        self.mdn = nn.Linear(H, K * (2 * L + 1))
+        self.reward = nn.Sequential(nn.Linear(H, H), nn.ReLU(), nn.Linear(H, 1))
+
+    def step(self, z: torch.Tensor, a: torch.Tensor, h: torch.Tensor, c: torch.Tensor
+             ) -> tuple[MixtureOut, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One transition; a is the normalised actuator vector [B, act_dim] in [-1, 1]."""
+        h, c = self.cell(torch.cat([z, F.relu(self.action_in(a))], -1), (h, c))
+        out = self.mdn(h)
+        B, K, L = z.shape[0], self.K, self.L
+        logit_pi = out[:, :K]
+        mu = out[:, K:K + K * L].view(B, K, L)
+        log_std = out[:, K + K * L:].view(B, K, L).clamp(self.min_log_std, 2.0)
+        reward = self.reward(h).squeeze(-1)
+        return MixtureOut(logit_pi, mu, log_std), reward, h, c
+
+
+class ResidualDynamics(nn.Module):
+    """g (muzero baseline): s' = normalise(s + MLP([s, a])), reward from [s, a]."""
+
+    def __init__(self, shapes: ModelShapes, cfg: ModelConfig) -> None:
+        super().__init__()
+        L = cfg.latent_dim
+        self.action_in = nn.Linear(shapes.act_dim, cfg.action_embed)
+        self.net = ResidualMLP(L + cfg.action_embed, cfg.head_hidden, L, cfg.res_blocks)
+        self.reward = ResidualMLP(L + cfg.action_embed, cfg.head_hidden, 1, 0)
+
+    def step(self, s: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = torch.cat([s, F.relu(self.action_in(a))], -1)
+        return normalize_hidden(s + self.net(x)), self.reward(x).squeeze(-1)
+
+
+def normalize_hidden(s: torch.Tensor) -> torch.Tensor:
+    """MuZero's min-max scaling of hidden states to [0, 1] per sample (Appendix G)."""
+    lo = s.min(-1, keepdim=True).values
+    hi = s.max(-1, keepdim=True).values
+    return (s - lo) / (hi - lo).clamp_min(1e-5)
+
+
+# ----------------------------------------------------------------------------------------------
+# The whole model
+# ----------------------------------------------------------------------------------------------
+
+
+class LucidModel(nn.Module):
+    """h, g and f together, with the two inference calls the search uses.
+
+    Values and rewards are predicted in units of `value_scale` (the Huber loss is applied there);
+    the inference calls return them in real units.
+    """
+
+    def __init__(self, shapes: ModelShapes, cfg: ModelConfig, value_scale: float = 1.0) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.kind = cfg.kind
+        self.value_scale = float(value_scale)
+        self.register_buffer("action_table", shapes.action_table.float().clone())
+        mid = (shapes.action_high + shapes.action_low) / 2
+        half = ((shapes.action_high - shapes.action_low) / 2).clamp_min(1e-6)
+        self.register_buffer("action_norm", ((shapes.action_table - mid) / half).float())
+        L = cfg.latent_dim
+        self.latent_dim = L
+        if cfg.kind == "lucid":
+            self.representation = Representation(shapes, cfg, variational=True)
+            self.dynamics: nn.Module = MDNRNN(shapes, cfg)
+            feat = L + cfg.rnn_hidden
+            self.state_dim = L + 2 * cfg.rnn_hidden
+            self.noise_dim = 1 + L
+        elif cfg.kind == "muzero":
+            self.representation = Representation(shapes, cfg, variational=False)
+            self.dynamics = ResidualDynamics(shapes, cfg)
+            feat = L
+            self.state_dim = L
+            self.noise_dim = 1  # unused: the baseline's dynamics is deterministic
+        else:
+            raise ValueError(f"model.kind: {cfg.kind!r} is not one of 'lucid', 'muzero'")
+        # f: one residual trunk with a policy and a value output (one call per search leaf)
+        self.prediction = ResidualMLP(feat, cfg.head_hidden, shapes.num_actions + 1, cfg.res_blocks)
+
+    @property
+    def num_actions(self) -> int:
+        return int(self.action_table.shape[0])
+
+    # --- pieces used by training and the pictures ---------------------------------------------
+
+    def root_from_latent(self, z: torch.Tensor) -> torch.Tensor:
+        """Search state at the root: (z, h=0, c=0) for lucid; normalised s for muzero."""
+        if self.kind == "lucid":
+            zeros = z.new_zeros(z.shape[0], 2 * self.cfg.rnn_hidden)
+            return torch.cat([z, zeros], -1)
+        return normalize_hidden(z)
+
+    def split_state(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        L, H = self.latent_dim, self.cfg.rnn_hidden
+        return state[:, :L], state[:, L:L + H], state[:, L + H:]
+
+    def features(self, state: torch.Tensor) -> torch.Tensor:
+        """Input of the prediction heads: [z, h] for lucid, s for muzero."""
+        if self.kind == "lucid":
+            return state[:, : self.latent_dim + self.cfg.rnn_hidden]
+        return state
+
+    def predict(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """f: (policy logits [B, A], value [B] in scaled units)."""
+        out = self.prediction(self.features(state))
+        return out[:, :-1], out[:, -1]
+
+    def transition(self, state: torch.Tensor, action: torch.Tensor, noise: torch.Tensor | None
+                   ) -> tuple[torch.Tensor, torch.Tensor, MixtureOut | None]:
+        """g: (next state, reward in scaled units, mixture or None). noise [B, 1+L] samples the
+        next latent; None takes the mixture mean (deterministic, used by some pictures)."""
+        a = self.action_norm[action]
+        if self.kind == "lucid":
+            z, h, c = self.split_state(state)
+            mix, reward, h, c = self.dynamics.step(z, a, h, c)
+            z_next = mix.sample(noise) if noise is not None else mix.mean()
+            return torch.cat([z_next, h, c], -1), reward, mix
+        s, reward = self.dynamics.step(state, a)
+        return s, reward, None
+
+    def latent_of(self, state: torch.Tensor) -> torch.Tensor:
+        """The latent part of a search state (what the decoder turns into a picture)."""
+        return state[:, : self.latent_dim]
+
+    # --- the search's two calls ----------------------------------------------------------------
+
+    @torch.no_grad()
+    def initial_inference(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """obs -> (root state [B, S], policy logits [B, A], value [B] in real units).
+        The root latent is the encoder mean: the search's randomness is the dynamics'."""
+        mu, _ = self.representation.encode(obs)
+        state = self.root_from_latent(mu)
+        logits, value = self.predict(state)
+        return state, logits, value * self.value_scale
+
+    @torch.no_grad()
+    def dynamics_inference(self, state: torch.Tensor, action: torch.Tensor, noise: torch.Tensor
+                           ) -> tuple[torch.Tensor, torch.Tensor]:
+        """g for the search: (state, action [B] long, noise [B, noise_dim]) -> (next state,
+        reward in real units). The latent is sampled from the MDN (open-loop re-sampling)."""
+        nxt, reward, _ = self.transition(state, action, noise if self.kind == "lucid" else None)
+        return nxt, reward * self.value_scale
+
+    @torch.no_grad()
+    def prediction_inference(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """f for the search: state -> (policy logits, value in real units)."""
+        logits, value = self.predict(state)
+        return logits, value * self.value_scale
+
+
+def shapes_from_spec(spec) -> ModelShapes:  # spec: shared.envs.EnvSpec (kept untyped: no import cycle)
+    """ModelShapes read from an EnvSpec."""
+    return ModelShapes(
+        obs_mode=spec.obs_mode,
+        stacked_shape=tuple(spec.stacked_shape),
+        frame_channels=3 if spec.obs_mode == "pixels" else int(spec.frame_shape[0]),
+        action_table=torch.as_tensor(spec.action_table, dtype=torch.float32),
+        action_low=torch.as_tensor(spec.action_low, dtype=torch.float32),
+        action_high=torch.as_tensor(spec.action_high, dtype=torch.float32),
+    )
+
+
+def build_model(spec, cfg: ModelConfig, value_scale: float = 1.0) -> LucidModel:
+    return LucidModel(shapes_from_spec(spec), cfg, value_scale)

@@ -10,6 +10,7 @@ Every config problem is reported before anything starts, naming the field and th
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import os
 import sys
@@ -64,6 +65,10 @@ def cmd_bench(args) -> int:
     if args.what == "render":
         from bench.render import bench_render
         out = bench_render(args.env or "HalfCheetah-v5", args.size, args.steps)
+    elif args.what == "pipeline":
+        from bench.pipeline import bench_pipeline
+        out = bench_pipeline(preset=args.preset if args.preset != "halfcheetah" else "smoke",
+                             sets=args.sets)
     else:
         from bench.search import bench_search
         out = bench_search(env_id=args.env or "HalfCheetah-v5", num_envs=args.envs,
@@ -92,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.set_defaults(func=cmd_train)
 
     b = sub.add_parser("bench", help="benchmarks that print JSON")
-    b.add_argument("what", choices=["render", "search"])
+    b.add_argument("what", choices=["render", "search", "pipeline"])
     b.add_argument("--env", default=None, help="gymnasium MuJoCo id (default HalfCheetah-v5)")
     b.add_argument("--size", type=int, default=64, help="render: frame side")
     b.add_argument("--steps", type=int, default=300, help="render: steps per path")
@@ -110,7 +115,34 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", required=True, help="output .npy (float32 [k, act_dim])")
     c.add_argument("--seed", type=int, default=0)
     c.set_defaults(func=cmd_codebook)
+    # The distributed roles: each module exposes add_arguments(parser) and run(args) -> int.
+    for name, module, help_ in ROLE_COMMANDS:
+        r = sub.add_parser(name, help=help_)
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as e:
+            if e.name != module:
+                raise
+            r.set_defaults(func=lambda args, e=e, n=name: _missing(n, e))
+            continue
+        mod.add_arguments(r)
+        r.set_defaults(func=mod.run)
     return p
+
+
+ROLE_COMMANDS = [
+    ("replay", "replay.server", "the replay server: ingests segments, serves batches"),
+    ("learner", "learner.service", "the learner: trains, checkpoints, serves weights"),
+    ("actor", "actor.service", "a self-play actor: N envs, batched MCTS, streams segments"),
+    ("evaluator", "actor.evaluator", "greedy test episodes for each new weights version"),
+    ("keys", "shared.keys", "make CURVE key pairs for cross-host sockets"),
+    ("explain", "launch.explain", "pictures of what a checkpoint believes"),
+]
+
+
+def _missing(name: str, err: Exception) -> int:
+    print(f"lucidzero {name}: not available in this build ({err})", file=sys.stderr)
+    return 2
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -101,23 +101,50 @@ class SearchResult:
         return self.visits / np.maximum(self.visits.sum(-1, keepdims=True), 1)
 
 
+def top_candidates(p: np.ndarray, c: int) -> np.ndarray:
+    """Per row of p [T, A]: the c actions of highest prior, ties broken towards the lower action
+    index, returned sorted by action index [T, c].
+
+    pUCT scores every unvisited child of a node alike except for its prior, so the best unvisited
+    child is always the highest-prior one; a search of S simulations visits at most S children
+    of a node, so the S + 1 highest priors always contain the child a full argmax over all A
+    would pick (with the same lowest-index tie rule). Selection then costs O(S), not O(A).
+    """
+    T, A = p.shape
+    if c >= A:
+        return np.broadcast_to(np.arange(A, dtype=np.int64), (T, A)).copy()
+    thr = np.partition(p, A - c, axis=1)[:, A - c][:, None]  # the c-th largest value per row
+    above = p > thr
+    need = c - above.sum(1, keepdims=True)
+    tie = p == thr
+    take = above | (tie & (np.cumsum(tie, axis=1) <= need))
+    return np.nonzero(take)[1].reshape(T, c)
+
+
 class BatchedMCTS:
-    """Open-loop MCTS over T trees at once."""
+    """Open-loop MCTS over T trees at once.
+
+    Tree storage is per node and per candidate slot (see `top_candidates`): the slot's action, its
+    prior and its child node. Node statistics: visits, the sum of values backed up from the node
+    on, the sum of sampled incoming rewards, and the network value at expansion.
+    """
 
     def __init__(self, cfg: SearchConfig, num_actions: int, discount: float) -> None:
         self.cfg = cfg
         self.A = num_actions
         self.discount = discount
+        self.C = min(num_actions, cfg.simulations + 1)
 
     def run(self, model: SearchModel, root_state: torch.Tensor, root_logits: np.ndarray,
             root_value: np.ndarray, rngs: list[np.random.Generator], add_noise: bool
             ) -> SearchResult:
         """Search T trees from their root states; `rngs[t]` drives tree t's randomness."""
-        cfg, A, gamma = self.cfg, self.A, self.discount
+        cfg, C, gamma = self.cfg, self.C, self.discount
         T = root_state.shape[0]
         N = cfg.simulations + 1  # each simulation adds at most one node
-        children = np.full((T, N, A), -1, dtype=np.int32)
-        priors = np.zeros((T, N, A), dtype=np.float64)
+        cand = np.zeros((T, N, C), dtype=np.int64)  # action of each candidate slot
+        cand_prior = np.zeros((T, N, C), dtype=np.float64)
+        cand_child = np.full((T, N, C), -1, dtype=np.int64)
         visits = np.zeros((T, N), dtype=np.int64)
         value_sum = np.zeros((T, N), dtype=np.float64)
         reward_sum = np.zeros((T, N), dtype=np.float64)
@@ -130,31 +157,35 @@ class BatchedMCTS:
         qmin = np.full(T, np.inf)
         qmax = np.full(T, -np.inf)
         net_value[:, 0] = root_value
-        for t in range(T):
-            priors[t, 0] = root_prior(root_logits[t], rngs[t], cfg, add_noise)
+        full_root_prior = np.stack([root_prior(root_logits[t], rngs[t], cfg, add_noise)
+                                    for t in range(T)])
+        cand[:, 0] = top_candidates(full_root_prior, C)
+        cand_prior[:, 0] = np.take_along_axis(full_root_prior, cand[:, 0], 1)
         c1, c2 = cfg.pb_c_init, cfg.pb_c_base
 
         for _ in range(cfg.simulations):
-            # 1. selection: descend every tree until an edge without a child (or max depth)
-            paths_nodes: list[list[int]] = []
-            paths_actions: list[list[int]] = []
-            new_leaf = np.zeros(T, dtype=bool)
-            for t in range(T):
-                nd, pn, pa = 0, [0], []
-                while True:
-                    a = self._select(t, nd, children, priors, visits, value_sum, reward_sum,
-                                     net_value, qmin, qmax, c1, c2)
-                    pa.append(a)
-                    ch = children[t, nd, a]
-                    if ch < 0:
-                        new_leaf[t] = True
-                        break
-                    pn.append(int(ch))
-                    nd = int(ch)
-                    if depth_of[t, nd] >= cfg.max_depth:  # rollout length cap
-                        break
-                paths_nodes.append(pn)
-                paths_actions.append(pa)
+            # 1. selection: descend all trees together, one vectorised pUCT step per level,
+            #    until each reaches an edge without a child (or the depth cap)
+            paths_nodes: list[list[int]] = [[0] for _ in range(T)]
+            paths_actions: list[list[int]] = [[] for _ in range(T)]
+            leaf_slot = [(-1, -1)] * T  # (parent node, slot) of a new leaf
+            ids = np.arange(T)
+            nd = np.zeros(T, dtype=np.int64)
+            while ids.size:
+                j = self._select(ids, nd, cand_prior, cand_child, visits, value_sum, reward_sum,
+                                 net_value, qmin, qmax, c1, c2)
+                acts = cand[ids, nd, j]
+                ch = cand_child[ids, nd, j]
+                keep = np.zeros(ids.size, dtype=bool)
+                for k, t in enumerate(ids.tolist()):
+                    paths_actions[t].append(int(acts[k]))
+                    c = int(ch[k])
+                    if c < 0:
+                        leaf_slot[t] = (int(nd[k]), int(j[k]))
+                    else:
+                        paths_nodes[t].append(c)
+                        keep[k] = depth_of[t, c] < cfg.max_depth  # rollout length cap
+                ids, nd = ids[keep], ch[keep]
 
             # 2. open-loop evaluation: run the dynamics from the root along each path, one
             #    network call per depth level across the trees still descending, then one
@@ -176,21 +207,28 @@ class BatchedMCTS:
                     leaf_state[live[j]] = state[j]
                 live_prev = live
             leaf_logits, leaf_value = model.prediction_inference(torch.stack(leaf_state))
-            leaf_logits, leaf_value = leaf_logits.numpy(), leaf_value.numpy().astype(np.float64)
+            leaf_value = leaf_value.numpy().astype(np.float64)
+            new = [t for t in range(T) if leaf_slot[t][0] >= 0]
+            if new:
+                lp = softmax(leaf_logits.numpy()[new].astype(np.float64))
+                lc = top_candidates(lp, C)
+                lcp = np.take_along_axis(lp, lc, 1)
 
             # 3. expansion and backup
             for t in range(T):
                 path = paths_nodes[t]
-                if new_leaf[t]:
+                p, j = leaf_slot[t]
+                if p >= 0:
                     leaf = int(num_nodes[t])
                     num_nodes[t] += 1
-                    p, a = path[-1], paths_actions[t][-1]
-                    children[t, p, a] = leaf
+                    cand_child[t, p, j] = leaf
                     parent[t, leaf] = p
-                    action_in[t, leaf] = a
-                    edge_prior[t, leaf] = priors[t, p, a]
+                    action_in[t, leaf] = cand[t, p, j]
+                    edge_prior[t, leaf] = cand_prior[t, p, j]
                     depth_of[t, leaf] = depth_of[t, p] + 1
-                    priors[t, leaf] = softmax(leaf_logits[t].astype(np.float64))
+                    k = new.index(t)
+                    cand[t, leaf] = lc[k]
+                    cand_prior[t, leaf] = lcp[k]
                     net_value[t, leaf] = leaf_value[t]
                     path = path + [leaf]
                 g = float(leaf_value[t])
@@ -207,50 +245,59 @@ class BatchedMCTS:
                 value_sum[t, 0] += g
                 visits[t, 0] += 1
 
-        return self._result(children, visits, value_sum, reward_sum, priors, parent, action_in,
-                            edge_prior, num_nodes)
+        return self._result(cand, cand_child, visits, value_sum, reward_sum, full_root_prior,
+                            parent, action_in, edge_prior, num_nodes)
 
-    def _select(self, t, nd, children, priors, visits, value_sum, reward_sum, net_value,
-                qmin, qmax, c1, c2) -> int:
-        """pUCT over node nd's children (MuZero Appendix B) with min-max normalised Q.
+    def _select(self, ids, nd, cand_prior, cand_child, visits, value_sum, reward_sum, net_value,
+                qmin, qmax, c1, c2) -> np.ndarray:
+        """pUCT over the candidate slots of node nd[i] of tree ids[i] (MuZero Appendix B), with
+        min-max normalised Q; returns the chosen slot per tree.
 
         An unvisited child is scored with its parent's value estimate rather than 0: with
         rewards that barely differ between actions (a balancing task), min-max normalisation
         stretches tiny Q differences to [0, 1], and scoring unvisited children as the worst
         would make the search commit to whichever child it tried first.
         """
-        ch = children[t, nd]
+        ch = cand_child[ids, nd]  # [n, C]
         has = ch >= 0
         chs = np.where(has, ch, 0)
-        cv = np.where(has, visits[t, chs], 0)
-        pv = visits[t, nd]
-        parent_v = value_sum[t, nd] / pv if pv > 0 else net_value[t, nd]
-        q = np.where(cv > 0, (reward_sum[t, chs] + self.discount * value_sum[t, chs])
-                     / np.maximum(cv, 1), parent_v)
-        lo, hi = min(qmin[t], parent_v), max(qmax[t], parent_v)
-        qn = (q - lo) / (hi - lo) if hi > lo else np.zeros_like(q)
+        rows = ids[:, None]
+        cv = np.where(has, visits[rows, chs], 0)
+        pv = visits[ids, nd]
+        parent_v = np.where(pv > 0, value_sum[ids, nd] / np.maximum(pv, 1), net_value[ids, nd])
+        q = np.where(cv > 0, (reward_sum[rows, chs] + self.discount * value_sum[rows, chs])
+                     / np.maximum(cv, 1), parent_v[:, None])
+        lo = np.minimum(qmin[ids], parent_v)
+        hi = np.maximum(qmax[ids], parent_v)
+        span = hi - lo
+        ok = span > 0
+        qn = np.where(ok[:, None], (q - lo[:, None]) / np.where(ok, span, 1.0)[:, None], 0.0)
         # A node's count includes the evaluation that expanded it, so the root's first choice
         # follows the prior instead of a tie at zero.
-        pvf = float(max(pv, 1))
-        pb = (math.log((pvf + c2 + 1) / c2) + c1) * math.sqrt(pvf)
-        score = qn + priors[t, nd] * (pb / (cv + 1))
-        return int(score.argmax())
+        pvf = np.maximum(pv, 1).astype(np.float64)
+        pb = (np.log((pvf + c2 + 1) / c2) + c1) * np.sqrt(pvf)
+        score = qn + cand_prior[ids, nd] * (pb[:, None] / (cv + 1))
+        return score.argmax(axis=1)
 
-    def _result(self, children, visits, value_sum, reward_sum, priors, parent, action_in,
-                edge_prior, num_nodes) -> SearchResult:
-        T, A, gamma = children.shape[0], self.A, self.discount
-        rc = children[:, 0]
+    def _result(self, cand, cand_child, visits, value_sum, reward_sum, full_root_prior, parent,
+                action_in, edge_prior, num_nodes) -> SearchResult:
+        T, A, gamma = cand.shape[0], self.A, self.discount
+        rc = cand_child[:, 0]
         has = rc >= 0
         idx = np.where(has, rc, 0)
         tt = np.arange(T)[:, None]
         cv = np.where(has, visits[tt, idx], 0).astype(np.float64)
-        q = np.where(cv > 0, (reward_sum[tt, idx] + gamma * value_sum[tt, idx]) / np.maximum(cv, 1),
-                     np.nan)
+        cq = np.where(cv > 0, (reward_sum[tt, idx] + gamma * value_sum[tt, idx]) / np.maximum(cv, 1),
+                      np.nan)
+        full_v = np.zeros((T, A))
+        full_q = np.full((T, A), np.nan)
+        np.put_along_axis(full_v, cand[:, 0], cv, 1)
+        np.put_along_axis(full_q, cand[:, 0], cq, 1)
         root_value = value_sum[:, 0] / np.maximum(visits[:, 0], 1)
-        return SearchResult(visits=cv, root_value=root_value, q=q, root_prior=priors[:, 0].copy(),
-                            node_parent=parent, node_action=action_in, node_visits=visits,
-                            node_value_sum=value_sum, node_reward_sum=reward_sum,
-                            node_prior=edge_prior, num_nodes=num_nodes)
+        return SearchResult(visits=full_v, root_value=root_value, q=full_q,
+                            root_prior=full_root_prior, node_parent=parent, node_action=action_in,
+                            node_visits=visits, node_value_sum=value_sum,
+                            node_reward_sum=reward_sum, node_prior=edge_prior, num_nodes=num_nodes)
 
 
 def mean_q(reward_sum: float, value_sum: float, visits: int, gamma: float) -> float:

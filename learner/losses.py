@@ -84,14 +84,17 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
     B, K1 = b.obs.shape[:2]
     K = K1 - 1
     scale = model.value_scale
-    flat = b.obs.reshape(B * K1, *b.obs.shape[2:])
-    mu_all, logvar_all = model.representation.encode(flat)
-    mu_all = mu_all.view(B, K1, -1)
-    logvar_all = logvar_all.view(B, K1, -1)
-    zero = mu_all.new_zeros(())
     lucid = model.kind == "lucid"
+    # Only step 0 is encoded with gradients: the latents of later steps are fixed targets
+    # (World Models), so encoding them without a graph saves most of the encoder's backward.
+    mu0, logvar0 = model.representation.encode(b.obs[:, 0])
+    zero = mu0.new_zeros(())
+    need_targets = K > 0 and (lucid or cfg.latent_consistency_weight > 0)
+    if need_targets:
+        with torch.no_grad():
+            rest = b.obs[:, 1:].reshape(B * K, *b.obs.shape[2:])
+            mu_rest = model.representation.encode(rest)[0].view(B, K, -1)
 
-    mu0, logvar0 = mu_all[:, 0], logvar_all[:, 0]
     if lucid:
         z0 = mu0 + (0.5 * logvar0).exp() * torch.randn_like(mu0)
         recon = model.representation.decode(z0)
@@ -117,7 +120,7 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
         state, r, mix = model.transition(state, b.actions[:, k - 1], noise)
         rl = F.smooth_l1_loss(r, b.reward_target[:, k - 1] / scale, reduction="none")
         reward_loss.append(_masked_mean(rl, b.reward_mask[:, k - 1]))
-        target_z = mu_all[:, k].detach()
+        target_z = mu_rest[:, k - 1] if need_targets else None
         if lucid:
             latent_nll.append(_masked_mean(-mix.log_prob(target_z), b.obs_mask[:, k]))
         if cfg.latent_consistency_weight > 0:

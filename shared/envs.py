@@ -287,9 +287,11 @@ class CameraView:
 # Chosen by rendering each task at 64x64 and looking at the frames (the body must fill the
 # frame and stay in view while it runs). Planar tasks move along x, hence azimuth 90.
 _CAMERA_VIEWS: dict[str, CameraView] = {
-    # The cart's rail spans x in [-1, 1]; a fixed camera shows the whole rail, so the cart's
-    # position is visible along with the pole's angle.
-    "InvertedPendulum": CameraView(None, distance=2.7, elevation=0.0, lookat=(0.0, 0.0, 0.2)),
+    # A fixed camera (the black background gives a tracking camera no motion cue, so the cart's
+    # position and speed would be invisible). Close enough that the pole's angle, the thing that
+    # ends an episode at 0.2 rad, spans several pixels at 64x64; it shows x in about [-0.8, 0.8]
+    # of the cart's [-1, 1] rail.
+    "InvertedPendulum": CameraView(None, distance=2.0, elevation=0.0, lookat=(0.0, 0.0, 0.25)),
     "InvertedDoublePendulum": CameraView(None, distance=2.6, elevation=0.0, lookat=(0.0, 0.0, 0.55)),
     "Hopper": CameraView("torso", distance=2.6, elevation=-10.0),
     "Walker2d": CameraView("torso", distance=2.7, elevation=-10.0),

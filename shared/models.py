@@ -179,13 +179,12 @@ class MixtureOut:
     def sample(self, noise: torch.Tensor) -> torch.Tensor:
         """Draw z given noise [B, 1+L]: column 0 uniform in [0,1) picks the component, the rest
         are standard normals. Reparametrised in mu and sigma, so gradients flow through them."""
-        u, eps = noise[:, 0], noise[:, 1:]
-        cdf = F.softmax(self.logit_pi, -1).cumsum(-1)
-        k = torch.searchsorted(cdf.detach(), u.unsqueeze(1)).clamp_max(cdf.shape[1] - 1).squeeze(1)
-        idx = k.view(-1, 1, 1).expand(-1, 1, self.mu.shape[-1])
-        mu = self.mu.gather(1, idx).squeeze(1)
-        std = self.log_std.gather(1, idx).squeeze(1).exp()
-        return mu + std * eps
+        u, eps = noise[:, :1], noise[:, 1:]
+        cdf = F.softmax(self.logit_pi, -1).cumsum(-1).detach()
+        # component = number of cdf entries below u (inverse-cdf sampling)
+        k = (cdf[:, :-1] < u).sum(-1)
+        rows = torch.arange(k.shape[0])
+        return self.mu[rows, k] + self.log_std[rows, k].exp() * eps
 
     def mean(self) -> torch.Tensor:
         return (F.softmax(self.logit_pi, -1).unsqueeze(-1) * self.mu).sum(1)
@@ -201,8 +200,9 @@ class MDNRNN(nn.Module):
         self.min_log_std = cfg.min_log_std
         self.action_in = nn.Linear(shapes.act_dim, cfg.action_embed)
         self.cell = nn.LSTMCell(L + cfg.action_embed, H)
-        self.mdn = nn.Linear(H, K * (2 * L + 1))
-        self.reward = nn.Sequential(nn.Linear(H, H), nn.ReLU(), nn.Linear(H, 1))
+        # one output layer for the mixture and the reward (World Models' MDN-RNN predicts
+        # its extra signals from the same LSTM output); one matmul per search step
+        self.mdn = nn.Linear(H, K * (2 * L + 1) + 1)
 
     def step(self, z: torch.Tensor, a: torch.Tensor, h: torch.Tensor, c: torch.Tensor
              ) -> tuple[MixtureOut, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -212,8 +212,8 @@ class MDNRNN(nn.Module):
         B, K, L = z.shape[0], self.K, self.L
         logit_pi = out[:, :K]
         mu = out[:, K:K + K * L].view(B, K, L)
-        log_std = out[:, K + K * L:].view(B, K, L).clamp(self.min_log_std, 2.0)
-        reward = self.reward(h).squeeze(-1)
+        log_std = out[:, K + K * L:-1].reshape(B, K, L).clamp(self.min_log_std, 2.0)
+        reward = out[:, -1]
         return MixtureOut(logit_pi, mu, log_std), reward, h, c
 
 

@@ -77,6 +77,7 @@ CODES = frozenset({
     "config_mismatch",  # the peer runs another config
     "bad_segment",  # a SEGMENT whose arrays break the `Segment` invariants
     "bad_payload",  # a WEIGHTS / PRIORITIES / ACK payload that breaks its invariants
+    "unknown_peer",  # a message from a peer that has not said HELLO (or was forgotten)
 })
 
 

@@ -1,0 +1,973 @@
+"""The replay server (`lucidzero replay`) and the small socket client actors and learners use.
+
+    lucidzero replay --run-dir runs/R [--bind tcp://127.0.0.1:5555] [--fsync always|none]
+                     [--log-file-mb 64] [--prioritized] [--preset P --config F --set k=v]
+
+One ROUTER socket (DESIGN.md Sec. 2). Every client first says HELLO with its role and config
+hash; the conversation, each message built and checked by `shared.wire`:
+
+    actor:   HELLO(role=actor)   -> HELLO_OK | ERROR config_mismatch (naming both hashes)
+             SEGMENT(run, seq)   -> ACK(acked=[seq], duplicates) once the segment is in the
+                                    durable log and the ring; a repeat of a stored (run, seq)
+                                    is acked with duplicates=True and not stored again
+    learner: HELLO(role=learner) -> HELLO_OK
+             SAMPLE(batch_size)  -> BATCH (the fields of `shared.types.Batch`) when the rate
+                                    limiter allows; until then the request is held, one per peer
+                                    (a newer SAMPLE replaces it), and answered when inserts
+                                    allow; BATCH meta `rows_written` is what PRIORITIES echo
+             PRIORITIES          -> stored (no reply); its header seq, if not 0, is the batch's
+                                    `rows_written`, so rows overwritten since are skipped
+    any:     STATS_REQUEST -> STATS; HEARTBEAT -> HEARTBEAT
+             anything refused -> ERROR(code, text), counted per code and logged (rate-limited);
+             a message from a peer that has not said HELLO -> ERROR unknown_peer
+
+Segments wait (unacked) while the limiter refuses inserts; the actor's unacked window is the
+backpressure. Waiting segments are bounded in count and bytes; beyond that a segment is dropped
+unacked (the actor resends it). Should both sides wait on each other (an error buffer smaller
+than a segment plus a batch), the insert goes ahead and `replay/limiter_overrides` counts it.
+
+On start the ring is rebuilt from the log (FIFO eviction applies), dedupe state with it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import csv
+import errno
+import json
+import logging
+import math
+import os
+import secrets
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+import zmq
+
+from replay.buffer import ReplayBuffer
+from replay.limiter import RateLimiter
+from replay.log import SegmentLog
+from shared import wire
+from shared.config import ConfigError, RunConfig, config_from_dict, load_config
+from shared.envs import EnvSpec, make_spec
+from shared.types import Batch, Segment
+from shared.wire import Kind, WireError
+
+_log = logging.getLogger("replay.server")
+
+DEFAULT_BIND = "tcp://127.0.0.1:5555"
+ROLES = frozenset({"actor", "learner", "evaluator", "monitor"})
+_ROLE_KINDS: dict[str, frozenset[Kind]] = {
+    "actor": frozenset({Kind.SEGMENT}),
+    "learner": frozenset({Kind.SAMPLE, Kind.PRIORITIES}),
+    "evaluator": frozenset(),
+    "monitor": frozenset(),
+}
+_ANY_ROLE_KINDS = frozenset({Kind.HELLO, Kind.STATS_REQUEST, Kind.HEARTBEAT})
+SERVER_KINDS = frozenset({Kind.HELLO, Kind.SEGMENT, Kind.SAMPLE, Kind.PRIORITIES,
+                          Kind.STATS_REQUEST, Kind.HEARTBEAT})
+CLIENT_KINDS = frozenset({Kind.HELLO_OK, Kind.ACK, Kind.BATCH, Kind.STATS, Kind.HEARTBEAT,
+                          Kind.ERROR})
+MAX_BATCH_SIZE = 65536
+BATCH_FIELDS = tuple(f.name for f in fields(Batch))
+
+# Socket settings (DESIGN.md Sec. 2): explicit HWMs, finite linger, ZMTP heartbeats.
+HWM = 256
+LINGER_MS = 1000
+HEARTBEAT_IVL_MS = 2000
+HEARTBEAT_TIMEOUT_MS = 10000
+HEARTBEAT_TTL_MS = 10000
+
+
+def segment_limits(cfg: RunConfig, spec: EnvSpec) -> tuple[wire.Limits, int]:
+    """Wire limits for SEGMENTs of this run, and the socket's MAXMSGSIZE.
+
+    The largest legitimate segment is a whole episode (max_episode_steps + 1 rows) or one actor
+    segment, whichever is longer. The wire refuses (and counts) frames a quarter above that;
+    libzmq drops the connection of a peer sending a frame over twice that (MAXMSGSIZE is per
+    frame), so a flood never reaches memory and a moderate overshoot is still reported.
+    """
+    rows = max(cfg.actor.segment_length, cfg.env.max_episode_steps) + 1
+    frame_bytes = math.prod(spec.frame_shape) * np.dtype(spec.frame_dtype).itemsize
+    policy_bytes = spec.num_actions * 4
+    largest = rows * max(frame_bytes, policy_bytes)
+    total = rows * (frame_bytes + policy_bytes + 12)
+    limits = wire.Limits(max_frames=16, max_header_bytes=64 * 1024,
+                         max_frame_bytes=int(largest * 1.25) + 64 * 1024,
+                         max_total_bytes=int(total * 1.25) + 256 * 1024)
+    return limits, 2 * limits.max_frame_bytes + (1 << 20)
+
+
+# ----------------------------------------------------------------------------------------------
+# Dedupe of (actor run id, seq)
+# ----------------------------------------------------------------------------------------------
+
+
+class SeqDedupe:
+    """Which (run id, seq) are stored: per run id a low-water mark (every seq below it is
+    stored) plus the set of stored seqs above it. Bounded: a gap that stays open while more than
+    `max_above` later seqs arrive (a refused segment is never stored) is closed by moving the
+    mark past it; and only the `max_runs` most recently active run ids are kept."""
+
+    def __init__(self, max_above: int = 4096, max_runs: int = 100_000) -> None:
+        self.max_above, self.max_runs = max_above, max_runs
+        self.low: dict[str, int] = {}
+        self.above: dict[str, set[int]] = {}
+
+    def __contains__(self, key: tuple[str, int]) -> bool:
+        run, seq = key
+        if run not in self.low:
+            return False
+        return seq < self.low[run] or seq in self.above[run]
+
+    def add(self, run: str, seq: int) -> None:
+        if run not in self.low:
+            self.low[run], self.above[run] = 0, set()
+            if len(self.low) > self.max_runs:  # forget the least recently added run id
+                oldest = next(iter(self.low))
+                del self.low[oldest], self.above[oldest]
+        else:  # keep recently active run ids last, for the pruning above
+            self.low[run] = self.low.pop(run)
+            self.above[run] = self.above.pop(run)
+        if (run, seq) in self:
+            return
+        above = self.above[run]
+        above.add(seq)
+        self._advance(run)
+        if len(above) > self.max_above:
+            self.low[run] = min(above)
+            self._advance(run)
+
+    def _advance(self, run: str) -> None:
+        above, low = self.above[run], self.low[run]
+        while low in above:
+            above.discard(low)
+            low += 1
+        self.low[run] = low
+
+    def merge(self, other: SeqDedupe) -> None:
+        """Union with another dedupe state (a snapshot of log files since deleted)."""
+        for run, low in other.low.items():
+            if run not in self.low:
+                self.low[run], self.above[run] = low, set(other.above[run])
+            else:
+                merged = self.above[run] | other.above[run]
+                self.low[run] = max(self.low[run], low)
+                self.above[run] = {s for s in merged if s >= self.low[run]}
+            self._advance(run)
+
+    def to_bytes(self) -> bytes:
+        return msgpack.packb({"v": 1, "runs": {r: [self.low[r], sorted(self.above[r])]
+                                               for r in self.low}}, use_bin_type=True)
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> SeqDedupe:
+        """Parse `to_bytes` output; ValueError if it is not that."""
+        try:
+            obj = msgpack.unpackb(data, raw=False, strict_map_key=True, max_bin_len=0,
+                                  ext_hook=lambda code, _: (_ for _ in ()).throw(ValueError()))
+            runs = obj["runs"]
+            out = cls()
+            for run, (low, above) in runs.items():
+                if not isinstance(run, str) or not isinstance(low, int) or low < 0:
+                    raise ValueError("bad entry")
+                out.low[run] = low
+                out.above[run] = {int(s) for s in above if int(s) >= low}
+        except Exception as e:  # msgpack and shape errors alike
+            raise ValueError(f"not a dedupe snapshot: {type(e).__name__}: {e}") from None
+        return out
+
+
+# ----------------------------------------------------------------------------------------------
+# The server
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Peer:
+    role: str
+    run_id: str
+    last_seen: float
+
+
+@dataclass
+class _Held:
+    """A validated segment waiting for the limiter (not yet logged, not yet acked)."""
+
+    ident: bytes
+    seg: Segment
+    frames: list[Any]
+    nbytes: int
+
+
+@dataclass(frozen=True)
+class RestoreReport:
+    segments: int
+    transitions: int
+    skipped: int  # records that failed decoding or were repeats
+    torn: int  # torn/corrupt records cut from the log
+    seconds: float
+
+
+class ReplayServer:
+    """Ingests segments into a durable log and a `ReplayBuffer`, serves batches, reports stats.
+
+    In-process use: `serve_forever()` in a thread and `stop()` from another, or `poll_once()`
+    in a loop; `close()` when done. `address` is the bound endpoint (bind to port `*` for a
+    free one). Not thread-safe apart from `stop()`.
+    """
+
+    def __init__(self, cfg: RunConfig, spec: EnvSpec, bind: str = DEFAULT_BIND,
+                 run_dir: str | Path = "runs/replay", *, fsync: str = "always",
+                 log_file_bytes: int = 64 << 20, prioritized: bool = False,
+                 samples_per_insert: float | None = None, min_size_to_sample: int | None = None,
+                 error_buffer: float | None = None, max_held_segments: int = 256,
+                 max_held_bytes: int = 512 << 20, stats_every_s: float = 10.0, seed: int = 0,
+                 context: zmq.Context | None = None,
+                 log: Callable[[str], None] | None = None) -> None:
+        self.cfg, self.spec = cfg, spec
+        self.config_hash = cfg.config_hash()
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self._print = log or (lambda s: print(s, flush=True))
+        self.prioritized = bool(prioritized)
+        self.rng = np.random.default_rng(seed)
+        t = cfg.train
+        self.buffer = ReplayBuffer(t.replay_capacity, spec.frame_shape, spec.frame_dtype,
+                                   spec.num_actions, policy_entries=cfg.search.simulations,
+                                   frame_stack=spec.frame_stack)
+        self.priority = np.zeros(self.buffer.capacity, dtype=np.float64)
+        self._max_priority = 1.0
+        self.limits, self.max_msg_size = segment_limits(cfg, spec)
+
+        # Limiter defaults: inline training's replay ratio, the bootstrap size, and a window
+        # holding one actor segment plus two batches.
+        spi = t.updates_per_env_step * t.batch_size if samples_per_insert is None \
+            else samples_per_insert
+        min_size = t.bootstrap_samples if min_size_to_sample is None else min_size_to_sample
+        if error_buffer is None:
+            error_buffer = max(spi, 0.0) * cfg.actor.segment_length + 2 * t.batch_size
+        self.limiter = RateLimiter(spi, min(min_size, self.buffer.capacity), error_buffer)
+        if not self.limiter.window_fits(cfg.actor.segment_length, t.batch_size):
+            _log.warning("rate limiter window (error_buffer %.0f) is smaller than one segment "
+                         "of %d transitions x %.2f plus a batch of %d; inserts will override it",
+                         error_buffer, cfg.actor.segment_length, spi, t.batch_size)
+
+        self.log = SegmentLog(self.run_dir / "replay", log_file_bytes, fsync=fsync)  # type: ignore[arg-type]
+        self._dedupe_path = self.run_dir / "replay" / "dedupe.msgpack"
+        self.dedupe = SeqDedupe()
+        self._file_end: dict[int, int] = {}  # log file -> ring rows_written after its newest record
+        self.rejects = wire.RejectCounter("replay", logger=_log)
+        self._peers: dict[bytes, _Peer] = {}
+        self._pending: dict[bytes, tuple[int, int]] = {}  # peer -> (batch_size, seq), FIFO
+        self._held: collections.deque[_Held] = collections.deque()
+        self._held_keys: set[tuple[str, int]] = set()
+        self._held_bytes = 0
+        self.max_held_segments, self.max_held_bytes = max_held_segments, max_held_bytes
+        self.counters: collections.Counter[str] = collections.Counter()
+        self._stop = threading.Event()
+        self._t0 = time.monotonic()
+        self._rates: collections.deque[tuple[float, ...]] = collections.deque()
+        self.stats_every_s = stats_every_s
+        self._next_stats = time.monotonic() + stats_every_s
+        self._csv_columns: list[str] | None = None
+
+        self.restore_report = self._restore()
+
+        self._ctx = context or zmq.Context.instance()
+        self.sock = self._ctx.socket(zmq.ROUTER)
+        s = self.sock
+        s.setsockopt(zmq.MAXMSGSIZE, self.max_msg_size)
+        s.setsockopt(zmq.SNDHWM, HWM)
+        s.setsockopt(zmq.RCVHWM, HWM)
+        s.setsockopt(zmq.LINGER, LINGER_MS)
+        s.setsockopt(zmq.ROUTER_MANDATORY, 1)  # an unroutable reply raises instead of vanishing
+        s.setsockopt(zmq.ROUTER_HANDOVER, 1)  # a reconnecting client keeps its identity
+        s.setsockopt(zmq.HEARTBEAT_IVL, HEARTBEAT_IVL_MS)
+        s.setsockopt(zmq.HEARTBEAT_TIMEOUT, HEARTBEAT_TIMEOUT_MS)
+        s.setsockopt(zmq.HEARTBEAT_TTL, HEARTBEAT_TTL_MS)
+        s.bind(bind)
+        self.address: str = s.getsockopt_string(zmq.LAST_ENDPOINT)
+        self._poller = zmq.Poller()
+        self._poller.register(s, zmq.POLLIN)
+        self._closed = False
+
+    # ------------------------------------------------------------------------------------------
+    # Restore
+    # ------------------------------------------------------------------------------------------
+    def _restore(self) -> RestoreReport:
+        t0 = time.monotonic()
+        segments = transitions = skipped = 0
+        restore_limits = wire.Limits(max_frames=16, max_frame_bytes=1 << 31,
+                                     max_total_bytes=1 << 32)
+        for rec in self.log.replay():
+            try:
+                seg = wire.decode_segment(rec.frames, restore_limits,
+                                          expected_obs_shape=self.spec.frame_shape,
+                                          expected_num_actions=self.spec.num_actions)
+                if seg.num_rows > self.buffer.capacity:
+                    raise WireError("bad_segment", "segment longer than the replay capacity")
+            except WireError as e:
+                _log.warning("replay log record %d@%d refused on restore: %s",
+                             rec.file_no, rec.offset, e)
+                skipped += 1
+                continue
+            if (seg.actor_run_id, seg.seq) in self.dedupe:
+                skipped += 1
+                continue
+            self._store(seg, rec.file_no)
+            segments += 1
+            transitions += seg.num_transitions
+        if self._dedupe_path.exists():
+            try:
+                self.dedupe.merge(SeqDedupe.from_bytes(self._dedupe_path.read_bytes()))
+            except (ValueError, OSError) as e:
+                _log.warning("ignoring %s: %s", self._dedupe_path, e)
+        self.limiter.restore(self.limiter.inserts, self.buffer.num_transitions)
+        self.counters.clear()
+        self._evict_files()
+        report = RestoreReport(segments, transitions, skipped, len(self.log.torn),
+                               time.monotonic() - t0)
+        cuts = ", ".join(f"file {r.file_no} at {r.offset}: {r.reason}" for r in self.log.torn)
+        torn = f"; dropped a torn/corrupt tail ({cuts})" if cuts else "; no torn tail"
+        self._print(f"[replay] restored {segments} segments, {transitions} transitions from "
+                    f"{self.log.dir} ({self.buffer.num_transitions} held after FIFO eviction, "
+                    f"{skipped} skipped){torn}")
+        return report
+
+    # ------------------------------------------------------------------------------------------
+    # Loop
+    # ------------------------------------------------------------------------------------------
+    def stop(self) -> None:
+        """Ask `serve_forever` to return (thread- and signal-safe)."""
+        self._stop.set()
+
+    @property
+    def stopped(self) -> bool:
+        return self._stop.is_set()
+
+    def serve_forever(self, poll_ms: int = 100) -> None:
+        """Serve until `stop()`; flushes the log when it returns (the socket stays open)."""
+        while not self._stop.is_set():
+            self.poll_once(poll_ms)
+        self.log.sync()
+
+    def poll_once(self, timeout_ms: int = 100, max_messages: int = 256) -> int:
+        """Wait up to timeout_ms for messages, handle what came (up to max_messages), commit
+        waiting segments the limiter admits, answer waiting SAMPLEs; return messages handled."""
+        handled = 0
+        if self._poller.poll(timeout_ms):
+            while handled < max_messages:
+                try:
+                    parts = self.sock.recv_multipart(zmq.NOBLOCK, copy=False)
+                except zmq.Again:
+                    break
+                handled += 1
+                self._handle(parts[0].bytes, parts[1:])
+        self._progress()
+        now = time.monotonic()
+        self.limiter.note_waiting(bool(self._held), bool(self._pending))
+        if not self._rates or now - self._rates[-1][0] >= 1.0:
+            self._rates.append(self._rate_point(now))
+            while len(self._rates) > 2 and now - self._rates[1][0] > 10.0:
+                self._rates.popleft()
+        if now >= self._next_stats:
+            self._next_stats = now + self.stats_every_s
+            self._write_stats_row()
+            self._prune_peers(now)
+        return handled
+
+    def _progress(self) -> None:
+        # Inserts free sample budget and samples free insert budget: go until neither moves.
+        for _ in range(1000):
+            stored = self._commit_held()
+            served = self._serve_pending()
+            if not stored and not served:
+                break
+
+    # ------------------------------------------------------------------------------------------
+    # Messages
+    # ------------------------------------------------------------------------------------------
+    def _handle(self, ident: bytes, frames: Sequence[Any]) -> None:
+        peer = self._peers.get(ident)
+        seq = 0
+        try:
+            msg = wire.decode(frames, self.limits, SERVER_KINDS, allow_nan=wire.SEGMENT_ALLOW_NAN)
+            seq = msg.seq
+            if msg.kind is Kind.HELLO:
+                self._on_hello(ident, msg)
+                return
+            if peer is None:
+                raise WireError("unknown_peer", f"{msg.kind.name} from a peer that has not "
+                                                f"said HELLO (or was forgotten); say HELLO first")
+            peer.last_seen = time.monotonic()
+            if msg.kind not in _ANY_ROLE_KINDS and msg.kind not in _ROLE_KINDS[peer.role]:
+                raise WireError("unexpected_kind", f"{msg.kind.name} is not taken from a "
+                                                   f"{peer.role}")
+            if msg.kind is Kind.SEGMENT:
+                self._on_segment(ident, msg, frames)
+            elif msg.kind is Kind.SAMPLE:
+                self._on_sample(ident, msg)
+            elif msg.kind is Kind.PRIORITIES:
+                self._on_priorities(msg)
+            elif msg.kind is Kind.STATS_REQUEST:
+                self._send(ident, wire.stats_frames(self.stats(), config_hash=self.config_hash))
+            elif msg.kind is Kind.HEARTBEAT:
+                self._send(ident, wire.encode(Kind.HEARTBEAT, config_hash=self.config_hash))
+        except WireError as e:
+            self.rejects.reject(e, peer=self._peer_name(ident, peer))
+            self._send(ident, wire.error_frames_for(e, seq=seq, config_hash=self.config_hash))
+        except Exception as e:  # a bug must not take the server down with it
+            self.counters["internal_errors"] += 1
+            _log.exception("replay: internal error on a message from %s",
+                           self._peer_name(ident, peer))
+            self._send(ident, wire.error_frames("internal", f"{type(e).__name__}: {e}", seq=seq,
+                                                config_hash=self.config_hash))
+
+    @staticmethod
+    def _peer_name(ident: bytes, peer: _Peer | None) -> str:
+        text = ident.decode("ascii", "replace")
+        name = text if ident.isascii() and text.isprintable() else ident.hex()
+        return f"{peer.role}:{name}" if peer else name
+
+    def _on_hello(self, ident: bytes, msg: wire.Message) -> None:
+        wire.check_config_hash(self.config_hash, msg.config_hash)
+        role = msg.meta["role"]
+        if role not in ROLES:
+            raise WireError("bad_meta", f"unknown role {role!r:.40}; known: {sorted(ROLES)}")
+        self._peers[ident] = _Peer(role, msg.run_id, time.monotonic())
+        self.counters[f"hello/{role}"] += 1
+        self._send(ident, wire.encode(Kind.HELLO_OK, config_hash=self.config_hash, meta={
+            "transitions": self.buffer.num_transitions, "capacity": self.buffer.capacity}))
+
+    def _on_segment(self, ident: bytes, msg: wire.Message, frames: Sequence[Any]) -> None:
+        wire.check_config_hash(self.config_hash, msg.config_hash)
+        self.counters["segments_received"] += 1
+        seg = wire.segment_from_message(msg, self.spec.frame_shape, self.spec.num_actions)
+        if seg.num_rows > self.buffer.capacity:
+            raise WireError("bad_segment", f"segment of {seg.num_rows} rows exceeds the replay "
+                                           f"capacity of {self.buffer.capacity}")
+        key = (seg.actor_run_id, seg.seq)
+        if key in self.dedupe:
+            self.counters["segments_duplicate"] += 1
+            self._send(ident, wire.ack_frames([seg.seq], True, run_id=seg.actor_run_id,
+                                              config_hash=self.config_hash))
+            return
+        if key in self._held_keys:  # a resend of one still waiting: its ack will come
+            self.counters["segments_duplicate_waiting"] += 1
+            return
+        nbytes = sum(memoryview(f).nbytes for f in frames)
+        if (len(self._held) >= self.max_held_segments
+                or self._held_bytes + nbytes > self.max_held_bytes):
+            self.counters["segments_dropped_busy"] += 1  # unacked: the actor resends it
+            return
+        self._held.append(_Held(ident, seg, list(frames), nbytes))
+        self._held_keys.add(key)
+        self._held_bytes += nbytes
+
+    def _on_sample(self, ident: bytes, msg: wire.Message) -> None:
+        b = msg.meta["batch_size"]
+        if not 1 <= b <= MAX_BATCH_SIZE:
+            raise WireError("bad_payload", f"batch_size must be in [1, {MAX_BATCH_SIZE}], got {b}")
+        self.counters["sample_requests"] += 1
+        self._pending.pop(ident, None)  # a newer request replaces a waiting one, at the back
+        self._pending[ident] = (b, msg.seq)
+
+    def _on_priorities(self, msg: wire.Message) -> None:
+        idx, pri = wire.priorities_from_message(msg)
+        cap = self.buffer.capacity
+        if idx.size and idx.max() >= cap:
+            raise WireError("bad_payload", f"PRIORITIES index {idx.max()} >= capacity {cap}")
+        sampled_at = msg.seq
+        if sampled_at:
+            # the row's current content was written at absolute row `a`; keep it if a < sampled_at
+            w = self.buffer.rows_written
+            a = w - 1 - ((w - 1 - idx) % cap)
+            fresh = a < sampled_at
+            self.counters["priorities_stale"] += int(idx.size - fresh.sum())
+            idx, pri = idx[fresh], pri[fresh]
+        if idx.size:
+            self.priority[idx] = pri
+            self._max_priority = max(self._max_priority, float(pri.max()))
+        self.counters["priorities_updated"] += int(idx.size)
+
+    # ------------------------------------------------------------------------------------------
+    # Inserts and samples
+    # ------------------------------------------------------------------------------------------
+    def _commit_held(self) -> int:
+        done: list[_Held] = []
+        while self._held:
+            h = self._held[0]
+            n = h.seg.num_transitions
+            if not self.limiter.can_insert(n):
+                head = next(iter(self._pending.values()), None)
+                if head is None or self.limiter.can_sample(head[0]):
+                    break  # the learner is behind: the actors wait
+                self.counters["limiter_overrides"] += 1  # each side waits on the other
+            self._held.popleft()
+            self._held_keys.discard((h.seg.actor_run_id, h.seg.seq))
+            self._held_bytes -= h.nbytes
+            file_no, _ = self.log.append(h.frames, sync=False)
+            self._store(h.seg, file_no)
+            done.append(h)
+        if not done:
+            return 0
+        self.log.sync()  # one fsync for the group, before any of its acks
+        for h in done:
+            self._send(h.ident, wire.ack_frames([h.seg.seq], False, run_id=h.seg.actor_run_id,
+                                                config_hash=self.config_hash))
+        self._evict_files()
+        return len(done)
+
+    def _store(self, seg: Segment, file_no: int) -> None:
+        before = self.buffer.num_transitions
+        rows = self.buffer.add(seg)
+        n = seg.num_transitions
+        self.limiter.insert(n, evicted=before + n - self.buffer.num_transitions)
+        self.priority[rows] = self._max_priority
+        self.dedupe.add(seg.actor_run_id, seg.seq)
+        self._file_end[file_no] = self.buffer.rows_written
+        self.counters["segments_stored"] += 1
+        self.counters["transitions_inserted"] += n
+
+    def _serve_pending(self) -> int:
+        served = 0
+        while self._pending:
+            ident, (b, seq) = next(iter(self._pending.items()))
+            if not self.limiter.can_sample(b):
+                break
+            del self._pending[ident]
+            try:
+                batch = self.sample(b)
+            except Exception as e:  # a bug must not take the server down with it
+                self.counters["internal_errors"] += 1
+                _log.exception("replay: sampling a batch of %d failed", b)
+                self._send(ident, wire.error_frames("internal", f"{type(e).__name__}: {e}",
+                                                    seq=seq, config_hash=self.config_hash))
+                continue
+            arrays = {name: getattr(batch, name) for name in BATCH_FIELDS}
+            frames = wire.batch_to_frames(arrays, {"rows_written": self.buffer.rows_written},
+                                          seq=seq, config_hash=self.config_hash)
+            if self._send(ident, frames):
+                self.limiter.sample(b)
+                self.counters["batches_served"] += 1
+                self.counters["samples_served"] += b
+                served += 1
+        return served
+
+    def sample(self, batch_size: int) -> Batch:
+        """A batch drawn now (uniformly, or proportionally to priority with `prioritized`)."""
+        t = self.cfg.train
+        rows = None
+        if self.prioritized:
+            cand = self.buffer.decision_rows()
+            w = self.priority[cand]
+            total = w.sum()
+            if cand.size and total > 0:
+                rows = cand[self.rng.choice(cand.size, size=batch_size, p=w / total)]
+        return self.buffer.sample(batch_size, t.unroll_steps, t.td_steps, t.discount, self.rng,
+                                  rows=rows)
+
+    def _evict_files(self) -> None:
+        """Delete log files whose rows the ring has all overwritten (never the current one)."""
+        gone_before = self.buffer.rows_written - self.buffer.capacity
+        if gone_before <= 0:
+            return
+        current = self.log.current_file
+        first_kept = None
+        for n in self.log.file_numbers():
+            if n >= current or self._file_end.get(n, -1) > gone_before:
+                first_kept = n
+                break
+        if first_kept is None or first_kept == self.log.file_numbers()[0]:
+            return
+        # The deleted files' seqs must stay known: snapshot the dedupe state first.
+        tmp = self._dedupe_path.with_suffix(".tmp")
+        with open(tmp, "wb") as f:
+            f.write(self.dedupe.to_bytes())
+            f.flush()
+            if self.log.fsync == "always":
+                os.fsync(f.fileno())
+        tmp.replace(self._dedupe_path)
+        for n in self.log.delete_files_before(first_kept):
+            self._file_end.pop(n, None)
+            self.counters["log_files_deleted"] += 1
+
+    def _send(self, ident: bytes, frames: Sequence[Any]) -> bool:
+        try:
+            self.sock.send_multipart([ident, *frames], zmq.NOBLOCK, copy=False)
+            return True
+        except zmq.Again:  # the peer's queue is full
+            self.counters["send_failed"] += 1
+        except zmq.ZMQError as e:
+            if e.errno != errno.EHOSTUNREACH:  # the peer is gone (ROUTER_MANDATORY)
+                raise
+            self.counters["send_failed"] += 1
+            self._peers.pop(ident, None)
+            self._pending.pop(ident, None)
+        return False
+
+    def _prune_peers(self, now: float, idle_s: float = 600.0) -> None:
+        for ident in [i for i, p in self._peers.items() if now - p.last_seen > idle_s]:
+            del self._peers[ident]
+            self._pending.pop(ident, None)
+
+    # ------------------------------------------------------------------------------------------
+    # Stats
+    # ------------------------------------------------------------------------------------------
+    def _rate_point(self, now: float) -> tuple[float, ...]:
+        lim = self.limiter
+        return (now, self.counters["transitions_inserted"], self.counters["samples_served"],
+                lim.insert_wait_s, lim.sample_wait_s)
+
+    def stats(self) -> dict[str, float]:
+        """Metrics under `replay/`: sizes, counters, rejections per code, rates and limiter wait
+        fractions over the last ~10 s, uptime. The key set is fixed (CSV columns)."""
+        now = time.monotonic()
+        self.limiter.note_waiting(bool(self._held), bool(self._pending))
+        cur = self._rate_point(now)
+        old = self._rates[0] if self._rates else cur
+        dt = cur[0] - old[0]
+        if dt < 0.5:  # too short a window: fall back to the whole uptime
+            old, dt = (self._t0, 0, 0, 0.0, 0.0), max(now - self._t0, 1e-9)
+        c = self.counters
+        out: dict[str, float] = {
+            "replay/transitions": self.buffer.num_transitions,
+            "replay/rows": self.buffer.size,
+            "replay/capacity": self.buffer.capacity,
+            "replay/segments_received": c["segments_received"],
+            "replay/segments_stored": c["segments_stored"],
+            "replay/segments_duplicate": c["segments_duplicate"],
+            "replay/segments_duplicate_waiting": c["segments_duplicate_waiting"],
+            "replay/segments_waiting": len(self._held),
+            "replay/segments_dropped_busy": c["segments_dropped_busy"],
+            "replay/transitions_inserted": c["transitions_inserted"],
+            "replay/sample_requests": c["sample_requests"],
+            "replay/sample_requests_waiting": len(self._pending),
+            "replay/batches_served": c["batches_served"],
+            "replay/samples_served": c["samples_served"],
+            "replay/priorities_updated": c["priorities_updated"],
+            "replay/priorities_stale": c["priorities_stale"],
+            "replay/limiter_overrides": c["limiter_overrides"],
+            "replay/send_failed": c["send_failed"],
+            "replay/internal_errors": c["internal_errors"],
+            "replay/inserts_per_s": (cur[1] - old[1]) / dt,
+            "replay/samples_per_s": (cur[2] - old[2]) / dt,
+            "replay/insert_wait_frac": min(1.0, (cur[3] - old[3]) / dt),
+            "replay/sample_wait_frac": min(1.0, (cur[4] - old[4]) / dt),
+            "replay/limiter_inserts": self.limiter.inserts,
+            "replay/limiter_samples": self.limiter.samples,
+            "replay/peers": len(self._peers),
+            "replay/log_files": len(self.log.file_numbers()),
+            "replay/log_bytes": self.log.disk_bytes(),
+            "replay/log_files_deleted": c["log_files_deleted"],
+            "replay/restored_segments": self.restore_report.segments,
+            "replay/restored_transitions": self.restore_report.transitions,
+            "replay/restored_torn": self.restore_report.torn,
+            "replay/uptime_s": now - self._t0,
+        }
+        counts = self.rejects.snapshot("replay/")
+        for code in sorted(wire.CODES):
+            out[f"replay/rejected/{code}"] = counts.get(f"replay/rejected/{code}", 0)
+        out["replay/rejected/total"] = counts["replay/rejected/total"]
+        return out
+
+    def _write_stats_row(self) -> None:
+        row = self.stats()
+        path = self.run_dir / "replay_stats.csv"
+        if self._csv_columns is None:
+            self._csv_columns = ["wall_time", *row]
+        new = not path.exists() or path.stat().st_size == 0
+        with open(path, "a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=self._csv_columns, extrasaction="ignore")
+            if new:
+                w.writeheader()
+            w.writerow({"wall_time": f"{time.time():.3f}",
+                        **{k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()}})
+
+    # ------------------------------------------------------------------------------------------
+    def close(self) -> None:
+        """Flush and close the log, write a last stats row, close the socket."""
+        if self._closed:
+            return
+        self._closed = True
+        self.log.close()
+        try:
+            self._write_stats_row()
+        except OSError as e:
+            _log.warning("could not write replay stats: %s", e)
+        self.sock.close(LINGER_MS)
+
+
+# ----------------------------------------------------------------------------------------------
+# The client
+# ----------------------------------------------------------------------------------------------
+
+
+class ReplayError(RuntimeError):
+    """The replay server refused the handshake (config mismatch, bad role) or did not answer.
+    `code` is the server's ERROR code ("timeout" when it did not answer)."""
+
+    def __init__(self, code: str, text: str) -> None:
+        super().__init__(text)
+        self.code = code
+
+
+_CLIENT_LIMITS = wire.Limits(max_frames=64, max_frame_bytes=1 << 31, max_total_bytes=1 << 33)
+
+
+class ReplayClient:
+    """A DEALER speaking the replay conversation; socket-level, no retry windows (the actor keeps
+    its unacked window on top of `send_segment` / `recv_acks`).
+
+    The constructor says HELLO and waits for HELLO_OK (ReplayError otherwise). The client keeps
+    one routing id across reconnects, and answers an ERROR unknown_peer (the server restarted)
+    by saying HELLO again, so the next resend goes through (the segment itself is not resent
+    here: the actor's window resends on timeout). Segments refused for good (bad shape, NaN,
+    ...) are listed in `refused` as (seq, code, text); other ERRORs (unknown_peer included) go
+    to `errors` as (code, text). Not thread-safe.
+    """
+
+    def __init__(self, addr: str, role: str, config_hash: str, run_id: str = "", *,
+                 hello_timeout_ms: int = 10_000, send_timeout_ms: int = 10_000,
+                 context: zmq.Context | None = None) -> None:
+        self.addr, self.role, self.config_hash = addr, role, config_hash
+        self.run_id = run_id or secrets.token_hex(8)
+        self._ctx = context or zmq.Context.instance()
+        s = self.sock = self._ctx.socket(zmq.DEALER)
+        s.setsockopt(zmq.ROUTING_ID, f"{role}-{self.run_id}-{secrets.token_hex(4)}".encode()[:200])
+        s.setsockopt(zmq.SNDHWM, HWM)
+        s.setsockopt(zmq.RCVHWM, HWM)
+        s.setsockopt(zmq.LINGER, LINGER_MS)
+        s.setsockopt(zmq.SNDTIMEO, send_timeout_ms)
+        s.setsockopt(zmq.RECONNECT_IVL, 100)
+        s.setsockopt(zmq.RECONNECT_IVL_MAX, 5000)  # exponential backoff up to 5 s
+        s.setsockopt(zmq.HEARTBEAT_IVL, HEARTBEAT_IVL_MS)
+        s.setsockopt(zmq.HEARTBEAT_TIMEOUT, HEARTBEAT_TIMEOUT_MS)
+        s.setsockopt(zmq.HEARTBEAT_TTL, HEARTBEAT_TTL_MS)
+        s.connect(addr)
+        self.refused: collections.deque[tuple[int, str, str]] = collections.deque(maxlen=1000)
+        self.errors: collections.deque[tuple[str, str]] = collections.deque(maxlen=100)
+        self.server_info: dict[str, Any] = {}
+        self.last_batch_meta: dict[str, Any] = {}
+        self._acks: list[tuple[int, bool]] = []
+        self._batches: collections.deque[Batch] = collections.deque()
+        self._stats: dict[str, float] | None = None
+        self._hello_ok = False
+        self._sample_seq = 0
+        try:
+            self._send(wire.hello_frames(role, self.run_id, config_hash))
+            ok = self._wait(lambda: self._hello_ok, hello_timeout_ms)
+        except BaseException:
+            self.close()
+            raise
+        if not ok:
+            self.close()
+            raise ReplayError("timeout", f"no HELLO_OK from the replay at {addr} within "
+                                         f"{hello_timeout_ms} ms")
+
+    # ------------------------------------------------------------------------------------------
+    def _send(self, frames: Sequence[Any]) -> None:
+        try:
+            self.sock.send_multipart(frames, copy=False)
+        except zmq.Again:
+            raise TimeoutError(f"the replay at {self.addr} takes no more messages "
+                               f"(send queue full)") from None
+
+    def _dispatch(self, frames: list[Any]) -> None:
+        try:
+            msg = wire.decode(frames, _CLIENT_LIMITS, CLIENT_KINDS)
+        except WireError as e:
+            self.errors.append((e.code, f"refused a reply from the replay: {e}"))
+            return
+        if msg.kind is Kind.HELLO_OK:
+            self._hello_ok = True
+            self.server_info = dict(msg.meta)
+        elif msg.kind is Kind.ACK:
+            acked, dup = wire.ack_from_message(msg)
+            self._acks.extend((s, dup) for s in acked)
+        elif msg.kind is Kind.BATCH:
+            arrays, meta = wire.batch_from_message(msg)
+            if set(arrays) != set(BATCH_FIELDS):
+                self.errors.append(("bad_payload", f"BATCH arrays {sorted(arrays)}"))
+                return
+            self._batches.append(Batch(**{k: np.array(v) for k, v in arrays.items()}))
+            self.last_batch_meta = meta
+        elif msg.kind is Kind.STATS:
+            self._stats = dict(msg.meta)
+        elif msg.kind is Kind.ERROR:
+            code, text = msg.meta["code"], msg.meta["text"]
+            if code == "config_mismatch" or (code == "bad_meta" and not self._hello_ok):
+                raise ReplayError(code, text)
+            if code == "unknown_peer":  # the server restarted: introduce ourselves again
+                self._hello_ok = False
+                self._send(wire.hello_frames(self.role, self.run_id, self.config_hash))
+                self.errors.append((code, text))
+            elif self.role == "actor" and code != "unexpected_kind":
+                self.refused.append((msg.seq, code, text))  # a SEGMENT of this seq refused
+            else:
+                self.errors.append((code, text))
+
+    def _pump(self, timeout_ms: int) -> int:
+        """Receive and dispatch what arrives within timeout_ms (then whatever is queued)."""
+        n = 0
+        if self.sock.poll(max(0, timeout_ms), zmq.POLLIN):
+            while True:
+                try:
+                    frames = self.sock.recv_multipart(zmq.NOBLOCK, copy=False)
+                except zmq.Again:
+                    break
+                self._dispatch(frames)
+                n += 1
+        return n
+
+    def _wait(self, done: Callable[[], bool], timeout_ms: int) -> bool:
+        deadline = time.monotonic() + timeout_ms / 1000
+        while not done():
+            left = deadline - time.monotonic()
+            self._pump(max(0, math.ceil(left * 1000)))  # at least one look, even at timeout 0
+            if left <= 0:
+                return done()
+        return True
+
+    # ------------------------------------------------------------------------------------------
+    def send_segment(self, seg: Segment) -> None:
+        """Queue one segment for the replay (TimeoutError if the send queue stays full)."""
+        self._send(wire.segment_to_frames(seg, self.config_hash))
+
+    def recv_acks(self, timeout_ms: int = 0) -> list[tuple[int, bool]]:
+        """(seq, duplicate) for every ACK that arrived, waiting up to timeout_ms for the first."""
+        if not self._acks:
+            self._wait(lambda: bool(self._acks), timeout_ms)
+        else:
+            self._pump(0)
+        out, self._acks = self._acks, []
+        return out
+
+    def sample(self, batch_size: int, timeout_ms: int = 10_000) -> Batch | None:
+        """One batch, or None if none came within timeout_ms (the request stays with the
+        server, which answers it once the limiter allows; a later call takes that answer)."""
+        self._pump(0)
+        if not self._batches:
+            self._sample_seq += 1
+            self._send(wire.sample_frames(batch_size, seq=self._sample_seq,
+                                          config_hash=self.config_hash))
+            self._wait(lambda: bool(self._batches), timeout_ms)
+        return self._batches.popleft() if self._batches else None
+
+    def update_priorities(self, indices: np.ndarray, priorities: np.ndarray,
+                          sampled_at: int | None = None) -> None:
+        """Send new priorities for a batch's `indices`. `sampled_at`: the batch's
+        `rows_written` meta (default: the last batch's), so overwritten rows are skipped."""
+        if sampled_at is None:
+            sampled_at = int(self.last_batch_meta.get("rows_written", 0))
+        self._send(wire.priorities_to_frames(indices, priorities, seq=max(0, sampled_at),
+                                             config_hash=self.config_hash))
+
+    def stats(self, timeout_ms: int = 5000) -> dict[str, float]:
+        """The server's STATS; TimeoutError if none came within timeout_ms."""
+        self._stats = None
+        self._send(wire.encode(Kind.STATS_REQUEST, run_id=self.run_id,
+                               config_hash=self.config_hash))
+        if not self._wait(lambda: self._stats is not None, timeout_ms):
+            raise TimeoutError(f"no STATS from the replay at {self.addr} in {timeout_ms} ms")
+        return dict(self._stats or {})
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+# ----------------------------------------------------------------------------------------------
+# Command line
+# ----------------------------------------------------------------------------------------------
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--bind", default=DEFAULT_BIND, help=f"endpoint to bind (default {DEFAULT_BIND})")
+    p.add_argument("--run-dir", required=True,
+                   help="run directory: config.json is read from it, the log goes to replay/")
+    p.add_argument("--preset", default=None,
+                   help="config preset (default: read <run-dir>/config.json); then written there "
+                        "if absent")
+    p.add_argument("--config", help="TOML file of overrides (with --preset)")
+    p.add_argument("--set", dest="sets", action="append", default=[],
+                   metavar="SECTION.FIELD=VALUE", help="override one field (with --preset)")
+    p.add_argument("--fsync", choices=["always", "none"], default="always",
+                   help="fsync the log before each ack (always) or leave it to the OS (none)")
+    p.add_argument("--log-file-mb", type=float, default=64.0, help="rotate log files at this size")
+    p.add_argument("--prioritized", action="store_true",
+                   help="sample proportionally to learner priorities (alpha 1)")
+    p.add_argument("--samples-per-insert", type=float, default=None,
+                   help="limiter ratio in unrolls per transition (default: train.batch_size x "
+                        "train.updates_per_env_step; 0 turns the ratio off)")
+    p.add_argument("--min-size", type=int, default=None,
+                   help="transitions held before sampling starts (default train.bootstrap_samples)")
+    p.add_argument("--error-buffer", type=float, default=None,
+                   help="limiter slack in samples (default: one segment plus two batches)")
+    p.add_argument("--stats-every", type=float, default=10.0,
+                   help="seconds between rows of <run-dir>/replay_stats.csv")
+
+
+def _resolve_config(args: argparse.Namespace) -> RunConfig:
+    run_dir = Path(args.run_dir)
+    path = run_dir / "config.json"
+    stored = None
+    if path.exists():
+        try:
+            stored = config_from_dict(json.loads(path.read_text())["config"])
+        except (ValueError, KeyError, TypeError) as e:
+            raise ConfigError(f"{path} is not a LucidZero config.json: {e}") from None
+    if args.preset is None:
+        if stored is None:
+            raise ConfigError(f"{path} does not exist; give --preset (and --config/--set) or "
+                              f"start the run with a command that writes it")
+        return stored
+    cfg = load_config(args.preset, args.config, args.sets)
+    if stored is None:
+        cfg.write(run_dir)
+    elif stored.config_hash() != cfg.config_hash():
+        raise ConfigError(f"{path} holds config {stored.config_hash()}, the flags give "
+                          f"{cfg.config_hash()}; drop the flags or use another run directory")
+    return cfg
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    cfg = _resolve_config(args)
+    spec = make_spec(cfg.env)
+    server = ReplayServer(cfg, spec, args.bind, args.run_dir, fsync=args.fsync,
+                          log_file_bytes=max(1, int(args.log_file_mb * (1 << 20))),
+                          prioritized=args.prioritized,
+                          samples_per_insert=args.samples_per_insert,
+                          min_size_to_sample=args.min_size, error_buffer=args.error_buffer,
+                          stats_every_s=args.stats_every)
+
+    def on_signal(signum, frame):  # noqa: ARG001
+        server.stop()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, on_signal)
+    lim = server.limiter
+    print(f"[replay] listening on {server.address} (config {server.config_hash}, capacity "
+          f"{server.buffer.capacity} transitions, limiter {lim.samples_per_insert:g} samples/"
+          f"insert, min size {lim.min_size_to_sample}, error buffer {lim.error_buffer:g})",
+          flush=True)
+    try:
+        server.serve_forever()
+    finally:
+        server.close()
+    s = server.stats()
+    print(f"[replay] stopped: {s['replay/segments_stored']} segments stored, "
+          f"{s['replay/transitions']} transitions held, {s['replay/rejected/total']} refused",
+          flush=True)
+    return 0

@@ -1,0 +1,604 @@
+"""The replay server, its durable log and its rate limiter, through real sockets on 127.0.0.1.
+
+Servers run in a thread of this process (bound to a free port) unless the test is about a process
+dying: then `lucidzero replay` runs as a subprocess and is killed with SIGKILL. No timing is
+asserted; timeouts only bound how long a broken server could hang a test.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import zmq
+
+from replay.limiter import RateLimiter
+from replay.log import SegmentLog
+from replay.server import ReplayClient, ReplayError, ReplayServer, SeqDedupe
+from shared import wire
+from shared.config import apply_overrides, load_config
+from shared.envs import make_spec
+from shared.types import Segment
+
+ROOT = Path(__file__).resolve().parents[1]
+ROWS = 20  # rows per test segment
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    # smoke: 32x32 pixels, 3 actions; a small ring so eviction is quick to reach
+    return apply_overrides(load_config("smoke"), {"train.replay_capacity": 100})
+
+
+@pytest.fixture(scope="module")
+def spec(cfg):
+    return make_spec(cfg.env)
+
+
+def make_segment(spec, run_id: str, seq: int, *, episode: int = 0, start: int | None = None,
+                 rows: int = ROWS, ends: bool = False, obs_shape=None, rewards=None) -> Segment:
+    rng = np.random.default_rng(seq * 7919 + episode)
+    A = spec.num_actions
+    shape = obs_shape or spec.frame_shape
+    if spec.obs_mode == "pixels":
+        obs = rng.integers(0, 256, size=(rows, *shape), dtype=np.uint8)
+    else:
+        obs = rng.standard_normal((rows, *shape)).astype(np.float32)
+    actions = rng.integers(0, A, size=rows).astype(np.int32)
+    if ends:
+        actions[-1] = -1
+    policies = rng.random((rows, A)).astype(np.float32) + 0.1
+    policies /= policies.sum(axis=1, keepdims=True)
+    root_values = rng.standard_normal(rows).astype(np.float32)
+    return Segment(actor_run_id=run_id, seq=seq, episode_id=episode,
+                   start_step=seq * rows if start is None else start, weights_version=seq,
+                   obs=obs, actions=actions,
+                   rewards=rng.standard_normal(rows).astype(np.float32) if rewards is None
+                   else rewards, policies=policies, root_values=root_values,
+                   ends_episode=ends, terminated=False)
+
+
+def make_server(cfg, spec, run_dir, **kw) -> ReplayServer:
+    kw.setdefault("samples_per_insert", 0)  # ratio off unless a test is about it
+    kw.setdefault("min_size_to_sample", 1)
+    kw.setdefault("stats_every_s", 3600)
+    kw.setdefault("log", lambda s: None)
+    return ReplayServer(cfg, spec, "tcp://127.0.0.1:*", run_dir, **kw)
+
+
+@contextlib.contextmanager
+def serving(server: ReplayServer):
+    t = threading.Thread(target=server.serve_forever, kwargs={"poll_ms": 20}, daemon=True)
+    t.start()
+    try:
+        yield server
+    finally:
+        server.stop()
+        t.join(10)
+        server.close()
+
+
+def acks_for(client: ReplayClient, n: int, timeout_s: float = 10.0) -> list[tuple[int, bool]]:
+    out: list[tuple[int, bool]] = []
+    deadline = time.monotonic() + timeout_s
+    while len(out) < n and time.monotonic() < deadline:
+        out += client.recv_acks(100)
+    return out
+
+
+def log_seqs(run_dir: Path, spec) -> list[tuple[str, int]]:
+    log = SegmentLog(run_dir / "replay")
+    out = [(s.actor_run_id, s.seq) for s in
+           (wire.decode_segment(r.frames, expected_obs_shape=spec.frame_shape) for r in log.replay())]
+    log.close()
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Units: log, limiter, dedupe
+# ----------------------------------------------------------------------------------------------
+
+
+def test_log_round_trip_rotation_and_torn_tail(tmp_path, spec):
+    log = SegmentLog(tmp_path, max_file_bytes=100_000)
+    segs = [make_segment(spec, "r", i) for i in range(6)]
+    where = [log.append(wire.segment_to_frames(s, "h")) for s in segs]
+    log.close()
+    assert len({f for f, _ in where}) > 1, "rotation made several files"
+    back = [wire.decode_segment(r.frames) for r in SegmentLog(tmp_path).replay()]
+    assert [s.seq for s in back] == list(range(6))
+    assert np.array_equal(back[3].obs, segs[3].obs)
+    assert np.array_equal(back[5].policies, segs[5].policies)
+
+    last = tmp_path / f"seg-{where[-1][0]:08d}.log"
+    os.truncate(last, last.stat().st_size - 5)  # a torn last write
+    log = SegmentLog(tmp_path, max_file_bytes=100_000)
+    back = [wire.decode_segment(r.frames).seq for r in log.replay()]
+    assert back == list(range(5)) and len(log.torn) == 1
+    assert last.stat().st_size == where[-1][1], "the file was cut back to the good records"
+    log.append(wire.segment_to_frames(segs[5], "h"))  # appends after the cut are clean
+    log.close()
+    log = SegmentLog(tmp_path)
+    assert [wire.decode_segment(r.frames).seq for r in log.replay()] == list(range(6))
+    assert log.torn == []
+
+    # a flipped byte inside a record: crc catches it, the records before it are kept
+    data = bytearray(last.read_bytes())
+    data[-100] ^= 0xFF
+    last.write_bytes(bytes(data))
+    log = SegmentLog(tmp_path)
+    assert [wire.decode_segment(r.frames).seq for r in log.replay()] == list(range(5))
+    assert "crc" in log.torn[0].reason
+    removed = log.delete_files_before(where[-1][0])
+    assert removed and all(not (tmp_path / f"seg-{n:08d}.log").exists() for n in removed)
+
+
+def test_limiter_ratio_min_size_and_waits():
+    clock = [0.0]
+    lim = RateLimiter(samples_per_insert=2.0, min_size_to_sample=10, error_buffer=8,
+                      clock=lambda: clock[0])
+    assert not lim.can_sample(1)
+    assert lim.can_insert(10)  # below min size inserts always go
+    lim.insert(10)
+    # offset 20 +- 8: diff = 2*10 - samples must stay >= 12 after a sample
+    served = 0
+    while lim.can_sample(1):
+        lim.sample(1)
+        served += 1
+    assert served == 8
+    assert not lim.can_insert(10) and lim.can_insert(4)  # 2*14 - 8 = 20 <= 28; 2*20-8 > 28
+    lim.note_waiting(insert_waiting=True, sample_waiting=False)
+    clock[0] = 3.0
+    lim.note_waiting(insert_waiting=False, sample_waiting=True)
+    clock[0] = 4.0
+    snap = lim.snapshot()
+    assert snap["insert_wait_s"] == 3.0 and snap["sample_wait_s"] == 1.0
+    assert lim.window_fits(2, 12) and not lim.window_fits(10, 1)
+    off = RateLimiter(0, 5, 0)
+    assert off.can_insert(10**6) and not off.can_sample(1)
+    off.insert(5)
+    assert off.can_sample(10**6)
+
+
+def test_dedupe_bounded_and_snapshot():
+    d = SeqDedupe(max_above=8)
+    for s in [0, 1, 2, 5, 6]:
+        d.add("a", s)
+    assert ("a", 2) in d and ("a", 5) in d and ("a", 3) not in d and ("b", 0) not in d
+    assert d.low["a"] == 3 and d.above["a"] == {5, 6}
+    for s in range(7, 20):  # seq 3 and 4 never come (refused): the gap is closed, bounded
+        d.add("a", s)
+    assert len(d.above["a"]) <= 8
+    back = SeqDedupe.from_bytes(d.to_bytes())
+    assert back.low == d.low and back.above == d.above
+    with pytest.raises(ValueError):
+        SeqDedupe.from_bytes(b"\xc1garbage")
+
+
+# ----------------------------------------------------------------------------------------------
+# Through the server
+# ----------------------------------------------------------------------------------------------
+
+
+def test_handshake_and_config_mismatch(tmp_path, cfg, spec):
+    with serving(make_server(cfg, spec, tmp_path)) as srv:
+        c = ReplayClient(srv.address, "actor", cfg.config_hash(), "run-a")
+        assert c.server_info["capacity"] == 100
+        c.close()
+        with pytest.raises(ReplayError) as e:
+            ReplayClient(srv.address, "actor", "0123456789abcdef", "run-b", hello_timeout_ms=5000)
+        assert e.value.code == "config_mismatch"
+        assert cfg.config_hash() in str(e.value) and "0123456789abcdef" in str(e.value)
+        with pytest.raises(ReplayError):
+            ReplayClient(srv.address, "pirate", cfg.config_hash(), hello_timeout_ms=5000)
+        m = ReplayClient(srv.address, "monitor", cfg.config_hash())
+        st = m.stats()
+        assert st["replay/rejected/config_mismatch"] == 1 and st["replay/rejected/bad_meta"] == 1
+        assert st["replay/peers"] == 2  # the refused ones were not registered
+        m.close()
+
+
+def test_two_actors_stored_acked_and_duplicates(tmp_path, cfg, spec):
+    h = cfg.config_hash()
+    with serving(make_server(cfg, spec, tmp_path, min_size_to_sample=1000)) as srv:
+        a = ReplayClient(srv.address, "actor", h, "actor-a")
+        b = ReplayClient(srv.address, "actor", h, "actor-b")
+        for i in range(2):
+            a.send_segment(make_segment(spec, "actor-a", i))
+            b.send_segment(make_segment(spec, "actor-b", i, episode=3))
+        assert sorted(acks_for(a, 2)) == [(0, False), (1, False)]
+        assert sorted(acks_for(b, 2)) == [(0, False), (1, False)]
+        a.send_segment(make_segment(spec, "actor-a", 1))  # a resend after a lost ack
+        assert acks_for(a, 1) == [(1, True)]
+        st = a.stats()
+        assert st["replay/segments_stored"] == 4 and st["replay/segments_duplicate"] == 1
+        assert st["replay/transitions"] == 4 * ROWS
+        a.close()
+        b.close()
+    assert sorted(log_seqs(tmp_path, spec)) == [("actor-a", 0), ("actor-a", 1),
+                                                 ("actor-b", 0), ("actor-b", 1)]
+
+
+def test_capacity_fifo_and_log_files_follow_eviction(tmp_path, cfg, spec):
+    h = cfg.config_hash()
+    seg_bytes = sum(memoryview(f).nbytes for f in
+                    wire.segment_to_frames(make_segment(spec, "r", 0), h))
+    with serving(make_server(cfg, spec, tmp_path, log_file_bytes=seg_bytes + 100)) as srv:
+        c = ReplayClient(srv.address, "learner", h)
+        a = ReplayClient(srv.address, "actor", h, "r")
+        for i in range(8):  # 160 transitions into a ring of 100
+            a.send_segment(make_segment(spec, "r", i))
+            assert acks_for(a, 1) == [(i, False)]
+        st = c.stats()
+        assert st["replay/transitions"] == 100 and st["replay/rows"] == 100
+        batch = c.sample(16, timeout_ms=10_000)
+        assert batch is not None
+        assert set(batch.weights_version.tolist()) <= {3, 4, 5, 6, 7}, "oldest rows evicted first"
+        files = sorted(p.name for p in (tmp_path / "replay").glob("seg-*.log"))
+        # one record per file: the 5 files holding the ring's rows, at most one more
+        assert len(files) <= 6 and "seg-00000000.log" not in files
+        assert st["replay/log_bytes"] <= 6 * (seg_bytes + 12 + 4 * 7)
+        c.close()
+        a.close()
+
+
+def test_sample_held_until_min_size_then_valid_batch(tmp_path, cfg, spec):
+    h = cfg.config_hash()
+    K, B = cfg.train.unroll_steps, 8
+    with serving(make_server(cfg, spec, tmp_path, min_size_to_sample=30)) as srv:
+        learner = ReplayClient(srv.address, "learner", h)
+        actor = ReplayClient(srv.address, "actor", h, "r")
+        actor.send_segment(make_segment(spec, "r", 0))
+        acks_for(actor, 1)
+        assert learner.sample(B, timeout_ms=300) is None  # 20 < 30: held
+        assert learner.stats()["replay/sample_requests_waiting"] == 1
+        actor.send_segment(make_segment(spec, "r", 1, ends=True))  # 19 more + final row
+        acks_for(actor, 1)
+        batch = learner.sample(B, timeout_ms=10_000)
+        assert batch is not None and batch.size == B
+        C = spec.frame_stack * 3
+        assert batch.obs.shape == (B, K + 1, C, *spec.frame_shape[:2])
+        assert batch.obs.dtype == np.uint8 and batch.actions.shape == (B, K)
+        assert batch.policy_target.shape == (B, K + 1, spec.num_actions)
+        for m in (batch.obs_mask, batch.reward_mask, batch.value_mask, batch.policy_mask):
+            assert set(np.unique(m).tolist()) <= {0.0, 1.0}
+        assert np.all(batch.obs_mask[:, 0] == 1)
+        sums = batch.policy_target.sum(-1)
+        assert np.allclose(sums[batch.policy_mask == 1], 1.0, atol=1e-3)
+        assert np.all((batch.indices >= 0) & (batch.indices < 100))
+        assert np.all(np.isfinite(batch.value_target))
+        assert learner.last_batch_meta["rows_written"] == 2 * ROWS
+        learner.close()
+        actor.close()
+
+
+def test_limiter_ratio_through_server(tmp_path, cfg, spec):
+    h = cfg.config_hash()
+    spi, min_size, eb, B = 1.0, 10, 64, 8
+    srv = make_server(cfg, spec, tmp_path, samples_per_insert=spi, min_size_to_sample=min_size,
+                      error_buffer=eb)
+    with serving(srv):
+        learner = ReplayClient(srv.address, "learner", h)
+        actor = ReplayClient(srv.address, "actor", h, "r")
+        for i in range(3):
+            actor.send_segment(make_segment(spec, "r", i))
+        assert len(acks_for(actor, 3)) == 3
+        n = 3 * ROWS
+        served = 0
+        while (batch := learner.sample(B, timeout_ms=300)) is not None:
+            served += batch.size
+            assert served <= n + eb, "more samples than the ratio allows"
+        assert served > 0
+        st = learner.stats()
+        assert st["replay/sample_requests_waiting"] == 1
+        assert st["replay/samples_served"] == served <= n * spi + eb
+        actor.send_segment(make_segment(spec, "r", 3))  # more inserts free the waiting request
+        acks_for(actor, 1)
+        assert learner.sample(B, timeout_ms=10_000) is not None
+        st = learner.stats()
+        assert st["replay/limiter_samples"] <= 4 * ROWS * spi + eb
+        assert 0.0 <= st["replay/sample_wait_frac"] <= 1.0
+        learner.close()
+        actor.close()
+
+
+def test_restore_after_restart_keeps_transitions_and_dedupe(tmp_path, cfg, spec):
+    h = cfg.config_hash()
+    srv = make_server(cfg, spec, tmp_path)
+    with serving(srv):
+        a = ReplayClient(srv.address, "actor", h, "r")
+        for i in range(4):
+            a.send_segment(make_segment(spec, "r", i, ends=i == 3))
+        assert len(acks_for(a, 4)) == 4
+        a.close()
+    before = {k: getattr(srv.buffer, k)[:80].copy() for k in ("frames", "action", "reward", "key",
+                                                              "step", "next", "version")}
+    msgs: list[str] = []
+    srv2 = make_server(cfg, spec, tmp_path, log=msgs.append)
+    assert srv2.restore_report.segments == 4 and srv2.restore_report.transitions == 79
+    assert "restored 4 segments" in msgs[0] and "no torn tail" in msgs[0]
+    for k, v in before.items():
+        assert np.array_equal(getattr(srv2.buffer, k)[:80], v), k
+    with serving(srv2):
+        a = ReplayClient(srv2.address, "actor", h, "r")
+        a.send_segment(make_segment(spec, "r", 2))  # stored before the restart
+        a.send_segment(make_segment(spec, "r", 4, episode=1, start=0))
+        assert sorted(acks_for(a, 2)) == [(2, True), (4, False)]
+        assert a.stats()["replay/transitions"] == 99
+        a.close()
+
+
+def test_torn_last_record_is_skipped_and_good_records_kept(tmp_path, cfg, spec):
+    h = cfg.config_hash()
+    with serving(make_server(cfg, spec, tmp_path)) as srv:
+        a = ReplayClient(srv.address, "actor", h, "r")
+        for i in range(3):
+            a.send_segment(make_segment(spec, "r", i))
+        assert len(acks_for(a, 3)) == 3
+        a.close()
+    (last,) = list((tmp_path / "replay").glob("seg-*.log"))
+    os.truncate(last, last.stat().st_size - 3)
+    msgs: list[str] = []
+    srv2 = make_server(cfg, spec, tmp_path, log=msgs.append)
+    assert srv2.restore_report.segments == 2 and srv2.restore_report.torn == 1
+    assert "torn" in msgs[0] and "no torn tail" not in msgs[0]
+    with serving(srv2):
+        a = ReplayClient(srv2.address, "actor", h, "r")
+        a.send_segment(make_segment(spec, "r", 2))  # the torn one was never acked durable
+        assert acks_for(a, 1) == [(2, False)]
+        assert a.stats()["replay/restored_torn"] == 1
+        a.close()
+    assert log_seqs(tmp_path, spec) == [("r", 0), ("r", 1), ("r", 2)]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _start_replay(run_dir: Path, port: int, *extra: str) -> subprocess.Popen:
+    env = {**os.environ, "MUJOCO_GL": "egl", "PYTHONUNBUFFERED": "1"}
+    p = subprocess.Popen([sys.executable, "-m", "launch.cli", "replay", "--bind",
+                          f"tcp://127.0.0.1:{port}", "--run-dir", str(run_dir), *extra],
+                         cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                         text=True)
+    lines = []
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        line = p.stdout.readline()
+        if not line:
+            break
+        lines.append(line)
+        if "listening on" in line:
+            threading.Thread(target=p.stdout.read, daemon=True).start()  # keep the pipe drained
+            return p
+    p.kill()
+    raise AssertionError("replay did not start:\n" + "".join(lines))
+
+
+def test_kill9_then_restart_keeps_every_acked_segment_once(tmp_path):
+    cfg = load_config("smoke")  # what `--preset smoke` gives the subprocess
+    spec = make_spec(cfg.env)
+    h, port, n = cfg.config_hash(), _free_port(), 30
+    segs = [make_segment(spec, "r", i, start=i * ROWS) for i in range(n)]
+    # ratio off: no learner samples here, and the limiter would (rightly) hold the inserts
+    p = _start_replay(tmp_path, port, "--preset", "smoke", "--samples-per-insert", "0")
+    acked: set[int] = set()
+    try:
+        a = ReplayClient(f"tcp://127.0.0.1:{port}", "actor", h, "r")
+        for i, seg in enumerate(segs):
+            a.send_segment(seg)
+            acked |= {s for s, _ in a.recv_acks(0)}
+            if i == n // 2:  # some acked, then the rest sent and killed at once
+                acked |= {s for s, _ in acks_for(a, 8 - len(acked))}
+        acked |= {s for s, _ in a.recv_acks(0)}
+        p.send_signal(signal.SIGKILL)  # with segments still in flight
+        p.wait(10)
+        a.close()
+    finally:
+        p.kill()
+    assert acked, "some segments were acked before the kill"
+
+    p = _start_replay(tmp_path, port, "--samples-per-insert", "0")  # config.json from the first
+    try:
+        a = ReplayClient(f"tcp://127.0.0.1:{port}", "actor", h, "r")
+        for seg in segs:  # the actor's window resends everything
+            a.send_segment(seg)
+        acks = dict(acks_for(a, n, timeout_s=30))
+        assert sorted(acks) == list(range(n))
+        assert all(acks[s] for s in acked), "an acked segment was lost in the kill"
+        a.close()
+        p.send_signal(signal.SIGTERM)
+        assert p.wait(30) == 0
+    finally:
+        p.kill()
+    seqs = [s for _, s in log_seqs(tmp_path, spec)]
+    assert sorted(seqs) == list(range(n)), "every segment stored exactly once"
+
+
+def test_malformed_inputs_refused_counted_and_server_goes_on(tmp_path, cfg, spec):
+    h = cfg.config_hash()
+    ctx = zmq.Context.instance()
+    with serving(make_server(cfg, spec, tmp_path)) as srv:
+        raw = ctx.socket(zmq.DEALER)
+        raw.setsockopt(zmq.LINGER, 0)
+        raw.connect(srv.address)
+
+        def ask(frames) -> wire.Message:
+            raw.send_multipart(frames)
+            assert raw.poll(10_000), "no reply"
+            return wire.decode(raw.recv_multipart())
+
+        good = wire.segment_to_frames(make_segment(spec, "raw", 0), h)
+        good = [bytes(f) for f in good]
+        header = msgpack.unpackb(good[0])
+        # without HELLO: refused as unknown_peer
+        reply = ask(good)
+        assert reply.kind is wire.Kind.ERROR and reply.meta["code"] == "unknown_peer"
+        assert ask(wire.hello_frames("actor", "raw", h)).kind is wire.Kind.HELLO_OK
+
+        nan_rewards = np.full(ROWS, np.nan, np.float32).tobytes()
+        small = wire.segment_to_frames(make_segment(spec, "raw", 0, obs_shape=(16, 16, 3)), h)
+        rows_big = srv.limits.max_frame_bytes // (32 * 32 * 3) + 8
+        big = wire.segment_to_frames(make_segment(spec, "raw", 0, rows=rows_big), h)
+        cases = {
+            "bad_header": [os.urandom(64)],
+            "bad_shape": [*good[:-1], good[-1][:-3]],  # a truncated frame
+            "frame_count": good[:-1],
+            "bad_version": [msgpack.packb({**header, "v": 99}), *good[1:]],
+            "bad_kind": [msgpack.packb({**header, "k": 99}), *good[1:]],
+            "unexpected_kind": wire.sample_frames(4, config_hash=h),  # an actor asks for a batch
+            "not_finite": [*good[:3], nan_rewards, *good[4:]],
+            "config_mismatch": wire.segment_to_frames(make_segment(spec, "raw", 0), "feedfeed"),
+            "too_large": big,
+        }
+        for code, frames in cases.items():
+            reply = ask(frames)
+            assert reply.kind is wire.Kind.ERROR and reply.meta["code"] == code, (code, reply.meta)
+        reply = ask(small)  # obs of another env shape
+        assert reply.meta["code"] == "bad_shape" and "16" in reply.meta["text"]
+
+        # a frame over MAXMSGSIZE: libzmq drops that connection; the server carries on
+        huge = ctx.socket(zmq.DEALER)
+        huge.setsockopt(zmq.LINGER, 0)
+        huge.connect(srv.address)
+        huge.send_multipart([b"x", bytes(srv.max_msg_size + 1024)])
+
+        reply = ask(good)  # a valid segment afterwards is still accepted
+        assert reply.kind is wire.Kind.ACK and reply.meta["acked"] == [0]
+        st = ReplayClient(srv.address, "monitor", h).stats()
+        for code in cases:
+            assert st[f"replay/rejected/{code}"] >= 1, code
+        assert st["replay/rejected/bad_shape"] == 2 and st["replay/rejected/unknown_peer"] == 1
+        assert st["replay/rejected/total"] == len(cases) + 2
+        assert st["replay/segments_stored"] == 1 and st["replay/transitions"] == ROWS
+        huge.close()
+        raw.close()
+
+
+def test_nan_in_state_obs_refused(tmp_path):
+    cfg = apply_overrides(load_config("smoke"), {"env.obs_mode": "state"})
+    spec = make_spec(cfg.env)
+    h = cfg.config_hash()
+    with serving(make_server(cfg, spec, tmp_path)) as srv:
+        a = ReplayClient(srv.address, "actor", h, "s")
+        seg = make_segment(spec, "s", 0)
+        frames = [bytes(f) for f in wire.segment_to_frames(seg, h)]
+        obs = seg.obs.copy()
+        obs[3, 1] = np.nan
+        a.sock.send_multipart([frames[0], obs.tobytes(), *frames[2:]])
+        a.send_segment(seg)
+        assert acks_for(a, 1) == [(0, False)]
+        assert a.refused and a.refused[0][1] == "not_finite"
+        assert a.stats()["replay/rejected/not_finite"] == 1
+        a.close()
+
+
+def test_priorities_steer_sampling_and_stale_rows_are_skipped(tmp_path, cfg, spec):
+    h = cfg.config_hash()
+    with serving(make_server(cfg, spec, tmp_path, prioritized=True)) as srv:
+        a = ReplayClient(srv.address, "actor", h, "r")
+        learner = ReplayClient(srv.address, "learner", h)
+        for i in range(2):
+            a.send_segment(make_segment(spec, "r", i))
+        acks_for(a, 2)
+        batch = learner.sample(32)
+        rows = np.arange(40, dtype=np.int64)
+        pri = np.zeros(40, np.float32)
+        pri[7] = 5.0
+        learner.update_priorities(rows, pri)
+        batch = learner.sample(32)
+        assert set(batch.indices.tolist()) == {7}
+        # as if sampled when only row 0 was written: rows 1.. were (over)written since, skipped
+        learner.update_priorities(rows, np.ones(40, np.float32), sampled_at=1)
+        batch = learner.sample(32)
+        assert set(batch.indices.tolist()) <= {0, 7}
+        st = learner.stats()
+        assert st["replay/priorities_updated"] == 41 and st["replay/priorities_stale"] == 39
+        a.close()
+        learner.close()
+
+
+def test_stats_heartbeat_and_csv(tmp_path, cfg, spec):
+    h = cfg.config_hash()
+    with serving(make_server(cfg, spec, tmp_path, stats_every_s=0.05)) as srv:
+        a = ReplayClient(srv.address, "actor", h, "r")
+        a.send_segment(make_segment(spec, "r", 0))
+        acks_for(a, 1)
+        a.sock.send_multipart(wire.encode(wire.Kind.HEARTBEAT, config_hash=h))
+        assert a.sock.poll(10_000)
+        assert wire.decode(a.sock.recv_multipart()).kind is wire.Kind.HEARTBEAT
+        st = a.stats()
+        for key in ("replay/transitions", "replay/rows", "replay/segments_received",
+                    "replay/segments_stored", "replay/segments_duplicate", "replay/inserts_per_s",
+                    "replay/samples_per_s", "replay/insert_wait_frac", "replay/sample_wait_frac",
+                    "replay/uptime_s", "replay/rejected/total", "replay/rejected/bad_header"):
+            assert key in st, key
+        assert st["replay/segments_received"] == 1 and st["replay/transitions"] == ROWS
+        time.sleep(0.2)
+        a.close()
+    rows = (tmp_path / "replay_stats.csv").read_text().splitlines()
+    assert len(rows) >= 2 and "replay/insert_wait_frac" in rows[0]
+
+
+def test_limiter_window_too_small_for_a_segment_does_not_deadlock(tmp_path, cfg, spec):
+    h = cfg.config_hash()
+    # 4 samples per insert with a slack of 10: a segment of 20 (80 samples) never fits the window
+    srv = make_server(cfg, spec, tmp_path, samples_per_insert=4, min_size_to_sample=10,
+                      error_buffer=10)
+    with serving(srv):
+        learner = ReplayClient(srv.address, "learner", h)
+        actor = ReplayClient(srv.address, "actor", h, "r")
+        for i in range(3):
+            actor.send_segment(make_segment(spec, "r", i))
+        acked: list[tuple[int, bool]] = []
+        for _ in range(200):
+            acked += actor.recv_acks(0)
+            if len(acked) == 3:
+                break
+            learner.sample(8, timeout_ms=200)
+        assert sorted(acked) == [(0, False), (1, False), (2, False)]
+        assert learner.stats()["replay/limiter_overrides"] >= 1
+        learner.close()
+        actor.close()
+
+
+def test_client_says_hello_again_after_a_server_restart(tmp_path, cfg, spec):
+    h = cfg.config_hash()
+    srv = make_server(cfg, spec, tmp_path)
+    with serving(srv):
+        a = ReplayClient(srv.address, "actor", h, "r")
+        a.send_segment(make_segment(spec, "r", 0))
+        assert acks_for(a, 1) == [(0, False)]
+    for _ in range(50):  # the port may take a moment to be free again
+        try:
+            srv2 = ReplayServer(cfg, spec, srv.address, tmp_path, samples_per_insert=0,
+                                min_size_to_sample=1, log=lambda s: None)
+            break
+        except zmq.ZMQError:
+            time.sleep(0.1)
+    with serving(srv2):
+        a.send_segment(make_segment(spec, "r", 1))  # reaches a server that does not know us
+        got: list[tuple[int, bool]] = []
+        for _ in range(100):
+            got += a.recv_acks(100)
+            if got:
+                break
+            if any(code == "unknown_peer" for code, _ in a.errors):
+                a.errors.clear()
+                a.send_segment(make_segment(spec, "r", 1))  # what the actor's window does
+        assert got == [(1, False)]
+        a.send_segment(make_segment(spec, "r", 0))
+        assert acks_for(a, 1) == [(0, True)]
+        a.close()

@@ -1,0 +1,257 @@
+"""learner.checkpoint (round trip, torn files, retention) and the inline trainer end to end through
+the real CLI on the smoke preset, plus the CLI's refusals of bad configs before any run starts.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from launch.cli import main as cli_main
+from launch.inline import InlineTrainer
+from learner.checkpoint import (
+    learner_payload,
+    list_checkpoints,
+    load_checkpoint,
+    load_latest,
+    restore_learner,
+    save_checkpoint,
+)
+from learner.trainer import Learner
+from shared.config import config_from_dict, load_config, preset
+from shared.envs import make_spec
+from shared.metrics import read_metrics
+from shared.types import Batch
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def state_setup():
+    cfg = preset("smoke")
+    cfg = replace(cfg, env=replace(cfg.env, obs_mode="state"))
+    return cfg, make_spec(cfg.env)
+
+
+def _batch(spec, cfg, seed: int = 0) -> Batch:
+    """A synthetic batch with every target present (state observations)."""
+    rng = np.random.default_rng(seed)
+    B, K, A = 8, cfg.train.unroll_steps, spec.num_actions
+    pol = rng.dirichlet(np.ones(A), size=(B, K + 1)).astype(np.float32)
+    ones = lambda *s: np.ones(s, np.float32)  # noqa: E731
+    return Batch(obs=rng.standard_normal((B, K + 1, *spec.stacked_shape)).astype(np.float32),
+                 obs_mask=ones(B, K + 1), actions=rng.integers(0, A, (B, K)),
+                 reward_target=rng.normal(size=(B, K)).astype(np.float32), reward_mask=ones(B, K),
+                 value_target=rng.normal(size=(B, K + 1)).astype(np.float32),
+                 value_mask=ones(B, K + 1), policy_target=pol, policy_mask=ones(B, K + 1),
+                 weights_version=np.zeros(B, np.int64), indices=np.arange(B))
+
+
+def _trained_learner(cfg, spec, updates: int = 3, seed: int = 0) -> Learner:
+    learner = Learner(replace(cfg, train=replace(cfg.train, seed=seed)), spec)
+    for i in range(updates):
+        learner.update(_batch(spec, cfg, seed=i))
+    learner.publish()
+    return learner
+
+
+def _assert_same_state(a: Learner, b: Learner) -> None:
+    sa, sb = a.model.state_dict(), b.model.state_dict()
+    assert sa.keys() == sb.keys()
+    for k in sa:
+        torch.testing.assert_close(sa[k], sb[k], rtol=0, atol=0, msg=k)
+    oa, ob = a.opt.state_dict(), b.opt.state_dict()
+    assert oa["param_groups"] == ob["param_groups"]
+    assert oa["state"].keys() == ob["state"].keys()
+    for p in oa["state"]:
+        for k, v in oa["state"][p].items():
+            torch.testing.assert_close(v, ob["state"][p][k], rtol=0, atol=0)
+    assert (a.step, a.weights_version) == (b.step, b.weights_version)
+
+
+# ----------------------------------------------------------------------------------------------
+# Checkpoints
+# ----------------------------------------------------------------------------------------------
+
+
+def test_checkpoint_round_trip_restores_weights_optimizer_and_counters(tmp_path, state_setup):
+    cfg, spec = state_setup
+    src = _trained_learner(cfg, spec, updates=3, seed=0)
+    path = save_checkpoint(tmp_path, src.step, learner_payload(src, {"env_steps": 123}))
+    assert path.name == "ckpt-000000003.pt" and path.parent == tmp_path / "checkpoints"
+    assert not list(path.parent.glob(".*.tmp"))  # the temporary file was renamed away
+
+    dst = Learner(replace(cfg, train=replace(cfg.train, seed=99)), spec)  # other weights
+    key = "prediction.out.weight"
+    assert not torch.equal(dst.model.state_dict()[key], src.model.state_dict()[key])
+    found = load_latest(tmp_path)
+    assert found is not None and found[0] == path
+    payload = found[1]
+    assert payload["config_hash"] == cfg.config_hash()
+    assert restore_learner(dst, payload) == {"env_steps": 123}
+    _assert_same_state(src, dst)
+    assert dst.step == 3 and dst.weights_version == 1
+    # resuming is exact: the next update gives the same weights in both
+    torch.manual_seed(5)
+    src.update(_batch(spec, cfg, seed=7))
+    torch.manual_seed(5)
+    dst.update(_batch(spec, cfg, seed=7))
+    _assert_same_state(src, dst)
+
+
+def test_torn_newest_checkpoint_is_skipped_for_the_previous(tmp_path, state_setup, capsys):
+    cfg, spec = state_setup
+    learner = _trained_learner(cfg, spec, updates=1)
+    save_checkpoint(tmp_path, 10, learner_payload(learner))
+    learner.update(_batch(spec, cfg, seed=3))
+    newest = save_checkpoint(tmp_path, 20, learner_payload(learner))
+    data = newest.read_bytes()
+    newest.write_bytes(data[: len(data) // 2])  # torn write
+    (newest.parent / ".ckpt-000000030.pt.tmp").write_bytes(data)  # a crash before the rename
+    found = load_latest(tmp_path)
+    assert found is not None
+    path, payload = found
+    assert path.name == "ckpt-000000010.pt" and payload["step"] == 1
+    assert "skipping unreadable" in capsys.readouterr().err
+    # garbage only: nothing readable
+    for p in list_checkpoints(tmp_path):
+        p.write_bytes(b"not a checkpoint")
+    assert load_latest(tmp_path) is None
+    assert load_latest(tmp_path / "elsewhere") is None
+
+
+def test_keep_deletes_oldest_checkpoints(tmp_path, state_setup):
+    cfg, spec = state_setup
+    learner = _trained_learner(cfg, spec, updates=1)
+    payload = learner_payload(learner)
+    for step in (5, 10, 15, 20, 25):
+        save_checkpoint(tmp_path, step, payload, keep=2)
+    assert [p.name for p in list_checkpoints(tmp_path)] == ["ckpt-000000020.pt",
+                                                           "ckpt-000000025.pt"]
+    save_checkpoint(tmp_path, 30, payload, keep=1)
+    assert [p.name for p in list_checkpoints(tmp_path)] == ["ckpt-000000030.pt"]
+    # foreign files in the directory are neither listed nor deleted
+    (tmp_path / "checkpoints" / "notes.txt").write_text("keep me")
+    save_checkpoint(tmp_path, 35, payload, keep=1)
+    assert (tmp_path / "checkpoints" / "notes.txt").exists()
+
+
+# ----------------------------------------------------------------------------------------------
+# The CLI
+# ----------------------------------------------------------------------------------------------
+
+
+def _cli(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    env = dict(os.environ, MUJOCO_GL="egl", LP_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    return subprocess.run([sys.executable, "-m", "launch.cli", *args], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def test_inline_smoke_run_end_to_end(tmp_path):
+    run = tmp_path / "run"
+    res = _cli("train", "--inline", "--preset", "smoke", "--run-dir", str(run))
+    assert res.returncode == 0, res.stderr[-3000:]
+
+    body = json.loads((run / "config.json").read_text())
+    cfg = load_config("smoke")
+    assert body["config_hash"] == cfg.config_hash()
+    assert config_from_dict(body["config"]) == cfg
+
+    rows = read_metrics(run / "metrics.csv")
+    steps = [int(r["learner/step"]) for r in rows if r["learner/step"]]
+    assert max(steps) == cfg.train.training_steps == 200
+    evals = [r for r in rows if r["phase"] == "eval"]
+    assert len(evals) >= 2 and all(r["eval/return_mean"] != "" for r in evals)
+    assert int(evals[-1]["learner/step"]) == 200
+    assert any(r["phase"] == "pretrain" for r in rows)
+
+    ckpts = list_checkpoints(run)
+    assert ckpts and ckpts[-1].name == "ckpt-000000200.pt"
+    assert len(ckpts) <= cfg.keep_checkpoints
+    payload = load_checkpoint(ckpts[-1])
+    assert payload["step"] == 200 and payload["config_hash"] == cfg.config_hash()
+    learner = Learner(cfg, make_spec(cfg.env))
+    restore_learner(learner, payload)
+    assert learner.step == 200
+
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["learner_step"] == 200
+    assert summary["env_steps"] <= cfg.max_env_steps
+    assert Path(summary["checkpoint"]) == ckpts[-1]
+    assert np.isfinite(summary["final_eval"]["eval/return_mean"])
+
+
+@pytest.mark.parametrize("args,needles", [
+    (["--set", "env.obs_mode=foo"], ["env.obs_mode", "foo"]),
+    (["--set", "env.env_id=Nope-v0"], ["env.env_id", "Nope-v0"]),
+    (["--preset", "humanoid", "--set", "env.action_mode=grid"], ["4^17", "max_joint_actions"]),
+])
+def test_bad_config_exits_2_naming_the_problem_before_any_run_dir(tmp_path, capsys, args,
+                                                                  needles):
+    # launch.cli.main is what `python -m launch.cli` exits with; called in-process to save the
+    # interpreter start-up per case (the end-to-end test above runs the real subprocess).
+    run = tmp_path / "run"
+    if "--preset" not in args:
+        args = ["--preset", "smoke", *args]
+    rc = cli_main(["train", "--inline", *args, "--run-dir", str(run)])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    for needle in needles:
+        assert needle in err, (needle, err)
+    assert not run.exists()
+
+
+# ----------------------------------------------------------------------------------------------
+# Inline trainer in-process (state observations, a few dozen updates)
+# ----------------------------------------------------------------------------------------------
+
+
+def _tiny_inline_cfg(training_steps: int):
+    cfg = preset("smoke")
+    return replace(cfg, env=replace(cfg.env, obs_mode="state"),
+                   train=replace(cfg.train, training_steps=training_steps, bootstrap_samples=16,
+                                 pretrain_steps=2),
+                   eval=replace(cfg.eval, every_updates=1000), max_env_steps=10 * training_steps,
+                   checkpoint_every_updates=1000)
+
+
+def test_inline_resume_from_checkpoint_continues_training(tmp_path):
+    first = InlineTrainer(_tiny_inline_cfg(20), tmp_path, log=lambda s: None).train()
+    assert first["learner_step"] == 20
+    # a second run in the same directory resumes from the checkpoint at step 20; the replay is
+    # not part of a checkpoint, so it starts empty and must refill before updates resume
+    logs: list[str] = []
+    resumed = InlineTrainer(_tiny_inline_cfg(35), tmp_path, log=logs.append)
+    assert resumed.learner.step == 20
+    assert any("resumed" in line for line in logs)
+    summary = resumed.train()
+    assert summary["learner_step"] == 35
+    assert list_checkpoints(tmp_path)[-1].name == "ckpt-000000035.pt"
+
+
+def test_inline_policy_lag_is_never_negative(tmp_path):
+    # learner/policy_lag: how many weight versions behind the learner the sampled rows were
+    # played; rows cannot be played with weights newer than the learner's.
+    trainer = InlineTrainer(_tiny_inline_cfg(30), tmp_path, log=lambda s: None)
+    update = trainer.learner.update
+    seen: list[tuple[float, int]] = []
+
+    def recording_update(batch, pretrain=False):
+        m = update(batch, pretrain)
+        seen.append((m["learner/policy_lag"], int(batch.weights_version.max())))
+        return m
+
+    trainer.learner.update = recording_update
+    trainer.train()
+    assert len(seen) == 30
+    assert max(v for _, v in seen) > 0  # searched rows were sampled, not only random ones
+    negative = [(lag, v) for lag, v in seen if lag < 0]
+    assert not negative, f"(policy_lag, newest row version) pairs: {negative[:5]}"

@@ -1,0 +1,372 @@
+"""actor.mcts: open-loop batched search on toy models whose answers are known, checked against the
+plain one-tree twin (actor.mcts_reference.search_one) and on the real LucidModel.
+
+Toy models speak the SearchModel protocol with torch ops in float64, so the batched and the
+reference search must agree to rounding; the real model is float32 (1e-5).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from actor.mcts import BatchedMCTS, SearchResult, select_action
+from actor.mcts_reference import search_one
+from shared.config import EnvConfig, ModelConfig, SearchConfig
+from shared.envs import make_spec
+from shared.models import build_model
+
+GAMMA = 0.97
+
+
+def _cfg(simulations: int, max_depth: int = 50, **kw) -> SearchConfig:
+    return SearchConfig(simulations=simulations, max_depth=max_depth, **kw)
+
+
+def _roots(T: int, A: int, S: int = 1) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
+    """T root states at depth 0, uniform priors, value 0."""
+    return (torch.zeros(T, S, dtype=torch.float64), np.zeros((T, A)), np.zeros(T))
+
+
+def _rngs(seeds) -> list[np.random.Generator]:
+    return [np.random.default_rng(s) for s in seeds]
+
+
+def _depths(res: SearchResult, t: int) -> np.ndarray:
+    """Depth of every node of tree t, from node_parent."""
+    n = int(res.num_nodes[t])
+    depth = np.zeros(n, dtype=np.int64)
+    for i in range(1, n):
+        p = int(res.node_parent[t, i])
+        assert 0 <= p < i, "a node's parent is created before it"
+        depth[i] = depth[p] + 1
+    return depth
+
+
+# ----------------------------------------------------------------------------------------------
+# Toy models
+# ----------------------------------------------------------------------------------------------
+
+
+class OneStepBest:
+    """State = [depth]. Reward 1 for `best` at the root, 0 everywhere else; values 0."""
+
+    noise_dim = 1
+
+    def __init__(self, num_actions: int, best: int) -> None:
+        self.A, self.best = num_actions, best
+
+    def dynamics_inference(self, state, action, noise):
+        at_root = state[:, 0] == 0
+        reward = (at_root & (action == self.best)).to(torch.float64)
+        return state + 1, reward
+
+    def prediction_inference(self, state):
+        B = state.shape[0]
+        return torch.zeros(B, self.A, dtype=torch.float64), torch.zeros(B, dtype=torch.float64)
+
+
+class TwoStepBest:
+    """State = [depth, first action]. At the root `trap` pays 0.3 at once; `best` pays nothing
+    at once but 1 on the next step (whatever follows), so its return is gamma * 1 > 0.3.
+    A one-step-greedy search picks `trap`; only looking ahead finds `best`."""
+
+    noise_dim = 1
+
+    def __init__(self, num_actions: int, trap: int, best: int) -> None:
+        self.A, self.trap, self.best = num_actions, trap, best
+
+    def dynamics_inference(self, state, action, noise):
+        depth, first = state[:, 0], state[:, 1]
+        a = action.to(torch.float64)
+        zero = torch.zeros_like(depth)
+        reward = torch.where((depth == 0) & (action == self.trap), zero + 0.3, zero)
+        reward = reward + torch.where((depth == 1) & (first == self.best), zero + 1.0, zero)
+        first = torch.where(depth == 0, a, first)
+        return torch.stack([depth + 1, first], -1), reward
+
+    def prediction_inference(self, state):
+        B = state.shape[0]
+        return torch.zeros(B, self.A, dtype=torch.float64), torch.zeros(B, dtype=torch.float64)
+
+
+class NoisyBandit:
+    """State = [depth]. At the root, action a pays mean[a] + sd * noise[:, 1] (column 1 of the
+    search's noise is a standard normal); deeper rewards and all values are 0. The expected Q of
+    root action a is mean[a]. Logs every sampled root reward per action."""
+
+    noise_dim = 2
+
+    def __init__(self, means, sd: float) -> None:
+        self.means = torch.as_tensor(means, dtype=torch.float64)
+        self.sd = sd
+        self.A = len(means)
+        self.root_rewards: dict[int, list[float]] = {a: [] for a in range(self.A)}
+
+    def dynamics_inference(self, state, action, noise):
+        at_root = state[:, 0] == 0
+        eps = noise[:, 1].to(torch.float64)
+        reward = torch.where(at_root, self.means[action] + self.sd * eps, torch.zeros_like(eps))
+        for i in torch.nonzero(at_root).flatten().tolist():
+            self.root_rewards[int(action[i])].append(float(reward[i]))
+        return state + 1, reward
+
+    def prediction_inference(self, state):
+        B = state.shape[0]
+        return torch.zeros(B, self.A, dtype=torch.float64), torch.zeros(B, dtype=torch.float64)
+
+
+class RandomNetToy:
+    """A small random float64 network with stochastic, action-dependent dynamics, non-uniform
+    priors and values: trees of uneven depth, so the batched search's per-level subsetting and
+    its use of every noise column are exercised."""
+
+    def __init__(self, num_actions: int, S: int = 4, noise_dim: int = 3, seed: int = 0) -> None:
+        g = torch.Generator().manual_seed(seed)
+        r = lambda *s: torch.randn(*s, generator=g, dtype=torch.float64)  # noqa: E731
+        self.A, self.noise_dim = num_actions, noise_dim
+        self.W = r(num_actions, S, S) * 0.8
+        self.b = r(num_actions, S)
+        self.N = r(noise_dim, S) * 0.5
+        self.wr = r(S)
+        self.P = r(S, num_actions)
+        self.wv = r(S)
+
+    def dynamics_inference(self, state, action, noise):
+        nz = noise.to(torch.float64)
+        nxt = torch.tanh(torch.einsum("bij,bj->bi", self.W[action], state) + self.b[action]
+                         + nz @ self.N)
+        reward = torch.sin(nxt @ self.wr) + (nz[:, 0] > 0.5).to(torch.float64) * 0.1
+        return nxt, reward
+
+    def prediction_inference(self, state):
+        return state @ self.P, torch.tanh(state @ self.wv)
+
+
+# ----------------------------------------------------------------------------------------------
+# Known best actions
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("A", [2, 3, 5, 9])
+def test_one_step_best_action_gets_most_visits(A):
+    best = A - 1 if A < 3 else 2
+    T = 3
+    model = OneStepBest(A, best)
+    res = BatchedMCTS(_cfg(50), A, GAMMA).run(model, *_roots(T, A), _rngs(range(T)), add_noise=False)
+    assert (res.visits.argmax(-1) == best).all(), res.visits
+    np.testing.assert_allclose(res.q[:, best], 1.0)
+    # every other root child that was tried is worth nothing
+    others = np.delete(res.q, best, axis=1)
+    assert np.all(np.isnan(others) | (others == 0.0))
+
+
+@pytest.mark.parametrize("add_noise", [False, True])
+def test_one_step_best_action_survives_root_noise(add_noise):
+    A, best = 4, 2
+    res = BatchedMCTS(_cfg(100), A, GAMMA).run(OneStepBest(A, best), *_roots(4, A),
+                                               _rngs([10, 11, 12, 13]), add_noise=add_noise)
+    assert (res.visits.argmax(-1) == best).all(), res.visits
+
+
+# pUCT with min-max normalised Q rates the trap's 0.3 as the best seen (1 after normalisation)
+# until the prior term has grown enough to revisit `best`: more actions need more simulations.
+@pytest.mark.parametrize("A,simulations", [(3, 100), (4, 150), (6, 200)])
+def test_two_step_best_action_needs_lookahead(A, simulations):
+    trap, best = 0, A - 1
+    model = TwoStepBest(A, trap, best)
+    res = BatchedMCTS(_cfg(simulations), A, GAMMA).run(model, *_roots(2, A, S=2), _rngs([0, 1]),
+                                              add_noise=False)
+    assert (res.visits.argmax(-1) == best).all(), res.visits
+    # Q of the best first move converges on its discounted delayed payoff; the trap on 0.3
+    assert np.all(res.q[:, best] > 0.3)
+    np.testing.assert_allclose(res.q[:, trap], 0.3)
+    # the one-simulation-deep view (first expansion of each root child) would prefer the trap:
+    # the search only gets it right because it went to depth 2 under `best`
+    depths = _depths(res, 0)
+    best_child = int(np.flatnonzero((res.node_parent[0] == 0) & (res.node_action[0] == best))[0])
+    assert np.any(res.node_parent[0, : res.num_nodes[0]] == best_child)
+    assert depths.max() >= 2
+
+
+# ----------------------------------------------------------------------------------------------
+# Open loop on a stochastic model
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_open_loop_q_converges_to_expected_reward(seed):
+    means, sd = [0.2, 0.5, 0.8], 0.5
+    model = NoisyBandit(means, sd)
+    A = len(means)
+    res = BatchedMCTS(_cfg(400), A, GAMMA).run(model, *_roots(1, A), _rngs([seed]),
+                                               add_noise=False)
+    visits, q = res.visits[0], res.q[0]
+    assert visits.sum() == 400
+    for a in range(A):
+        n = visits[a]
+        assert n >= 5, f"action {a} barely explored: {visits}"
+        assert abs(q[a] - means[a]) < 3 * sd / np.sqrt(n), (a, q[a], means[a], n)
+    # the best expected action wins the visits
+    assert visits.argmax() == int(np.argmax(means))
+
+
+def test_open_loop_resamples_noise_every_simulation():
+    means, sd = [0.2, 0.5, 0.8], 0.5
+    model = NoisyBandit(means, sd)
+    A = len(means)
+    res = BatchedMCTS(_cfg(200), A, GAMMA).run(model, *_roots(1, A), _rngs([3]), add_noise=False)
+    for a in range(A):
+        samples = np.array(model.root_rewards[a])
+        # one dynamics call on the root edge per simulation through it: nothing cached
+        assert len(samples) == res.visits[0, a]
+        assert len(np.unique(samples)) == len(samples), "noise was reused across simulations"
+        # Q is the average of all the samples, not the first one (closed loop would keep it)
+        np.testing.assert_allclose(res.q[0, a], samples.mean(), atol=1e-9)
+        if len(samples) >= 2:
+            assert abs(res.q[0, a] - samples[0]) > 1e-6
+
+
+# ----------------------------------------------------------------------------------------------
+# Batched == reference
+# ----------------------------------------------------------------------------------------------
+
+
+def _compare_with_reference(model, root_state, root_logits, root_value, cfg, seeds, add_noise,
+                            atol):
+    A = root_logits.shape[-1]
+    res = BatchedMCTS(cfg, A, GAMMA).run(model, root_state, root_logits, root_value,
+                                         _rngs(seeds), add_noise)
+    for t, s in enumerate(seeds):
+        visits, value, root = search_one(model, root_state[t:t + 1], root_logits[t],
+                                         float(root_value[t]), cfg, GAMMA,
+                                         np.random.default_rng(s), add_noise)
+        np.testing.assert_array_equal(res.visits[t], visits, err_msg=f"tree {t}")
+        np.testing.assert_allclose(res.root_value[t], value, rtol=0, atol=atol)
+        np.testing.assert_allclose(res.root_prior[t], root.child_priors, rtol=0, atol=1e-12)
+        for a, child in root.children.items():
+            np.testing.assert_allclose(res.q[t, a], child.q(GAMMA), rtol=0, atol=atol)
+        assert int(res.num_nodes[t]) == _count_nodes(root)
+    return res
+
+
+def _count_nodes(node) -> int:
+    return 1 + sum(_count_nodes(c) for c in node.children.values())
+
+
+@pytest.mark.parametrize("add_noise", [False, True])
+@pytest.mark.parametrize("max_depth", [50, 3])
+def test_batched_equals_reference_on_toy_model(add_noise, max_depth):
+    A, S, T = 5, 4, 6
+    model = RandomNetToy(A, S)
+    g = torch.Generator().manual_seed(1)
+    root_state = torch.randn(T, S, generator=g, dtype=torch.float64)
+    root_logits, root_value = model.prediction_inference(root_state)
+    cfg = _cfg(40, max_depth=max_depth)
+    res = _compare_with_reference(model, root_state, root_logits.numpy(), root_value.numpy(),
+                                  cfg, seeds=[100 + t for t in range(T)], add_noise=add_noise,
+                                  atol=1e-9)
+    # the trees differ from each other (the check is not comparing T copies of one tree)
+    assert len({tuple(v) for v in res.visits}) > 1
+
+
+@pytest.mark.parametrize("add_noise", [False, True])
+@pytest.mark.parametrize("A,simulations,uniform", [(30, 8, False), (30, 8, True), (12, 3, True)])
+def test_batched_equals_reference_with_more_actions_than_simulations(A, simulations, uniform,
+                                                                     add_noise):
+    # The batched search keeps only the simulations + 1 highest-prior children of each node as
+    # candidates; the reference scores all A. Uniform priors make every candidate a tie.
+    model = RandomNetToy(A, S=3, seed=2)
+    T = 4
+    root_state = torch.randn(T, 3, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    logits, value = model.prediction_inference(root_state)
+    logits = np.zeros((T, A)) if uniform else logits.numpy()
+    _compare_with_reference(model, root_state, logits, value.numpy(), _cfg(simulations),
+                            seeds=[20 + t for t in range(T)], add_noise=add_noise, atol=1e-9)
+
+
+def _real_model(kind: str):
+    spec = make_spec(EnvConfig(env_id="InvertedPendulum-v5", obs_mode="state", bins=5))
+    torch.manual_seed(0)
+    mcfg = ModelConfig(kind=kind, latent_dim=6, state_hidden=16, rnn_hidden=12, mixtures=3,
+                       head_hidden=16, action_embed=4)
+    model = build_model(spec, mcfg, value_scale=2.0).eval()
+    return spec, model
+
+
+@pytest.mark.parametrize("kind", ["lucid", "muzero"])
+@pytest.mark.parametrize("add_noise", [False, True])
+def test_batched_equals_reference_on_real_model(kind, add_noise):
+    spec, model = _real_model(kind)
+    T = 4
+    obs = torch.as_tensor(np.random.default_rng(5).standard_normal((T, *spec.stacked_shape)),
+                          dtype=torch.float32)
+    state, logits, value = model.initial_inference(obs)
+    cfg = _cfg(25, max_depth=6)
+    _compare_with_reference(model, state, logits.numpy(), value.numpy(), cfg,
+                            seeds=[7 * t + 1 for t in range(T)], add_noise=add_noise, atol=1e-5)
+
+
+# ----------------------------------------------------------------------------------------------
+# Tree invariants and action selection
+# ----------------------------------------------------------------------------------------------
+
+
+class AlwaysPays:
+    """Every step pays 1 and values are 0: the search keeps going deeper down the tree."""
+
+    noise_dim = 1
+
+    def __init__(self, num_actions: int) -> None:
+        self.A = num_actions
+
+    def dynamics_inference(self, state, action, noise):
+        return state + 1, torch.ones(state.shape[0], dtype=torch.float64)
+
+    def prediction_inference(self, state):
+        B = state.shape[0]
+        return torch.zeros(B, self.A, dtype=torch.float64), torch.zeros(B, dtype=torch.float64)
+
+
+@pytest.mark.parametrize("max_depth", [1, 2, 4])
+def test_max_depth_and_tree_size(max_depth):
+    A, T, sims = 2, 3, 60
+    res = BatchedMCTS(_cfg(sims, max_depth=max_depth), A, GAMMA).run(
+        AlwaysPays(A), *_roots(T, A), _rngs(range(T)), add_noise=True)
+    for t in range(T):
+        depths = _depths(res, t)
+        assert depths.max() == max_depth  # reached, never passed
+        assert int(res.num_nodes[t]) <= sims + 1
+        assert res.visits[t].sum() == sims
+        assert int(res.node_visits[t, 0]) == sims
+    # with max_depth 1 the tree is the root and its A children, however many simulations run
+    if max_depth == 1:
+        assert (res.num_nodes == A + 1).all()
+
+
+def test_policy_is_visit_distribution():
+    A = 4
+    res = BatchedMCTS(_cfg(30), A, GAMMA).run(RandomNetToy(A, 1), torch.zeros(2, 1, dtype=torch.float64),
+                                              np.zeros((2, A)), np.zeros(2), _rngs([0, 1]), True)
+    pi = res.policy()
+    np.testing.assert_allclose(pi.sum(-1), 1.0)
+    np.testing.assert_allclose(pi * 30, res.visits)
+
+
+def test_select_action_temperature_zero_is_argmax_first_on_ties():
+    rng = np.random.default_rng(0)
+    assert select_action(np.array([1.0, 5.0, 3.0, 5.0]), 0.0, rng) == 1
+    assert select_action(np.array([0.0, 0.0, 7.0]), 0.0, rng) == 2
+
+
+@pytest.mark.parametrize("temperature", [0.05, 0.9, 1.0, 3.0, 100.0])
+def test_select_action_never_picks_unvisited(temperature):
+    rng = np.random.default_rng(1)
+    visits = np.array([0.0, 3.0, 0.0, 1.0, 0.0])
+    picks = np.array([select_action(visits, temperature, rng) for _ in range(2000)])
+    assert set(np.unique(picks)) <= {1, 3}
+    if temperature >= 1.0:
+        assert set(np.unique(picks)) == {1, 3}  # both visited actions do get picked
+    if temperature == 1.0:  # proportional to visits: 3/4 and 1/4
+        assert abs(np.mean(picks == 1) - 0.75) < 0.04

@@ -1,0 +1,264 @@
+"""shared.models and learner.losses: the MDN against torch.distributions, the VAE's KL and
+reconstruction, and the full loss on real replay batches (smoke preset, real MuJoCo frames).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+from torch import distributions as td
+
+from actor.self_play import SelfPlay
+from learner.losses import TorchBatch, compute_losses, newest_frame
+from learner.trainer import Learner
+from replay.buffer import ReplayBuffer
+from shared.config import RunConfig, preset
+from shared.envs import make_spec
+from shared.models import MixtureOut, build_model
+from shared.types import Batch
+
+# ----------------------------------------------------------------------------------------------
+# MDN
+# ----------------------------------------------------------------------------------------------
+
+
+def _random_mixture(B: int, K: int, L: int, seed: int) -> MixtureOut:
+    g = torch.Generator().manual_seed(seed)
+    return MixtureOut(logit_pi=torch.randn(B, K, generator=g) * 2,
+                      mu=torch.randn(B, K, L, generator=g) * 3,
+                      log_std=torch.randn(B, K, L, generator=g) * 0.7)
+
+
+@pytest.mark.parametrize("B,K,L", [(1, 1, 1), (7, 3, 4), (16, 5, 8)])
+def test_mixture_log_prob_equals_torch_distributions(B, K, L):
+    mix = _random_mixture(B, K, L, seed=K * 10 + L)
+    target = torch.randn(B, L, generator=torch.Generator().manual_seed(1)) * 3
+    ref = td.MixtureSameFamily(td.Categorical(logits=mix.logit_pi),
+                               td.Independent(td.Normal(mix.mu, mix.log_std.exp()), 1))
+    torch.testing.assert_close(mix.log_prob(target), ref.log_prob(target), rtol=1e-5, atol=1e-5)
+
+
+def test_mixture_sample_uses_uniform_column_for_component_and_normals_for_offset():
+    B, K, L = 64, 4, 3
+    mix = _random_mixture(B, K, L, seed=3)
+    g = torch.Generator().manual_seed(4)
+    noise = torch.cat([torch.rand(B, 1, generator=g), torch.randn(B, L, generator=g)], -1)
+    z = mix.sample(noise)
+    cdf = torch.softmax(mix.logit_pi, -1).cumsum(-1).numpy()
+    for b in range(B):
+        k = min(int(np.searchsorted(cdf[b], float(noise[b, 0]), side="left")), K - 1)
+        want = mix.mu[b, k] + mix.log_std[b, k].exp() * noise[b, 1:]
+        torch.testing.assert_close(z[b], want)
+
+
+def test_mixture_sample_component_frequencies_follow_weights_and_grads_flow():
+    K, L, N = 3, 2, 20_000
+    logit = torch.tensor([[0.0, 1.0, -1.0]])
+    mu = torch.tensor([[[-10.0, 0.0], [0.0, 0.0], [10.0, 0.0]]], requires_grad=True)
+    log_std = torch.full((1, K, L), -3.0, requires_grad=True)
+    mix = MixtureOut(logit.expand(N, K), mu.expand(N, K, L), log_std.expand(N, K, L))
+    g = torch.Generator().manual_seed(0)
+    noise = torch.cat([torch.rand(N, 1, generator=g), torch.randn(N, L, generator=g)], -1)
+    z = mix.sample(noise)
+    comp = torch.round(z[:, 0] / 10).long() + 1  # component means are -10, 0, 10 apart
+    freq = torch.bincount(comp, minlength=K).float() / N
+    torch.testing.assert_close(freq, torch.softmax(logit[0], -1), atol=0.015, rtol=0)
+    z.sum().backward()  # reparametrised: gradients reach mu and sigma
+    assert mu.grad is not None and mu.grad.abs().sum() > 0
+    assert log_std.grad is not None and log_std.grad.abs().sum() > 0
+
+
+def test_mixture_mean_is_weighted_component_mean():
+    mix = _random_mixture(5, 3, 2, seed=9)
+    w = torch.softmax(mix.logit_pi, -1)
+    torch.testing.assert_close(mix.mean(), torch.einsum("bk,bkl->bl", w, mix.mu))
+
+
+# ----------------------------------------------------------------------------------------------
+# Real batches from self-play
+# ----------------------------------------------------------------------------------------------
+
+
+def _fill_replay(cfg: RunConfig, random_moves: int, search_moves: int, seed: int = 0):
+    """Random play (the bootstrap phase) then a few searched moves with an untrained model, so
+    the batch has value and policy targets too."""
+    spec = make_spec(cfg.env)
+    buf = ReplayBuffer(cfg.train.replay_capacity, spec.frame_shape, spec.frame_dtype,
+                       spec.num_actions, policy_entries=cfg.search.simulations,
+                       frame_stack=spec.frame_stack)
+    for mode, moves, model in (("random", random_moves, None),
+                               ("train", search_moves, build_model(spec, cfg.model).eval())):
+        if moves == 0:
+            continue
+        sp = SelfPlay(cfg, spec, model, num_envs=cfg.actor.num_envs, seed=seed, mode=mode,
+                      actor_run_id=f"test-{mode}")
+        if model is not None:
+            sp.set_model(model, 1)
+        for _ in range(moves):
+            for seg in sp.play_move()[1]:
+                buf.add(seg)
+        for i in range(sp.num_envs):
+            if sp.rows[i].actions:
+                buf.add(sp._flush(i, ends=False, terminated=False))
+        sp.close()
+    return spec, buf
+
+
+@pytest.fixture(scope="module")
+def smoke_cfg() -> RunConfig:
+    return preset("smoke")
+
+
+@pytest.fixture(scope="module")
+def pixel_data(smoke_cfg):
+    spec, buf = _fill_replay(smoke_cfg, random_moves=60, search_moves=30)
+    batch = buf.sample(16, smoke_cfg.train.unroll_steps, smoke_cfg.train.td_steps,
+                       smoke_cfg.train.discount, np.random.default_rng(0))
+    return spec, buf, batch
+
+
+@pytest.fixture(scope="module")
+def state_cfg(smoke_cfg) -> RunConfig:
+    return replace(smoke_cfg, env=replace(smoke_cfg.env, obs_mode="state"))
+
+
+@pytest.fixture(scope="module")
+def state_data(state_cfg):
+    spec, buf = _fill_replay(state_cfg, random_moves=60, search_moves=30)
+    batch = buf.sample(16, state_cfg.train.unroll_steps, state_cfg.train.td_steps,
+                       state_cfg.train.discount, np.random.default_rng(0))
+    return spec, buf, batch
+
+
+def test_replay_batch_from_self_play_has_every_kind_of_target(pixel_data, smoke_cfg):
+    spec, buf, b = pixel_data
+    K = smoke_cfg.train.unroll_steps
+    assert b.obs.shape == (16, K + 1, *spec.stacked_shape) and b.obs.dtype == np.uint8
+    # random rows bring no value/policy targets; the searched rows do
+    rows = buf.sample(400, K, 3, 0.97, np.random.default_rng(1))
+    assert rows.value_mask.sum() > 0 and rows.policy_mask.sum() > 0
+    assert rows.reward_mask.sum() > 0 and (rows.obs_mask[:, 0] == 1).all()
+    pol = rows.policy_target[rows.policy_mask == 1]
+    np.testing.assert_allclose(pol.sum(-1), 1.0, atol=1e-5)
+
+
+def _model(cfg: RunConfig, spec, seed: int = 0):
+    torch.manual_seed(seed)
+    return build_model(spec, cfg.model, cfg.train.value_scale)
+
+
+@pytest.mark.parametrize("data", ["pixel_data", "state_data"])
+def test_kl_term_equals_torch_kl_to_standard_normal(data, request, smoke_cfg, state_cfg):
+    spec, _, b = request.getfixturevalue(data)
+    cfg = smoke_cfg if data == "pixel_data" else state_cfg
+    model = _model(cfg, spec)
+    tb = TorchBatch.from_batch(b)
+    terms = compute_losses(model, tb, cfg.train)
+    with torch.no_grad():
+        mu, logvar = model.representation.encode(tb.obs[:, 0])
+        std = (0.5 * logvar).exp()
+        want = td.kl_divergence(td.Normal(mu, std), td.Normal(0.0, 1.0)).sum(-1).mean()
+    torch.testing.assert_close(terms.kl.detach(), want, rtol=1e-5, atol=1e-6)
+    assert terms.kl > 0
+
+
+def test_reconstruction_shapes_and_range(pixel_data, state_data, smoke_cfg, state_cfg):
+    spec, _, b = pixel_data
+    model = _model(smoke_cfg, spec)
+    obs0 = torch.as_tensor(b.obs[:, 0])
+    with torch.no_grad():
+        mu, _ = model.representation.encode(obs0)
+        recon = model.representation.decode(mu)
+    target = newest_frame(model, obs0)
+    H, W, C = spec.frame_shape
+    assert recon.shape == target.shape == (b.size, C, H, W)
+    assert recon.min() >= 0 and recon.max() <= 1
+    # the target is the newest frame of the stack, i.e. the sampled row's own frame
+    own = torch.as_tensor(b.obs[:, 0, -3:]).float() / 255
+    np.testing.assert_array_equal(target.numpy(), own.numpy())
+    np.testing.assert_array_equal(
+        b.obs[:, 0, -3:], pixel_data[1].frames[b.indices].transpose(0, 3, 1, 2))
+
+    spec_s, buf_s, bs = state_data
+    model_s = _model(state_cfg, spec_s)
+    obs0 = torch.as_tensor(bs.obs[:, 0])
+    with torch.no_grad():
+        recon = model_s.representation.decode(model_s.representation.encode(obs0)[0])
+    assert recon.shape == obs0.shape == (bs.size, *spec_s.frame_shape)
+    np.testing.assert_array_equal(newest_frame(model_s, obs0).numpy(), buf_s.frames[bs.indices])
+
+
+def test_all_loss_terms_finite_and_named(pixel_data, smoke_cfg):
+    spec, _, b = pixel_data
+    terms = compute_losses(_model(smoke_cfg, spec), TorchBatch.from_batch(b), smoke_cfg.train)
+    m = terms.metrics()
+    assert set(m) == {f"learner/loss/{k}" for k in
+                      ("total", "latent_nll", "reward", "value", "policy", "recon", "kl",
+                       "consistency")}
+    assert all(math.isfinite(v) for v in m.values()), m
+    for name in ("latent_nll", "reward", "recon", "kl"):
+        assert getattr(terms, name) != 0, name
+
+
+def _terms(model, b: Batch, cfg, pretrain: bool, seed: int = 0):
+    torch.manual_seed(seed)  # the same reparametrisation and MDN noise for both calls
+    return compute_losses(model, TorchBatch.from_batch(b), cfg.train, pretrain=pretrain)
+
+
+def _rich_batch(buf: ReplayBuffer, cfg: RunConfig, size: int = 16) -> Batch:
+    """A batch whose every sample has a value target at step 0 (searched rows only)."""
+    rows = np.flatnonzero((buf.action >= 0) & np.isfinite(buf.root_value))
+    rows = rows[np.random.default_rng(0).integers(0, rows.size, size)]
+    t = cfg.train
+    return buf.sample(size, t.unroll_steps, t.td_steps, t.discount, np.random.default_rng(0),
+                      rows=rows)
+
+
+def test_pretrain_excludes_value_and_policy(pixel_data, smoke_cfg):
+    spec, buf, _ = pixel_data
+    b = _rich_batch(buf, smoke_cfg)
+    model = _model(smoke_cfg, spec)
+    full = _terms(model, b, smoke_cfg, pretrain=False)
+    pre = _terms(model, b, smoke_cfg, pretrain=True)
+    assert full.value > 0 and full.policy > 0
+    t = smoke_cfg.train
+    torch.testing.assert_close(pre.total, pre.latent_nll + pre.reward + pre.recon
+                               + t.kl_weight * pre.kl)
+    # the same terms are computed either way (same seed); only the total leaves two out
+    for name in ("latent_nll", "reward", "recon", "kl", "value", "policy"):
+        torch.testing.assert_close(getattr(pre, name), getattr(full, name))
+    torch.testing.assert_close(full.total, pre.total + full.value + full.policy)
+    # and no gradient reaches the policy/value output layer in pretraining
+    model.zero_grad()
+    pre.total.backward()
+    g = model.prediction.out.weight.grad
+    assert g is None or g.abs().sum() == 0
+    model.zero_grad()
+    full.total.backward()
+    assert model.prediction.out.weight.grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("kind", ["lucid", "muzero"])
+def test_learner_overfits_one_fixed_batch(kind, pixel_data, smoke_cfg):
+    spec, buf, _ = pixel_data
+    cfg = replace(smoke_cfg, model=replace(smoke_cfg.model, kind=kind))
+    b = _rich_batch(buf, cfg)
+    learner = Learner(cfg, spec)
+    with torch.no_grad():
+        before = _terms(learner.model, b, cfg, pretrain=False)
+    if kind == "muzero":  # no VAE, no MDN: those terms are exactly zero
+        assert before.recon == 0 and before.kl == 0 and before.latent_nll == 0
+    for _ in range(40):
+        m = learner.update(b)
+    assert learner.step == 40
+    assert all(math.isfinite(v) for v in m.values())
+    with torch.no_grad():
+        after = _terms(learner.model, b, cfg, pretrain=False)
+    assert after.total < 0.9 * before.total, (float(before.total), float(after.total))
+    assert after.value < before.value and after.policy < before.policy
+    if kind == "muzero":
+        assert after.recon == 0 and after.kl == 0

@@ -26,7 +26,7 @@ from actor.self_play import SelfPlay, evaluate
 from learner.checkpoint import learner_payload, load_latest, restore_learner, save_checkpoint
 from learner.trainer import Learner
 from replay.buffer import ReplayBuffer
-from shared.config import RunConfig
+from shared.config import ConfigError, RunConfig
 from shared.envs import EnvSpec, make_spec
 from shared.metrics import MetricsWriter, Progress
 
@@ -64,7 +64,13 @@ class InlineTrainer:
         resumed = load_latest(self.run_dir)
         if resumed is not None:
             path, payload = resumed
-            extra = restore_learner(self.learner, payload)
+            try:
+                extra = restore_learner(self.learner, payload)
+            except (RuntimeError, KeyError, ValueError) as e:
+                raise ConfigError(
+                    f"checkpoint {path} does not fit this config's model (it was written with "
+                    f"config {payload.get('config_hash')}, this run is {cfg.config_hash()}): "
+                    f"{str(e).splitlines()[0]}; use another --run-dir") from None
             self.env_steps = int(extra.get("env_steps", 0))
             self.wall_offset = float(extra.get("wall_s", 0.0))
             self.log(f"[inline] resumed from {path} at learner step {self.learner.step}")
@@ -145,7 +151,7 @@ class InlineTrainer:
         sp = SelfPlay(cfg, self.spec, self.learner.model, num_envs=cfg.actor.num_envs,
                       seed=cfg.train.seed + 1000 + self.learner.step, mode="train",
                       actor_run_id=f"inline-{self.learner.step}")
-        sp.set_model(self.learner.model, self.learner.step)
+        self._publish(sp)
         budget_steps = cfg.max_env_steps or None
         budget_wall = cfg.max_wall_seconds or None
         budget_updates = cfg.train.training_steps
@@ -168,11 +174,13 @@ class InlineTrainer:
                 if self.learner.step >= budget_updates:
                     break
                 self.learner.model.eval()
-                sp.set_model(self.learner.model, self.learner.step)
+                self._publish(sp)
                 stats, segs = sp.play_move()
                 self._ingest(segs)
                 self.env_steps += stats.env_steps
-                search_env_steps += stats.env_steps
+                if self.replay.num_transitions >= cfg.train.batch_size:
+                    # (after a resume the replay starts empty: refill before updating)
+                    search_env_steps += stats.env_steps
                 for _, ret, _ in stats.finished:
                     self.recent_returns.append(ret)
                     self.episodes += 1
@@ -213,6 +221,12 @@ class InlineTrainer:
         return {"learner_step": self.learner.step, "env_steps": self.env_steps,
                 "final_eval": final_eval, "best_eval_mean": best, "checkpoint": str(path),
                 "run_dir": str(self.run_dir)}
+
+    def _publish(self, sp: SelfPlay) -> None:
+        """Inline, the actor plays with the learner's own model: the weights version is the
+        update count, so policy lag is measured in updates."""
+        self.learner.weights_version = self.learner.step
+        sp.set_model(self.learner.model, self.learner.weights_version)
 
     def _updates_since_start(self, sp: SelfPlay) -> int:
         if not hasattr(self, "_search_start_step"):

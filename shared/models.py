@@ -326,7 +326,7 @@ class LucidModel(nn.Module):
 
     # --- the search's two calls ----------------------------------------------------------------
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def initial_inference(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """obs -> (root state [B, S], policy logits [B, A], value [B] in real units).
         The root latent is the encoder mean: the search's randomness is the dynamics'."""
@@ -335,7 +335,7 @@ class LucidModel(nn.Module):
         logits, value = self.predict(state)
         return state, logits, value * self.value_scale
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def dynamics_inference(self, state: torch.Tensor, action: torch.Tensor, noise: torch.Tensor
                            ) -> tuple[torch.Tensor, torch.Tensor]:
         """g for the search: (state, action [B] long, noise [B, noise_dim]) -> (next state,
@@ -343,7 +343,7 @@ class LucidModel(nn.Module):
         nxt, reward, _ = self.transition(state, action, noise if self.kind == "lucid" else None)
         return nxt, reward * self.value_scale
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def prediction_inference(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """f for the search: state -> (policy logits, value in real units)."""
         logits, value = self.predict(state)
@@ -356,9 +356,9 @@ def shapes_from_spec(spec) -> ModelShapes:  # spec: shared.envs.EnvSpec (kept un
         obs_mode=spec.obs_mode,
         stacked_shape=tuple(spec.stacked_shape),
         frame_channels=3 if spec.obs_mode == "pixels" else int(spec.frame_shape[0]),
-        action_table=torch.as_tensor(spec.action_table, dtype=torch.float32),
-        action_low=torch.as_tensor(spec.action_low, dtype=torch.float32),
-        action_high=torch.as_tensor(spec.action_high, dtype=torch.float32),
+        action_table=torch.tensor(spec.action_table, dtype=torch.float32),
+        action_low=torch.tensor(spec.action_low, dtype=torch.float32),
+        action_high=torch.tensor(spec.action_high, dtype=torch.float32),
     )
 
 

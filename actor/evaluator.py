@@ -1,0 +1,146 @@
+"""`lucidzero evaluator`: greedy test episodes for each new weights version.
+
+    lucidzero evaluator --learner tcp://HOST:PORT | --weights-shm NAME --run-dir D
+                        [--every-updates N] [--config-json F]
+
+An actor in `eval` mode (no root noise, temperature 0: the paper's test episodes) that plays
+`eval.episodes` episodes together whenever newer weights exist, and appends a row per evaluation
+to <run_dir>/eval.csv: the paper's maximum test reward against training step (Fig. 5).
+Versions that arrive while an evaluation runs are skipped in favour of the newest; with
+`--every-updates N` a version is evaluated only when its learner step is at least N past the
+last one evaluated (default `eval.every_updates`; 0: every version).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import secrets
+import time
+from pathlib import Path
+
+import numpy as np
+
+from actor.service import StopFlag, add_config_arguments, cap_threads, resolve_config
+
+EVAL_COLUMNS = ["weights_version", "learner_step", "return_mean", "return_max", "return_min",
+                "episodes", "wall_s", "eval_s", "time_unix"]
+
+
+class EvalWriter:
+    """Appends rows to <run_dir>/eval.csv (header once)."""
+
+    def __init__(self, run_dir: str | Path) -> None:
+        self.path = Path(run_dir) / "eval.csv"
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        new = not self.path.exists() or self.path.stat().st_size == 0
+        self._f = open(self.path, "a", newline="")
+        self._w = csv.DictWriter(self._f, fieldnames=EVAL_COLUMNS)
+        if new:
+            self._w.writeheader()
+            self._f.flush()
+
+    def write(self, row: dict) -> None:
+        self._w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+        self._f.flush()
+
+    def close(self) -> None:
+        self._f.close()
+
+
+def play_test_episodes(cfg, spec, model, episodes: int, seed: int, stop: StopFlag) -> list[float]:
+    """`actor.self_play.evaluate`, but stoppable between moves: the first episode of each of
+    `episodes` envs played together, greedily. Empty if stopped first."""
+    from actor.self_play import SelfPlay
+
+    sp = SelfPlay(cfg, spec, model, num_envs=episodes, seed=seed, mode="eval")
+    returns: dict[int, float] = {}
+    try:
+        while len(returns) < episodes and not stop.set:
+            stats, _ = sp.play_move()
+            for i, ret, _length in stats.finished:
+                returns.setdefault(i, ret)
+    finally:
+        sp.close()
+    return [] if len(returns) < episodes else [returns[i] for i in range(episodes)]
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_config_arguments(p)
+    p.add_argument("--learner", default=None, help="learner weights server, tcp://HOST:PORT")
+    p.add_argument("--weights-shm", default=None, help="the learner's shared-memory slot")
+    p.add_argument("--run-dir", required=True, help="eval.csv goes here")
+    p.add_argument("--every-updates", type=int, default=None,
+                   help="learner steps between evaluated versions (default eval.every_updates)")
+    p.add_argument("--max-evals", type=int, default=0, help="stop after this many (0: no limit)")
+
+
+def run(args: argparse.Namespace) -> int:
+    cap_threads()
+    stop = StopFlag().install()
+    cfg = resolve_config(args)
+    from learner.weights import WeightsClient, WeightsManifest, load_snapshot
+    from shared.envs import make_spec
+    from shared.models import build_model
+
+    def log(line: str) -> None:
+        print(line, flush=True)
+
+    if not args.learner and not args.weights_shm:
+        log("lucidzero evaluator: give --learner ADDR and/or --weights-shm NAME")
+        return 2
+    spec = make_spec(cfg.env)
+    model = build_model(spec, cfg.model, cfg.train.value_scale)
+    model.eval()
+    weights = WeightsClient(args.learner, cfg.config_hash(), "eval-" + secrets.token_hex(6),
+                            WeightsManifest.from_state_dict(model.state_dict()),
+                            shm_name=args.weights_shm, log=log)
+    gap = cfg.eval.every_updates if args.every_updates is None else args.every_updates
+    out = EvalWriter(args.run_dir)
+    t0 = time.monotonic()
+    last_step: int | None = None
+    evals = 0
+    log(f"[evaluator] config {cfg.config_hash()} ({cfg.preset}), {cfg.eval.episodes} greedy "
+        f"episodes per version, versions at least {gap} learner steps apart")
+    try:
+        while not stop.set:
+            if weights.fatal:
+                log(f"[evaluator] stopping: {weights.fatal}")
+                return 2
+            snap, newest = None, weights.poll()
+            while newest is not None:  # skip to the newest version available
+                snap, newest = newest, weights.poll()
+            if snap is None or snap.version < 1 or (
+                    last_step is not None and snap.learner_step - last_step < gap):
+                stop_wait(stop, 0.2)
+                continue
+            load_snapshot(model, snap)
+            model.eval()
+            te = time.monotonic()
+            rets = play_test_episodes(cfg, spec, model, cfg.eval.episodes,
+                                      seed=10_000 + 97 * evals, stop=stop)
+            if not rets:
+                break
+            row = {"weights_version": snap.version, "learner_step": snap.learner_step,
+                   "return_mean": float(np.mean(rets)), "return_max": float(np.max(rets)),
+                   "return_min": float(np.min(rets)), "episodes": len(rets),
+                   "wall_s": time.monotonic() - t0, "eval_s": time.monotonic() - te,
+                   "time_unix": round(time.time(), 3)}
+            out.write(row)
+            evals += 1
+            last_step = snap.learner_step
+            log(f"[evaluator] weights v{snap.version} (learner step {snap.learner_step}): "
+                f"return mean {row['return_mean']:.1f} max {row['return_max']:.1f} "
+                f"min {row['return_min']:.1f} in {row['eval_s']:.1f} s")
+            if args.max_evals and evals >= args.max_evals:
+                break
+        return 0
+    finally:
+        out.close()
+        weights.close()
+
+
+def stop_wait(stop: StopFlag, seconds: float) -> None:
+    end = time.monotonic() + seconds
+    while not stop.set and time.monotonic() < end:
+        time.sleep(0.05)

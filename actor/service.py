@@ -1,0 +1,507 @@
+"""`lucidzero actor`: one self-play process streaming segments to the replay server.
+
+    lucidzero actor --replay tcp://HOST:PORT --learner tcp://HOST:PORT --id K
+                    [--weights-shm NAME] [--run-dir D] [--config-json D/config.json]
+
+Several environments per process (`actor.num_envs`) searched together (`SelfPlay`). Until weights
+version >= 1 arrive (the learner publishes them after bootstrap and pretraining) the actor plays
+uniformly random actions: the paper's bootstrap samples (Sec. IV). Newer weights are picked up
+between moves, from the learner's shared-memory slot when on its host, else over TCP.
+
+Delivery (DESIGN.md Sec. 2): every segment carries this process's random run id and a sequence
+number; the actor keeps it in a bounded window (count and bytes) until the replay acks it, resends
+it when no ack came within `--ack-timeout-s` (which also covers a reconnect: messages queued to a
+vanished peer are gone), and stops stepping while the window is full. It waits; it never drops.
+
+Metrics go to <run_dir>/actors/actor-K/metrics.csv, a summary to summary.json beside it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import secrets
+import signal
+import sys
+import time
+from collections import OrderedDict, deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from shared.config import RunConfig, config_from_dict, load_config
+from shared.types import Segment
+
+# ----------------------------------------------------------------------------------------------
+# Config for every role: the resolved config.json written once by the launcher, or a preset
+# ----------------------------------------------------------------------------------------------
+
+
+def add_config_arguments(p: argparse.ArgumentParser) -> None:
+    """--config-json (what launchers pass: every role then runs the same config and hash), or
+    --preset / --config / --set as for `lucidzero train`."""
+    p.add_argument("--config-json", help="resolved config.json of the run (written by the "
+                                         "launcher or `RunConfig.write`); overrides --preset")
+    p.add_argument("--preset", default="inverted-pendulum",
+                   help="hopper, halfcheetah, humanoid, inverted-pendulum, smoke")
+    p.add_argument("--config", help="TOML file of overrides")
+    p.add_argument("--set", dest="sets", action="append", default=[],
+                   metavar="SECTION.FIELD=VALUE", help="override one field (repeatable)")
+
+
+def resolve_config(args: argparse.Namespace) -> RunConfig:
+    if getattr(args, "config_json", None):
+        body = json.loads(Path(args.config_json).read_text())
+        cfg = config_from_dict(body["config"])
+        stored = body.get("config_hash")
+        if stored and stored != cfg.config_hash():
+            raise SystemExit(f"{args.config_json}: stored hash {stored} != recomputed "
+                             f"{cfg.config_hash()} (edited by hand, or another version)")
+        return cfg
+    return load_config(args.preset, args.config, args.sets)
+
+
+def cap_threads() -> None:
+    """Several processes share the cores: one torch and one llvmpipe thread each."""
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import torch
+
+    torch.set_num_threads(1)
+
+
+class StopFlag:
+    """SIGINT / SIGTERM set it; loops check it between units of work."""
+
+    def __init__(self) -> None:
+        self.set = False
+        self.signum = 0
+
+    def install(self) -> StopFlag:
+        for s in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(s, self._on_signal)
+        return self
+
+    def _on_signal(self, signum: int, frame: Any) -> None:
+        self.set, self.signum = True, signum
+
+
+def connect_replay(addr: str, role: str, config_hash: str, run_id: str, stop: StopFlag,
+                   log: Callable[[str], None] = print, hello_timeout_ms: int = 5000):
+    """A `ReplayClient` once the replay answers HELLO; retries while it is not up yet. None if
+    stopped first; ReplayError if it refuses us (config mismatch)."""
+    from replay.server import ReplayClient, ReplayError
+
+    tries = 0
+    while not stop.set:
+        try:
+            return ReplayClient(addr, role, config_hash, run_id,
+                                hello_timeout_ms=hello_timeout_ms)
+        except ReplayError as e:
+            if e.code != "timeout":
+                raise
+            tries += 1
+            if tries == 1 or tries % 12 == 0:
+                log(f"[{role}] waiting for the replay at {addr} ({e})")
+    return None
+
+
+# ----------------------------------------------------------------------------------------------
+# The unacked-segment window
+# ----------------------------------------------------------------------------------------------
+
+
+def segment_nbytes(seg: Segment) -> int:
+    return int(seg.obs.nbytes + seg.actions.nbytes + seg.rewards.nbytes + seg.policies.nbytes
+               + seg.root_values.nbytes)
+
+
+@dataclass
+class _Pending:
+    seg: Segment
+    nbytes: int
+    sent_at: float
+    sends: int = 1
+
+
+class SegmentWindow:
+    """Segments sent but not yet acked, bounded by count and bytes (a single segment larger than
+    the byte bound is still let through alone, or nothing could ever be sent)."""
+
+    def __init__(self, max_segments: int, max_bytes: int) -> None:
+        self.max_segments, self.max_bytes = max_segments, max_bytes
+        self.pending: OrderedDict[int, _Pending] = OrderedDict()
+        self.bytes = 0
+
+    def __len__(self) -> int:
+        return len(self.pending)
+
+    def has_room(self, nbytes: int) -> bool:
+        if not self.pending:
+            return True
+        return len(self.pending) < self.max_segments and self.bytes + nbytes <= self.max_bytes
+
+    def add(self, seg: Segment, nbytes: int, now: float) -> None:
+        self.pending[seg.seq] = _Pending(seg, nbytes, now)
+        self.bytes += nbytes
+
+    def ack(self, seq: int) -> _Pending | None:
+        p = self.pending.pop(seq, None)
+        if p is not None:
+            self.bytes -= p.nbytes
+        return p
+
+    def due(self, now: float, timeout_s: float, max_backoff: int = 8) -> list[_Pending]:
+        """Pending segments not acked within their timeout, oldest first. The timeout doubles
+        with each resend (up to `max_backoff` x): a segment the replay's rate limiter holds is
+        only waiting, and resending it is cheap but useless."""
+        return [p for p in self.pending.values()
+                if now - p.sent_at >= timeout_s * min(2 ** (p.sends - 1), max_backoff)]
+
+
+class ReconnectWatch:
+    """Watches a zmq socket's connections with a monitor socket; `reconnected()` is True when
+    a new connection came up since the last call (messages queued to the old one are gone).
+    `already_connected`: the socket is connected now (a client that finished its handshake),
+    so every connection the monitor sees is a reconnection."""
+
+    def __init__(self, sock: Any, already_connected: bool = True) -> None:
+        import zmq
+
+        self._zmq = zmq
+        self._mon = sock.get_monitor_socket(zmq.EVENT_CONNECTED)
+        self.connects = int(already_connected)
+
+    def reconnected(self) -> bool:
+        from zmq.utils.monitor import recv_monitor_message
+
+        again = False
+        while self._mon.poll(0):
+            if recv_monitor_message(self._mon)["event"] == self._zmq.EVENT_CONNECTED:
+                self.connects += 1
+                again = again or self.connects > 1
+        return again
+
+    def close(self) -> None:
+        self._mon.close(0)
+
+
+class SegmentSink(Protocol):
+    """What the actor needs of `replay.server.ReplayClient`."""
+
+    def send_segment(self, seg: Segment) -> None: ...
+
+    def recv_acks(self, timeout_ms: int) -> list[tuple[int, bool]]: ...
+
+    def close(self) -> None: ...
+
+
+# ----------------------------------------------------------------------------------------------
+# The actor process
+# ----------------------------------------------------------------------------------------------
+
+ACTOR_COLUMNS = [
+    "wall_s", "actor/env_steps", "actor/episodes", "actor/episode_return",
+    "actor/weights_version", "actor/versions_received", "actor/acked_versions",
+    "actor/acked_with_weights", "actor/segments_sent",
+    "actor/segments_acked", "actor/resends", "actor/unacked", "actor/unacked_bytes",
+    "actor/window_wait_frac", "perf/env_steps_per_s", "perf/search_frac",
+]
+
+
+@dataclass
+class ActorOptions:
+    actor_id: int = 0
+    window_segments: int = 0
+    """Unacked segments at most (backpressure beyond); 0: 2 per environment, at least 4. Kept
+    small: segments the replay's rate limiter holds are stale by the time they are stored."""
+    window_bytes: int = 64 << 20
+    """Unacked bytes at most."""
+    ack_timeout_s: float = 10.0
+    """Resend a segment not acked after this long."""
+    drain_s: float = 5.0
+    """On stop, wait this long for the last acks."""
+    metrics_every_s: float = 10.0
+    weights_poll_s: float = 3.0
+    """Ask the learner for newer weights at least this often (an announce can be lost)."""
+    max_env_steps: int = 0
+    """Stop after this many env steps (0 = run until signalled); for benches and tests."""
+    seed: int | None = None
+
+
+class ActorService:
+    """Self-play + weights follower + segment window around one `SegmentSink`."""
+
+    def __init__(self, cfg: RunConfig, sink: SegmentSink, weights: Any, opts: ActorOptions,
+                 run_dir: str | Path | None = None, run_id: str | None = None,
+                 log: Callable[[str], None] = print, stop: StopFlag | None = None) -> None:
+        from actor.self_play import SelfPlay
+        from shared.envs import make_spec
+        from shared.models import build_model
+
+        self.cfg, self.sink, self.weights, self.opts, self.log = cfg, sink, weights, opts, log
+        self.stop = stop or StopFlag()
+        self.run_id = run_id or secrets.token_hex(8)
+        self.spec = make_spec(cfg.env)
+        self.model = build_model(self.spec, cfg.model, cfg.train.value_scale)
+        self.model.eval()
+        seed = opts.seed if opts.seed is not None else (
+            cfg.train.seed + 7919 * (opts.actor_id + 1) + int(self.run_id[:6], 16) % 100_000)
+        self.sp = SelfPlay(cfg, self.spec, None, num_envs=cfg.actor.num_envs, seed=seed,
+                           mode="random", actor_run_id=self.run_id)
+        window = opts.window_segments or max(4, 2 * cfg.actor.num_envs)
+        self.window = SegmentWindow(window, opts.window_bytes)
+        sock = getattr(sink, "sock", None)
+        self.reconnect = ReconnectWatch(sock) if sock is not None else None
+        self.reconnects = 0
+        self.outbox: deque[Segment] = deque()
+        self.segments_sent = self.segments_acked = self.resends = self.duplicates = 0
+        self.refused = 0
+        self.versions_received: list[int] = []
+        self.acked_versions: dict[int, int] = {}  # weights version -> segments acked with it
+        self.returns: deque[float] = deque(maxlen=20)
+        self.episodes = 0
+        self.window_wait_s = 0.0
+        self.t0 = time.monotonic()
+        self.metrics = None
+        self.run_dir = Path(run_dir) if run_dir else None
+        if self.run_dir is not None:
+            from shared.metrics import MetricsWriter
+
+            self.out_dir = self.run_dir / "actors" / f"actor-{opts.actor_id}"
+            self.metrics = MetricsWriter(self.out_dir, columns=ACTOR_COLUMNS)
+
+    # ------------------------------------------------------------------------------------------
+    @property
+    def env_steps(self) -> int:
+        return self.sp.env_steps
+
+    def _poll_weights(self) -> None:
+        if self.weights is None:
+            return
+        snap = self.weights.poll()
+        if snap is None or snap.version < 1:
+            return
+        from learner.weights import load_snapshot
+
+        load_snapshot(self.model, snap)
+        self.model.eval()
+        self.sp.set_model(self.model, snap.version)
+        self.sp.mode = "train"
+        self.versions_received.append(snap.version)
+        self.log(f"[actor {self.opts.actor_id}] playing with weights version {snap.version} "
+                 f"(learner step {snap.learner_step}, via {snap.source}) at env step "
+                 f"{self.env_steps}")
+
+    def _send(self, seg: Segment, nbytes: int) -> None:
+        self.sink.send_segment(seg)
+        self.window.add(seg, nbytes, time.monotonic())
+        self.segments_sent += 1
+
+    def _drain_outbox(self) -> None:
+        while self.outbox:
+            nbytes = segment_nbytes(self.outbox[0])
+            if not self.window.has_room(nbytes):
+                return
+            self._send(self.outbox.popleft(), nbytes)
+
+    def pump(self, timeout_ms: int) -> None:
+        """Take acks (waiting up to timeout_ms for the first), resend what timed out, send what
+        the window now has room for."""
+        refused = getattr(self.sink, "refused", None)
+        while refused:  # the replay refused a segment outright: resending cannot help
+            seq, code, text = refused.popleft()
+            if self.window.ack(seq) is not None:
+                self.refused += 1
+                self.log(f"[actor {self.opts.actor_id}] replay refused segment {seq} "
+                         f"({code}): {text}")
+        for seq, dup in self.sink.recv_acks(timeout_ms):
+            p = self.window.ack(seq)
+            if p is not None:
+                self.segments_acked += 1
+                v = p.seg.weights_version
+                self.acked_versions[v] = self.acked_versions.get(v, 0) + 1
+            self.duplicates += int(dup)
+        now = time.monotonic()
+        if self.reconnect is not None and self.reconnect.reconnected():
+            # The replay came back (a restart, a network cut): what was queued to the old
+            # connection is gone. Introduce ourselves again, then resend everything unacked.
+            from shared import wire
+
+            self.reconnects += 1
+            self.sink.sock.send_multipart(wire.hello_frames("actor", self.run_id,
+                                                            self.cfg.config_hash()))
+            due = list(self.window.pending.values())
+            self.log(f"[actor {self.opts.actor_id}] replay reconnected: resending "
+                     f"{len(due)} unacked segments")
+        else:
+            due = self.window.due(now, self.opts.ack_timeout_s)
+        for p in due:
+            self.sink.send_segment(p.seg)
+            p.sent_at, p.sends = now, p.sends + 1
+            self.resends += 1
+        self._drain_outbox()
+
+    @property
+    def fatal(self) -> str | None:
+        return getattr(self.weights, "fatal", None) or getattr(self.sink, "fatal", None)
+
+    def run(self) -> int:
+        last_metrics = time.monotonic()
+        window_start = (last_metrics, self.env_steps, 0.0)
+        opts = self.opts
+        try:
+            while not self.stop.set:
+                if self.fatal:
+                    self.log(f"[actor {opts.actor_id}] stopping: {self.fatal}")
+                    return 2
+                self._poll_weights()
+                if self.outbox:  # backpressure: the window is full; wait, never drop
+                    t = time.monotonic()
+                    self.pump(100)
+                    self.window_wait_s += time.monotonic() - t
+                    continue
+                self.pump(0)
+                stats, segs = self.sp.play_move()
+                self.outbox.extend(segs)
+                self._drain_outbox()
+                for _i, ret, _length in stats.finished:
+                    self.returns.append(ret)
+                    self.episodes += 1
+                now = time.monotonic()
+                if now - last_metrics >= opts.metrics_every_s:
+                    self._write_metrics(now, window_start)
+                    window_start = (now, self.env_steps, self.sp.timing["search"])
+                    last_metrics = now
+                if opts.max_env_steps and self.env_steps >= opts.max_env_steps:
+                    break
+            return 0
+        finally:
+            self._finish()
+
+    def _write_metrics(self, now: float, window_start: tuple[float, int, float]) -> None:
+        t, steps, search = window_start
+        dt = max(now - t, 1e-9)
+        row = {"wall_s": now - self.t0, "actor/env_steps": self.env_steps,
+               "actor/episodes": self.episodes,
+               "actor/episode_return": float(np.mean(self.returns)) if self.returns else "",
+               "actor/weights_version": self.sp.weights_version,
+               "actor/versions_received": len(self.versions_received),
+               "actor/acked_versions": sum(1 for v in self.acked_versions if v >= 1),
+               "actor/acked_with_weights": sum(n for v, n in self.acked_versions.items() if v >= 1),
+               "actor/segments_sent": self.segments_sent,
+               "actor/segments_acked": self.segments_acked, "actor/resends": self.resends,
+               "actor/unacked": len(self.window), "actor/unacked_bytes": self.window.bytes,
+               "actor/window_wait_frac": self.window_wait_s / max(now - self.t0, 1e-9),
+               "perf/env_steps_per_s": (self.env_steps - steps) / dt,
+               "perf/search_frac": (self.sp.timing["search"] - search) / dt}
+        if self.metrics is not None:
+            self.metrics.write(row)
+        self.log(f"[actor {self.opts.actor_id}] env steps {self.env_steps} "
+                 f"({row['perf/env_steps_per_s']:.0f}/s), weights v{self.sp.weights_version}, "
+                 f"sent {self.segments_sent} acked {self.segments_acked} unacked "
+                 f"{len(self.window)} resends {self.resends}")
+
+    def summary(self) -> dict[str, Any]:
+        return {"actor_id": self.opts.actor_id, "run_id": self.run_id,
+                "env_steps": self.env_steps, "episodes": self.episodes,
+                "segments_sent": self.segments_sent, "segments_acked": self.segments_acked,
+                "resends": self.resends, "duplicates": self.duplicates, "refused": self.refused,
+                "reconnects": self.reconnects,
+                "unacked_at_exit": len(self.window) + len(self.outbox),
+                "versions_received": self.versions_received,
+                "acked_versions": {str(k): v for k, v in sorted(self.acked_versions.items())},
+                "wall_s": time.monotonic() - self.t0}
+
+    def _finish(self) -> None:
+        deadline = time.monotonic() + self.opts.drain_s
+        while (self.window or self.outbox) and time.monotonic() < deadline and not self.fatal:
+            self.pump(100)
+        if self.window or self.outbox:
+            self.log(f"[actor {self.opts.actor_id}] exiting with {len(self.window)} unacked and "
+                     f"{len(self.outbox)} unsent segments")
+        if self.metrics is not None:
+            self._write_metrics(time.monotonic(), (self.t0, 0, 0.0))
+            self.metrics.close()
+            (self.out_dir / "summary.json").write_text(json.dumps(self.summary(), indent=1) + "\n")
+        self.log(f"[actor {self.opts.actor_id}] summary {json.dumps(self.summary())}")
+        if self.reconnect is not None:
+            self.reconnect.close()
+        self.sp.close()
+
+
+# ----------------------------------------------------------------------------------------------
+# CLI
+# ----------------------------------------------------------------------------------------------
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_config_arguments(p)
+    p.add_argument("--replay", required=True, help="replay server, tcp://HOST:PORT")
+    p.add_argument("--learner", default=None, help="learner weights server, tcp://HOST:PORT")
+    p.add_argument("--id", dest="actor_id", type=int, default=0, help="actor number (seeds, files)")
+    p.add_argument("--weights-shm", default=None,
+                   help="name of the learner's shared-memory weights slot (same host only)")
+    p.add_argument("--run-dir", default=None, help="where actors/actor-K/ metrics go")
+    p.add_argument("--window-segments", type=int, default=ActorOptions.window_segments,
+                   help="unacked segments at most (0: 2 per env, at least 4)")
+    p.add_argument("--window-mb", type=float, default=ActorOptions.window_bytes / 2**20)
+    p.add_argument("--ack-timeout-s", type=float, default=ActorOptions.ack_timeout_s)
+    p.add_argument("--metrics-every-s", type=float, default=ActorOptions.metrics_every_s)
+    p.add_argument("--max-env-steps", type=int, default=0,
+                   help="stop after this many env steps (0: until SIGINT/SIGTERM)")
+
+
+def _log(line: str) -> None:
+    print(line, flush=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    cap_threads()
+    stop = StopFlag().install()
+    cfg = resolve_config(args)
+    from learner.weights import WeightsClient, WeightsManifest
+    from replay.server import ReplayError
+    from shared.envs import make_spec
+    from shared.models import build_model
+
+    if not args.learner and not args.weights_shm:
+        print("lucidzero actor: give --learner ADDR and/or --weights-shm NAME", file=sys.stderr)
+        return 2
+    run_id = secrets.token_hex(8)
+    spec = make_spec(cfg.env)
+    manifest = WeightsManifest.from_state_dict(
+        build_model(spec, cfg.model, cfg.train.value_scale).state_dict())
+    weights = WeightsClient(args.learner, cfg.config_hash(), run_id, manifest,
+                            shm_name=args.weights_shm, log=_log)
+    try:
+        sink = connect_replay(args.replay, "actor", cfg.config_hash(), run_id, stop, _log)
+    except ReplayError as e:
+        _log(f"[actor {args.actor_id}] the replay refused us: {e}")
+        weights.close()
+        return 2
+    if sink is None:
+        weights.close()
+        return 0
+    opts = ActorOptions(actor_id=args.actor_id, window_segments=args.window_segments,
+                        window_bytes=int(args.window_mb * 2**20), ack_timeout_s=args.ack_timeout_s,
+                        metrics_every_s=args.metrics_every_s, max_env_steps=args.max_env_steps)
+    _log(f"[actor {args.actor_id}] run id {run_id}, config {cfg.config_hash()} ({cfg.preset}), "
+         f"{cfg.actor.num_envs} envs, replay {args.replay}, weights "
+         f"{'shm ' + args.weights_shm if args.weights_shm else 'tcp ' + str(args.learner)}")
+    service = ActorService(cfg, sink, weights, opts, run_dir=args.run_dir, run_id=run_id,
+                           log=_log, stop=stop)
+    try:
+        rc = service.run()
+    except ReplayError as e:
+        _log(f"[actor {args.actor_id}] the replay refused us: {e}")
+        rc = 2
+    finally:
+        weights.close()
+        sink.close()
+    return rc

@@ -6,6 +6,8 @@
 #   3. torch==2.13.0 (CPU build here) when the venv has no torch, before anything else pulls one
 #   4. `pip install -e ".[dev]"` when the project is not installed or pyproject.toml changed
 #      (stamp: .venv/.lucidzero-stamp holds the sha256 of pyproject.toml at the last install)
+#   +  test dependency: headless `chromium` (tests/test_explain.py loads the HTML report in it),
+#      installed with apt-get only when missing and running as root; otherwise that one test skips
 #
 # Works from any directory. Environment knobs:
 #   PYTHON=...                 interpreter that creates the venv (default: python3, needs >= 3.11)
@@ -193,7 +195,31 @@ setup_project() {
   say "    installed (stamp $STAMP)"
 }
 
+# ---------------------------------------------------------------------------------------------
+# Test dependency: headless Chromium (optional: without it the report-loading test skips)
+# ---------------------------------------------------------------------------------------------
+setup_test_browser() {
+  if command -v chromium >/dev/null 2>&1 || command -v chromium-browser >/dev/null 2>&1; then
+    say "test browser (chromium, for the explain report test): present, skipping"
+    return 0
+  fi
+  if [[ "${LUCIDZERO_SKIP_APT:-0}" == 1 || "$(id -u)" != 0 ]] || ! command -v apt-get >/dev/null 2>&1; then
+    say "test browser: chromium missing (not root, no apt-get or LUCIDZERO_SKIP_APT=1);"
+    say "         tests/test_explain.py skips its HTML check (install: apt-get install chromium)"
+    return 0
+  fi
+  say "test browser: apt-get install chromium"
+  if ! env DEBIAN_FRONTEND=noninteractive apt-get -qq install -y --no-install-recommends chromium \
+      >/dev/null 2>&1; then
+    env DEBIAN_FRONTEND=noninteractive apt-get -qq update >/dev/null 2>&1 || true
+    env DEBIAN_FRONTEND=noninteractive apt-get -qq install -y --no-install-recommends chromium \
+      >/dev/null 2>&1 || { say "WARNING: apt-get install chromium failed; the HTML test will skip"; return 0; }
+  fi
+  say "    chromium installed"
+}
+
 setup_gl
+setup_test_browser
 setup_venv
 setup_torch
 setup_project

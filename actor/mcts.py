@@ -51,15 +51,16 @@ def draw_noise(rng: np.random.Generator, depth: int, noise_dim: int) -> np.ndarr
 
 
 def softmax(logits: np.ndarray) -> np.ndarray:
-    x = logits - logits.max(axis=-1, keepdims=True)
-    e = np.exp(x)
-    return e / e.sum(axis=-1, keepdims=True)
+    """Priors from policy logits, float64. Both search implementations use this one function, so
+    they see bit-identical priors (computed in float32 by torch: 4096-way softmaxes are hot)."""
+    t = torch.from_numpy(np.ascontiguousarray(logits, dtype=np.float32))
+    return torch.softmax(t, -1).numpy().astype(np.float64)
 
 
 def root_prior(logits: np.ndarray, rng: np.random.Generator, cfg: SearchConfig, add_noise: bool
                ) -> np.ndarray:
     """Softmax prior at the root, mixed with Dirichlet noise when exploring (MuZero)."""
-    p = softmax(logits.astype(np.float64))
+    p = softmax(logits)
     if add_noise and cfg.exploration_fraction > 0:
         noise = rng.dirichlet([cfg.dirichlet_alpha] * p.shape[-1])
         p = (1 - cfg.exploration_fraction) * p + cfg.exploration_fraction * noise
@@ -113,7 +114,12 @@ def top_candidates(p: np.ndarray, c: int) -> np.ndarray:
     T, A = p.shape
     if c >= A:
         return np.broadcast_to(np.arange(A, dtype=np.int64), (T, A)).copy()
-    thr = np.partition(p, A - c, axis=1)[:, A - c][:, None]  # the c-th largest value per row
+    vals, idx = torch.topk(torch.from_numpy(p), c, dim=1, sorted=True)
+    thr_t = vals[:, -1:]
+    # fast path: no value equal to the c-th largest outside the chosen set, so no tie to break
+    if bool(((torch.from_numpy(p) == thr_t).sum(1) == (vals == thr_t).sum(1)).all()):
+        return np.sort(idx.numpy(), axis=1)
+    thr = thr_t.numpy()
     above = p > thr
     need = c - above.sum(1, keepdims=True)
     tie = p == thr
@@ -210,7 +216,7 @@ class BatchedMCTS:
             leaf_value = leaf_value.numpy().astype(np.float64)
             new = [t for t in range(T) if leaf_slot[t][0] >= 0]
             if new:
-                lp = softmax(leaf_logits.numpy()[new].astype(np.float64))
+                lp = softmax(leaf_logits.numpy()[new])
                 lc = top_candidates(lp, C)
                 lcp = np.take_along_axis(lp, lc, 1)
 

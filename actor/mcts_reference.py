@@ -82,7 +82,7 @@ def search_one(model: SearchModel, root_state: torch.Tensor, root_logits: np.nda
         if leaf_parent is not None:
             leaf = Node(float(leaf_parent.child_priors[actions[-1]]), leaf_parent.depth + 1,
                         leaf_value)
-            leaf.child_priors = softmax(leaf_logits.astype(np.float64))
+            leaf.child_priors = softmax(leaf_logits)
             leaf_parent.children[actions[-1]] = leaf
             path.append(leaf)
 

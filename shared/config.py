@@ -75,6 +75,11 @@ class ModelConfig:
     """Size of the learned action embedding fed to the dynamics."""
     min_log_std: float = -4.0
     """Floor of the MDN's per-dimension log standard deviation."""
+    policy_head: Literal["joint", "factorized"] = "joint"
+    """`joint`: one logit per joint action (the paper); `factorized`: one softmax per actuator
+    over its bins, the joint prior being their product (grid action sets only). 4^6 joint logits
+    cost a 4096-wide output layer per search leaf; 6 x 4 factorized logits cost almost nothing
+    and share what is learned about one actuator across all joint actions that use its value."""
 
 
 @dataclass(frozen=True)
@@ -222,6 +227,7 @@ def _preset_halfcheetah() -> RunConfig:
     return RunConfig(
         preset="halfcheetah",
         env=EnvConfig(env_id="HalfCheetah-v5", obs_mode="pixels", bins=4),  # 4^6 = 4096
+        model=ModelConfig(policy_head="factorized"),
         train=_PAPER_TRAIN,
     )
 

@@ -37,6 +37,8 @@ class ModelShapes:
     action_table: torch.Tensor  # float32 [A, act_dim], actuator values of each discrete action
     action_low: torch.Tensor  # float32 [act_dim]
     action_high: torch.Tensor  # float32 [act_dim]
+    action_bins: torch.Tensor | None = None  # int64 [A, act_dim] bin of each actuator (grids)
+    bins: int = 0  # values per actuator of a full grid, 0 if the action set is no grid
 
     @property
     def num_actions(self) -> int:
@@ -277,7 +279,21 @@ class LucidModel(nn.Module):
         else:
             raise ValueError(f"model.kind: {cfg.kind!r} is not one of 'lucid', 'muzero'")
         # f: one residual trunk with a policy and a value output (one call per search leaf)
-        self.prediction = ResidualMLP(feat, cfg.head_hidden, shapes.num_actions + 1, cfg.res_blocks)
+        self.factorized = cfg.policy_head == "factorized"
+        if self.factorized:
+            if shapes.action_bins is None:
+                raise ValueError("model.policy_head='factorized' needs a grid action set "
+                                 "(env.action_mode='grid'); use policy_head='joint'")
+            self.bins = shapes.bins
+            # position of each action in the product-order enumeration of the grid
+            weights = shapes.bins ** torch.arange(shapes.act_dim - 1, -1, -1)
+            order = (shapes.action_bins * weights).sum(-1)
+            self.product_order = bool((order == torch.arange(shapes.num_actions)).all())
+            self.register_buffer("joint_order", order)
+            n_policy = shapes.act_dim * shapes.bins
+        else:
+            n_policy = shapes.num_actions
+        self.prediction = ResidualMLP(feat, cfg.head_hidden, n_policy + 1, cfg.res_blocks)
 
     @property
     def num_actions(self) -> int:
@@ -305,7 +321,18 @@ class LucidModel(nn.Module):
     def predict(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """f: (policy logits [B, A], value [B] in scaled units)."""
         out = self.prediction(self.features(state))
-        return out[:, :-1], out[:, -1]
+        logits, value = out[:, :-1], out[:, -1]
+        if self.factorized:
+            # log p(a) = sum_i log p_i(a_i): already normalised over the joint actions.
+            # The grid enumerates actions in product order (first actuator slowest), so the
+            # joint table is an outer sum, built one actuator at a time.
+            B = logits.shape[0]
+            per = F.log_softmax(logits.view(B, -1, self.bins), -1)
+            joint = per[:, 0]
+            for i in range(1, per.shape[1]):
+                joint = (joint.unsqueeze(-1) + per[:, i].unsqueeze(1)).reshape(B, -1)
+            logits = joint if self.product_order else joint[:, self.joint_order]
+        return logits, value
 
     def transition(self, state: torch.Tensor, action: torch.Tensor, noise: torch.Tensor | None
                    ) -> tuple[torch.Tensor, torch.Tensor, MixtureOut | None]:
@@ -340,8 +367,40 @@ class LucidModel(nn.Module):
                            ) -> tuple[torch.Tensor, torch.Tensor]:
         """g for the search: (state, action [B] long, noise [B, noise_dim]) -> (next state,
         reward in real units). The latent is sampled from the MDN (open-loop re-sampling)."""
-        nxt, reward, _ = self.transition(state, action, noise if self.kind == "lucid" else None)
-        return nxt, reward * self.value_scale
+        if self.kind != "lucid":
+            nxt, reward, _ = self.transition(state, action, None)
+            return nxt, reward * self.value_scale
+        # The same computation as transition() + MixtureOut.sample(), with fewer tensor ops:
+        # this runs once per depth level of every simulation, the search's inner loop.
+        d: MDNRNN = self.dynamics
+        L, H, K = d.L, d.H, d.K
+        z, h, c = state[:, :L], state[:, L:L + H], state[:, L + H:]
+        h, c = d.cell(torch.cat([z, self._action_embedding()[action]], 1), (h, c))
+        out = F.linear(h, d.mdn.weight, d.mdn.bias)
+        cdf = out[:, :K].softmax(-1).cumsum(-1)
+        k = (cdf[:, :-1] < noise[:, :1]).sum(-1, keepdim=True)  # inverse-cdf component
+        idx = K + k * L + self._latent_range
+        mu = out.gather(1, idx)
+        log_std = out.gather(1, idx + K * L).clamp(d.min_log_std, 2.0)
+        z = torch.addcmul(mu, log_std.exp(), noise[:, 1:])
+        return torch.cat([z, h, c], 1), out[:, -1] * self.value_scale
+
+    def _action_embedding(self) -> torch.Tensor:
+        """relu(action_in(a)) for every discrete action, cached until the weights change."""
+        lin = self.dynamics.action_in
+        key = (lin.weight._version, lin.bias._version, lin.weight.data_ptr())
+        if getattr(self, "_emb_key", None) != key:
+            with torch.inference_mode():
+                self._emb = F.relu(lin(self.action_norm))
+            self._emb_key = key
+        return self._emb
+
+    @property
+    def _latent_range(self) -> torch.Tensor:
+        r = getattr(self, "_lat_range", None)
+        if r is None:
+            r = self._lat_range = torch.arange(self.latent_dim)
+        return r
 
     @torch.inference_mode()
     def prediction_inference(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -350,9 +409,26 @@ class LucidModel(nn.Module):
         return logits, value * self.value_scale
 
 
+def grid_bins(table) -> tuple[torch.Tensor | None, int]:
+    """(bin index [A, act_dim], bins) if the action table is a full grid, else (None, 0)."""
+    import numpy as np
+
+    table = np.asarray(table)
+    cols = [np.unique(table[:, i], return_inverse=True) for i in range(table.shape[1])]
+    bins = {len(u) for u, _ in cols}
+    if len(bins) != 1 or bins.pop() ** table.shape[1] != table.shape[0]:
+        return None, 0
+    idx = np.stack([inv.reshape(-1) for _, inv in cols], 1)
+    if len({tuple(r) for r in idx.tolist()}) != table.shape[0]:
+        return None, 0
+    return torch.as_tensor(idx, dtype=torch.long), len(cols[0][0])
+
+
 def shapes_from_spec(spec) -> ModelShapes:  # spec: shared.envs.EnvSpec (kept untyped: no import cycle)
     """ModelShapes read from an EnvSpec."""
+    action_bins, bins = grid_bins(spec.action_table)
     return ModelShapes(
+        action_bins=action_bins, bins=bins,
         obs_mode=spec.obs_mode,
         stacked_shape=tuple(spec.stacked_shape),
         frame_channels=3 if spec.obs_mode == "pixels" else int(spec.frame_shape[0]),

@@ -81,7 +81,13 @@ def load_run(run_dir: str | Path, checkpoint: str | Path | None = None) -> Loade
     cfg = config_from_dict(json.loads(payload["config_json"]))
     spec = make_spec(cfg.env)
     model = build_model(spec, cfg.model, cfg.train.value_scale)
-    model.load_state_dict(payload["model"])
+    try:
+        model.load_state_dict(payload["model"])
+    except RuntimeError as e:  # written by an older shared/models.py (other layer shapes)
+        first = str(e).strip().splitlines()[1:2] or [str(e)]
+        raise ExplainError(f"checkpoint {path} does not fit the current model code (it was "
+                           f"written by another version of shared/models.py): "
+                           f"{first[0].strip()[:300]}") from None
     model.eval()
     return Loaded(run_dir=run_dir, checkpoint=path, step=int(payload.get("step", 0)), cfg=cfg,
                   spec=spec, model=model)

@@ -128,11 +128,13 @@ def write_report(run_dir: str | Path, title: str, notes: dict[str, str] | None =
 
 
 def run_report(loaded: Loaded | None, run_dir: str | Path,
-               makers: dict[str, Callable[[], list[Path]]] | None) -> list[Path]:
+               makers: dict[str, Callable[[], list[Path]]] | None,
+               notes: dict[str, str] | None = None) -> list[Path]:
     """Make each picture with `makers` (None: only gather what exists), then write the page.
-    A picture that cannot be made (the muzero baseline has no decoder) gets a note instead."""
+    A picture that cannot be made (the muzero baseline has no decoder) gets a note instead;
+    `notes` gives the reasons for pictures not attempted."""
     paths: list[Path] = []
-    notes: dict[str, str] = {}
+    notes = dict(notes or {})
     for name, make in (makers or {}).items():
         try:
             paths += make()

@@ -87,17 +87,19 @@ def run(args) -> int:
             paths = _makers(args, None)["curves"]()
         elif what == "report":
             from explain.report import run_report
+            notes: dict[str, str] = {}
             try:
                 loaded = load_run(run_dir, args.checkpoint)
-            except ExplainError as e:  # no checkpoint yet: curves and what exists
+            except ExplainError as e:  # no (usable) checkpoint: curves and what exists
                 print(f"[explain] {e}", file=sys.stderr)
                 loaded = None
+                notes = {k: f"not made: {e}" for k in ("latent", "imagine", "tree")}
             makers = None
             if not args.gather_only:
                 makers = _makers(args, loaded)
                 if loaded is None:
                     makers = {"curves": makers["curves"]}
-            paths = run_report(loaded, run_dir, makers)
+            paths = run_report(loaded, run_dir, makers, notes)
         else:
             loaded = load_run(run_dir, args.checkpoint)
             paths = _makers(args, loaded)[what]()

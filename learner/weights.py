@@ -148,7 +148,6 @@ _HEADER_INTS = 16
 _H_MAGIC, _H_DIGEST, _H_FLOATS, _H_ACTIVE = 0, 1, 2, 3
 _H_SEQ, _H_VERSION, _H_STEP, _H_WRITES = 4, 6, 8, 10
 _HEADER_BYTES = 8 * _HEADER_INTS
-_CREATED_HERE: set[str] = set()  # slots this process created (its resource tracker owns them)
 
 
 def _shm_size(manifest: WeightsManifest) -> int:
@@ -169,11 +168,10 @@ class ShmWeightsWriter:
             self.shm = shared_memory.SharedMemory(name=name, create=True, size=_shm_size(manifest))
         except FileExistsError:
             # A learner killed without cleanup left it; ours replaces it (readers re-attach).
-            stale = shared_memory.SharedMemory(name=name)
+            stale = _attach_untracked(name)
             stale.close()
             stale.unlink()
             self.shm = shared_memory.SharedMemory(name=name, create=True, size=_shm_size(manifest))
-        _CREATED_HERE.add(name)
         self._hdr = np.ndarray((_HEADER_INTS,), dtype=np.int64, buffer=self.shm.buf)
         n = manifest.num_floats
         self._bufs = [np.ndarray((n,), dtype=np.float32, buffer=self.shm.buf,
@@ -220,7 +218,26 @@ class ShmWeightsWriter:
             self.shm.unlink()
         except (FileNotFoundError, BufferError):
             pass
-        _CREATED_HERE.discard(self.name)
+
+
+def _attach_untracked(name: str) -> shared_memory.SharedMemory:
+    """Attach to an existing segment without registering it with the resource tracker.
+
+    Python < 3.13 registers attached segments too, so the tracker would unlink the learner's
+    segment when a reader exits (and a spawned child shares its parent's tracker, so
+    unregistering afterwards would drop the creator's registration). The learner owns it.
+    """
+    register = resource_tracker.register
+
+    def register_all_but_shm(rname: str, rtype: str) -> None:
+        if rtype != "shared_memory":
+            register(rname, rtype)
+
+    resource_tracker.register = register_all_but_shm
+    try:
+        return shared_memory.SharedMemory(name=name)
+    finally:
+        resource_tracker.register = register
 
 
 class ShmWeightsReader:
@@ -229,14 +246,7 @@ class ShmWeightsReader:
     def __init__(self, name: str, manifest: WeightsManifest) -> None:
         self.manifest = manifest
         self.name = name
-        self.shm = shared_memory.SharedMemory(name=name)  # FileNotFoundError if not there yet
-        # Python 3.11 registers attached segments with the resource tracker, which would unlink
-        # the learner's segment when this reader exits; the learner owns it.
-        if name not in _CREATED_HERE:
-            try:
-                resource_tracker.unregister(self.shm._name, "shared_memory")  # type: ignore[attr-defined]
-            except Exception:  # pragma: no cover - tracker differences between versions
-                pass
+        self.shm = _attach_untracked(name)  # FileNotFoundError if not there yet
         if self.shm.size < _shm_size(manifest):
             raise ValueError(f"shared memory {name!r} is {self.shm.size} bytes; this model's "
                              f"slot needs {_shm_size(manifest)}")

@@ -128,7 +128,7 @@ shutdown() {
   [[ -n "${PIDS[learner]:-}" ]] && stop_roles 120 learner
   [[ -n "${PIDS[replay]:-}" ]] && stop_roles 30 replay
   local left  # any role process of this run still there (there should be none)
-  left="$(ps -eo pid=,args= | grep -F -- "-m launch.cli" | grep -F -- "$RUN_DIR" || true)"
+  left="$(pgrep -P $$ -f "launch.cli" || true)"
   [[ -n "$left" ]] && say "WARNING: processes still running: $left" || say "all stopped"
 }
 trap 'shutdown; exit 130' INT TERM

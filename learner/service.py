@@ -292,6 +292,7 @@ class LearnerService:
     def train(self) -> None:
         """Full-loss updates on prefetched batches until --steps or a signal."""
         self.phase = "train"
+        self._write_status({})
         if self.prefetcher is None:
             self._start_prefetch()
         start = time.monotonic()
@@ -299,6 +300,7 @@ class LearnerService:
                "env": (self.refresh_stats(), self.env_steps.total)[1],
                "upd": self.learner.update_seconds}
         m: dict[str, float] = {}
+        last_status = start
         while not self.stop.set and self.learner.step < self.steps:
             batch = self._next_batch()
             if batch is None:
@@ -311,6 +313,10 @@ class LearnerService:
             now = time.monotonic()
             if now - win["t"] >= self.metrics_every_s:
                 win = self._report(m, win, now)
+                last_status = now
+            elif now - last_status >= 2.0:  # status.json (launchers' status line) stays fresh
+                self._write_status({})
+                last_status = now
         self.train_s += time.monotonic() - start
         now = time.monotonic()
         if now - win["t"] > 0.5:

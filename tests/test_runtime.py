@@ -283,7 +283,12 @@ class FakeReplay:
         w = self.wire
         sock = zmq.Context.instance().socket(zmq.ROUTER)
         sock.setsockopt(zmq.LINGER, 0)
-        sock.bind(f"tcp://127.0.0.1:{self.port}")
+        for _ in range(100):  # a just-closed listener on this port is released asynchronously
+            try:
+                sock.bind(f"tcp://127.0.0.1:{self.port}")
+                break
+            except zmq.ZMQError:
+                time.sleep(0.05)
         self._bound.set()
         try:
             while not self._stop.is_set():

@@ -97,8 +97,10 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
 
     if lucid:
         z0 = mu0 + (0.5 * logvar0).exp() * torch.randn_like(mu0)
-        recon = model.representation.decode(z0)
+        recon = model.representation.decode_raw(z0)
         target = newest_frame(model, b.obs[:, 0])
+        if model.representation.pixels:  # a Huber likelihood with scale recon_pixel_scale
+            recon, target = recon / cfg.recon_pixel_scale, target / cfg.recon_pixel_scale
         recon_loss = F.smooth_l1_loss(recon, target, reduction="none").flatten(1).sum(-1).mean()
         kl = (-0.5 * (1 + logvar0 - mu0.pow(2) - logvar0.exp()).sum(-1)).mean()
     else:

@@ -134,6 +134,10 @@ class TrainConfig:
     """Weight of l_g (latent NLL + reward NLL)."""
     recon_loss_weight: float = 1.0
     """Weight of the reconstruction part of l_h."""
+    recon_pixel_scale: float = 0.1
+    """Scale of the pixel reconstruction's Huber loss: errors are divided by it first, so the loss
+    is quadratic below this error and linear above. On frames that are mostly background, a
+    scale of 1 lets the VAE ignore the few pixels of the robot (measured: the pole vanished)."""
     kl_weight: float = 1.0
     """Weight of the KL part of l_h."""
     reward_loss_weight: float = 1.0
@@ -459,6 +463,7 @@ def validate(cfg: RunConfig) -> RunConfig:
     need(t.replay_capacity >= 100, "train.replay_capacity must be at least 100")
     need(t.bootstrap_samples >= 0, "train.bootstrap_samples must be >= 0")
     need(t.value_scale > 0, "train.value_scale must be positive")
+    need(t.recon_pixel_scale > 0, "train.recon_pixel_scale must be positive")
     need(a.num_envs >= 1, "actor.num_envs must be at least 1")
     need(a.segment_length >= 1, "actor.segment_length must be at least 1")
     need(cfg.torch_threads >= 1, "torch_threads must be at least 1")

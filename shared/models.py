@@ -114,8 +114,11 @@ class DeconvDecoder(nn.Module):
         self.net = nn.Sequential(*layers)
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
+        """Unbounded pixel values (no sigmoid: frames that are mostly black background drive a
+        sigmoid into saturation, where the few foreground pixels no longer pass a gradient and
+        the VAE collapses to a black image; measured on InvertedPendulum)."""
         x = F.relu(self.fc(z)).view(-1, self.c0, self.side, self.side)
-        return torch.sigmoid(self.net(x))
+        return self.net(x)
 
 
 class Representation(nn.Module):
@@ -152,10 +155,16 @@ class Representation(nn.Module):
         mu, logvar = out.chunk(2, dim=-1)
         return mu, logvar.clamp(-8.0, 4.0)
 
-    def decode(self, z: torch.Tensor) -> torch.Tensor:
+    def decode_raw(self, z: torch.Tensor) -> torch.Tensor:
+        """The decoder's output before clamping: what the reconstruction loss sees."""
         if self.decoder is None:
             raise RuntimeError("the muzero model has no decoder")
         return self.decoder(z)
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        """The reconstruction: frames in [0, 1] (pixels) or the state vector."""
+        out = self.decode_raw(z)
+        return out.clamp(0.0, 1.0) if self.pixels else out
 
 
 # ----------------------------------------------------------------------------------------------

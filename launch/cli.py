@@ -1,7 +1,7 @@
 """The `lucidzero` command: one entry point, a subcommand per role or tool.
 
     lucidzero train --inline --preset P [--run-dir D] [--config F.toml] [--set k=v ...]
-    lucidzero bench render|search [--json]
+    lucidzero bench render|search|pipeline [--json]
     lucidzero codebook --trajectories F --k 64 --out codebook.npy
 
 Every config problem is reported before anything starts, naming the field and the allowed values.
@@ -67,13 +67,12 @@ def cmd_bench(args) -> int:
         out = bench_render(args.env or "HalfCheetah-v5", args.size, args.steps)
     elif args.what == "pipeline":
         from bench.pipeline import bench_pipeline
-        out = bench_pipeline(preset=args.preset if args.preset != "halfcheetah" else "smoke",
-                             sets=args.sets)
+        out = bench_pipeline(preset=args.preset or "smoke", sets=args.sets)
     else:
         from bench.search import bench_search
         out = bench_search(env_id=args.env or "HalfCheetah-v5", num_envs=args.envs,
-                           simulations=args.simulations, moves=args.moves, preset=args.preset,
-                           sets=args.sets)
+                           simulations=args.simulations, moves=args.moves,
+                           preset=args.preset or "halfcheetah", sets=args.sets)
     print(json.dumps(out) if args.json else json.dumps(out, indent=2))
     return 0
 
@@ -104,7 +103,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--envs", type=int, default=8, help="search: environments per actor")
     b.add_argument("--simulations", type=int, default=20, help="search: simulations per move")
     b.add_argument("--moves", type=int, default=30, help="search: moves timed per variant")
-    b.add_argument("--preset", default="halfcheetah", help="search: preset of the model and env")
+    b.add_argument("--preset", default=None,
+                   help="preset of the model and env (search: halfcheetah, pipeline: smoke)")
     b.add_argument("--set", dest="sets", action="append", default=[], help="search: overrides")
     b.add_argument("--json", action="store_true", help="one line of JSON")
     b.set_defaults(func=cmd_bench)

@@ -54,7 +54,10 @@ class ReplayBuffer:
         self.version = np.full(cap, -1, dtype=np.int64)
         self.cursor = 0  # next row to write
         self.rows_written = 0  # total rows ever written
+        self._transitions = 0  # rows with action >= 0, kept by `add` (a count over the ring
+        # on every insert costs O(capacity))
         self._last_row: dict[int, int] = {}  # episode key -> its newest row
+        self._arange_P = np.arange(self.P, dtype=np.int32)
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -64,7 +67,7 @@ class ReplayBuffer:
 
     @property
     def num_transitions(self) -> int:
-        return int(np.count_nonzero(self.action >= 0))
+        return self._transitions
 
     def add(self, seg: Segment) -> np.ndarray:
         """Append a segment's rows; returns the ring indices written."""
@@ -75,28 +78,32 @@ class ReplayBuffer:
             raise ValueError(f"segment obs shape {seg.obs.shape[1:]} != replay {self.frame_shape}")
         if seg.policies.shape[1] != self.num_actions:
             raise ValueError(f"segment has {seg.policies.shape[1]} actions, replay {self.num_actions}")
-        rows = (self.cursor + np.arange(R)) % self.capacity
+        c = self.cursor
+        # One slice when the segment does not wrap (the common case): no fancy-index copies.
+        w: slice | np.ndarray = slice(c, c + R) if c + R <= self.capacity else \
+            (c + np.arange(R)) % self.capacity
+        rows = np.arange(c, c + R) if isinstance(w, slice) else w
         key = episode_key(seg.actor_run_id, seg.episode_id)
-        self.frames[rows] = seg.obs
-        self.action[rows] = seg.actions
-        self.reward[rows] = seg.rewards
-        self.root_value[rows] = seg.root_values
-        self.key[rows] = key
-        self.step[rows] = seg.start_step + np.arange(R)
-        self.version[rows] = seg.weights_version
-        self.terminated[rows] = False
+        self._transitions -= int(np.count_nonzero(self.action[w] >= 0))
+        self._transitions += int(np.count_nonzero(seg.actions >= 0))
+        self.frames[w] = seg.obs
+        self.action[w] = seg.actions
+        self.reward[w] = seg.rewards
+        self.root_value[w] = seg.root_values
+        self.key[w] = key
+        self.step[w] = np.arange(seg.start_step, seg.start_step + R)
+        self.version[w] = seg.weights_version
+        self.terminated[w] = False
         if seg.ends_episode:
             self.terminated[rows[-1]] = seg.terminated
         # sparse policy: the P largest entries of each row (all non-zero ones for a search)
-        pol = seg.policies
-        searched = np.isfinite(seg.root_values) & (seg.actions >= 0)
-        top = np.argsort(-pol, axis=1, kind="stable")[:, : self.P].astype(np.int32)
-        self.policy_idx[rows] = top
-        self.policy_p[rows] = np.take_along_axis(pol, top, axis=1)
-        self.has_policy[rows] = searched
+        top = self._top_policy_entries(seg.policies)
+        self.policy_idx[w] = top
+        self.policy_p[w] = np.take_along_axis(seg.policies, top, axis=1)
+        self.has_policy[w] = np.isfinite(seg.root_values) & (seg.actions >= 0)
         # links within the episode
-        self.prev[rows] = np.concatenate([[-1], rows[:-1]])
-        self.next[rows] = np.concatenate([rows[1:], [-1]])
+        self.prev[w] = np.concatenate([[-1], rows[:-1]])
+        self.next[w] = np.concatenate([rows[1:], [-1]])
         last = self._last_row.get(key, -1)
         if last >= 0 and self.key[last] == key and self.step[last] == seg.start_step - 1:
             self.next[last] = rows[0]
@@ -110,6 +117,22 @@ class ReplayBuffer:
         self.cursor = int((self.cursor + R) % self.capacity)
         self.rows_written += R
         return rows
+
+    def _top_policy_entries(self, pol: np.ndarray) -> np.ndarray:
+        """Column indices int32 [R, P] of each row's P largest entries. The dense rows `sample`
+        rebuilds from them are those of a stable argsort of -pol (ties to the lower index).
+
+        Cheaper paths give the same dense rows: every column when P covers them all; an O(A)
+        partition when no row has more than P non-zero entries (a search's visit distribution
+        has at most S), since the P largest then hold every non-zero entry and the rest are
+        zeros, whichever they are. A row with more non-zeros than P needs the stable sort."""
+        R, A = pol.shape
+        if self.P >= A:
+            return np.broadcast_to(self._arange_P, (R, self.P))
+        nnz = np.count_nonzero(pol, axis=1)
+        if int(nnz.max(initial=0)) <= self.P:
+            return np.argpartition(-pol, self.P - 1, axis=1)[:, : self.P].astype(np.int32)
+        return np.argsort(-pol, axis=1, kind="stable")[:, : self.P].astype(np.int32)
 
     # ------------------------------------------------------------------------------------------
     def _follow(self, rows: np.ndarray, links: np.ndarray, delta: int) -> np.ndarray:

@@ -266,6 +266,8 @@ class ReplayServer:
         self._dedupe_path = self.run_dir / "replay" / "dedupe.msgpack"
         self.dedupe = SeqDedupe()
         self._file_end: dict[int, int] = {}  # log file -> ring rows_written after its newest record
+        self._evict_idle: tuple[int, float] = (-1, 0.0)  # (current file, rows_written - capacity
+        # below which the last `_evict_files` scan stays true: nothing to delete)
         self.rejects = wire.RejectCounter("replay", logger=_log)
         self._peers: dict[bytes, _Peer] = {}
         self._pending: dict[bytes, tuple[int, int]] = {}  # peer -> (batch_size, seq), FIFO
@@ -522,9 +524,13 @@ class ReplayServer:
         if not done:
             return 0
         self.log.sync()  # one fsync for the group, before any of its acks
+        # One ACK per peer and actor run for the group (ACK carries a list of seqs).
+        acks: dict[tuple[bytes, str], list[int]] = {}
         for h in done:
-            self._send(h.ident, wire.ack_frames([h.seg.seq], False, run_id=h.seg.actor_run_id,
-                                                config_hash=self.config_hash))
+            acks.setdefault((h.ident, h.seg.actor_run_id), []).append(h.seg.seq)
+        for (ident, run_id), seqs in acks.items():
+            self._send(ident, wire.ack_frames(seqs, False, run_id=run_id,
+                                              config_hash=self.config_hash))
         self._evict_files()
         return len(done)
 
@@ -583,12 +589,21 @@ class ReplayServer:
         if gone_before <= 0:
             return
         current = self.log.current_file
+        idle_file, idle_below = self._evict_idle
+        if current == idle_file and gone_before < idle_below:
+            return  # no file listing per insert: the oldest file is still needed
         first_kept = None
-        for n in self.log.file_numbers():
+        numbers = self.log.file_numbers()
+        for n in numbers:
             if n >= current or self._file_end.get(n, -1) > gone_before:
                 first_kept = n
                 break
-        if first_kept is None or first_kept == self.log.file_numbers()[0]:
+        if first_kept is None or first_kept == numbers[0]:
+            # Files below `current` take no more records, so this holds until the ring passes
+            # the oldest file's end, or a rotation makes a new current file.
+            end = self._file_end.get(first_kept, -1) if first_kept is not None else -1
+            self._evict_idle = (current, end if first_kept is not None and first_kept < current
+                                else math.inf)
             return
         # The deleted files' seqs must stay known: snapshot the dedupe state first.
         tmp = self._dedupe_path.with_suffix(".tmp")

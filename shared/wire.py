@@ -561,8 +561,13 @@ def validate_segment(seg: Segment, expected_obs_shape: Sequence[int] | None = No
     if expected_num_actions is not None and num_actions != expected_num_actions:
         raise WireError("bad_shape", f"segment has {num_actions} actions, this run's env has "
                                      f"{expected_num_actions}")
+    # Row sums in float64 are finite exactly when every float32 entry is (R x FLT_MAX cannot
+    # overflow a double), so one pass over the policies serves the finiteness and sum checks.
+    sums = policies.sum(axis=1, dtype=np.float64)
     for name in ("rewards", "policies") + (("obs",) if obs.dtype == np.float32 else ()):
-        if not np.isfinite(getattr(seg, name)).all():
+        finite = np.isfinite(sums).all() if name == "policies" else \
+            np.isfinite(getattr(seg, name)).all()
+        if not finite:
             raise WireError("not_finite", f"segment {name} holds NaN or inf")
     if np.isinf(root_values).any():
         raise WireError("not_finite", "segment root_values holds inf")
@@ -575,10 +580,9 @@ def validate_segment(seg: Segment, expected_obs_shape: Sequence[int] | None = No
     if seg.ends_episode != bool(actions[-1] == -1):
         raise _seg_fail("segment's last action must be -1 exactly when it ends the episode "
                         f"(ends_episode={seg.ends_episode}, last action {actions[-1]})")
-    if np.any(policies < 0):
+    if policies.min() < 0:
         raise _seg_fail("segment policies hold negative probabilities")
-    decision = actions >= 0
-    sums = policies[decision].sum(axis=1, dtype=np.float64)
+    sums = sums[actions >= 0]  # decision rows
     if sums.size and np.max(np.abs(sums - 1.0)) > _POLICY_SUM_TOL:
         raise _seg_fail(f"segment policy rows must sum to 1 on decision rows, got sums in "
                         f"[{sums.min():.4f}, {sums.max():.4f}]")

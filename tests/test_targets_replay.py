@@ -445,3 +445,36 @@ def test_sparse_policy_keeps_the_largest_entries_when_too_many():
         want = np.zeros(A, np.float32)
         want[top] = ep.policies[s, top]
         np.testing.assert_array_equal(b.policy_target[s, 0], want)
+
+
+
+@pytest.mark.parametrize("P,max_nnz", [(2, 2), (3, 5), (A, A)])
+def test_sparse_policy_fast_paths_match_the_stable_sort_and_the_count_follows_the_ring(P, max_nnz):
+    """Every path of the sparse policy storage (all columns, partition, stable sort) rebuilds
+    the rows a stable argsort of -pol keeps, ties included; the transition count kept by `add`
+    equals a count over the ring after it wrapped many times."""
+    from replay.buffer import episode_key
+
+    rng = np.random.default_rng(P * 10 + max_nnz)
+    eps = _random_episodes(rng, 30)
+    for ep in eps:
+        for s in range(ep.R):
+            if ep.actions[s] >= 0:
+                pol = np.zeros(A, np.float32)
+                where = rng.choice(A, size=int(rng.integers(1, max_nnz + 1)), replace=False)
+                pol[where] = rng.integers(1, 4, size=where.size)  # small counts: many ties
+                ep.policies[s] = pol / pol.sum()
+    buf = _buffer(capacity=37, P=P)
+    write_interleaved(buf, eps, rng)
+    assert buf.num_transitions == int(np.count_nonzero(buf.action >= 0))
+    rows = buf.decision_rows()
+    rows = rows[buf.has_policy[rows]]
+    assert rows.size > 10
+    b = buf.sample(rows.size, 0, 1, GAMMA, rng, rows=rows)
+    episode_of = {episode_key(ep.actor, ep.eid): ep for ep in eps}
+    for i, r in enumerate(rows):
+        pol = episode_of[int(buf.key[r])].policies[buf.step[r]]
+        top = np.argsort(-pol, kind="stable")[:P]
+        want = np.zeros(A, np.float32)
+        want[top] = pol[top]
+        np.testing.assert_array_equal(b.policy_target[i, 0], want)

@@ -1,7 +1,7 @@
 """`lucidzero evaluator`: greedy test episodes for each new weights version.
 
     lucidzero evaluator --learner tcp://HOST:PORT | --weights-shm NAME --run-dir D
-                        [--every-updates N] [--config-json F]
+                        [--every-updates N] [--config-json F] [--keys DIR]
 
 An actor in `eval` mode (no root noise, temperature 0: the paper's test episodes) that plays
 `eval.episodes` episodes together whenever newer weights exist, and appends a row per evaluation
@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from actor.service import StopFlag, add_config_arguments, cap_threads, resolve_config
+from shared.security import SecurityConfig, add_security_arguments
 
 EVAL_COLUMNS = ["weights_version", "learner_step", "return_mean", "return_max", "return_min",
                 "episodes", "wall_s", "eval_s", "time_unix"]
@@ -73,6 +74,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--every-updates", type=int, default=None,
                    help="learner steps between evaluated versions (default eval.every_updates)")
     p.add_argument("--max-evals", type=int, default=0, help="stop after this many (0: no limit)")
+    add_security_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -89,12 +91,14 @@ def run(args: argparse.Namespace) -> int:
     if not args.learner and not args.weights_shm:
         log("lucidzero evaluator: give --learner ADDR and/or --weights-shm NAME")
         return 2
+    security = SecurityConfig.from_args(args)
+    security.check_client()
     spec = make_spec(cfg.env)
     model = build_model(spec, cfg.model, cfg.train.value_scale)
     model.eval()
     weights = WeightsClient(args.learner, cfg.config_hash(), "eval-" + secrets.token_hex(6),
                             WeightsManifest.from_state_dict(model.state_dict()),
-                            shm_name=args.weights_shm, log=log)
+                            shm_name=args.weights_shm, log=log, security=security)
     gap = cfg.eval.every_updates if args.every_updates is None else args.every_updates
     out = EvalWriter(args.run_dir)
     t0 = time.monotonic()

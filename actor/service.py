@@ -2,6 +2,10 @@
 
     lucidzero actor --replay tcp://HOST:PORT --learner tcp://HOST:PORT --id K
                     [--weights-shm NAME] [--run-dir D] [--config-json D/config.json]
+                    [--keys DIR]
+
+With `--keys DIR` (this host's directory from `lucidzero keys`) both connections speak CURVE; a
+key missing from the server's allowlist ends the actor with exit 2 and a message saying so.
 
 Several environments per process (`actor.num_envs`) searched together (`SelfPlay`). Until weights
 version >= 1 arrive (the learner publishes them after bootstrap and pretraining) the actor plays
@@ -34,6 +38,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from shared.config import RunConfig, config_from_dict, load_config
+from shared.security import SecurityConfig, add_security_arguments
 from shared.types import Segment
 
 # ----------------------------------------------------------------------------------------------
@@ -92,16 +97,17 @@ class StopFlag:
 
 
 def connect_replay(addr: str, role: str, config_hash: str, run_id: str, stop: StopFlag,
-                   log: Callable[[str], None] = print, hello_timeout_ms: int = 5000):
+                   log: Callable[[str], None] = print, hello_timeout_ms: int = 5000,
+                   security: SecurityConfig | None = None):
     """A `ReplayClient` once the replay answers HELLO; retries while it is not up yet. None if
-    stopped first; ReplayError if it refuses us (config mismatch)."""
+    stopped first; ReplayError if it refuses us (config mismatch, our CURVE key denied)."""
     from replay.server import ReplayClient, ReplayError
 
     tries = 0
     while not stop.set:
         try:
             return ReplayClient(addr, role, config_hash, run_id,
-                                hello_timeout_ms=hello_timeout_ms)
+                                hello_timeout_ms=hello_timeout_ms, security=security)
         except ReplayError as e:
             if e.code != "timeout":
                 raise
@@ -455,6 +461,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--metrics-every-s", type=float, default=ActorOptions.metrics_every_s)
     p.add_argument("--max-env-steps", type=int, default=0,
                    help="stop after this many env steps (0: until SIGINT/SIGTERM)")
+    add_security_arguments(p)
 
 
 def _log(line: str) -> None:
@@ -473,14 +480,17 @@ def run(args: argparse.Namespace) -> int:
     if not args.learner and not args.weights_shm:
         print("lucidzero actor: give --learner ADDR and/or --weights-shm NAME", file=sys.stderr)
         return 2
+    security = SecurityConfig.from_args(args)
+    security.check_client()  # SecurityError (exit 2) before anything connects
     run_id = secrets.token_hex(8)
     spec = make_spec(cfg.env)
     manifest = WeightsManifest.from_state_dict(
         build_model(spec, cfg.model, cfg.train.value_scale).state_dict())
     weights = WeightsClient(args.learner, cfg.config_hash(), run_id, manifest,
-                            shm_name=args.weights_shm, log=_log)
+                            shm_name=args.weights_shm, log=_log, security=security)
     try:
-        sink = connect_replay(args.replay, "actor", cfg.config_hash(), run_id, stop, _log)
+        sink = connect_replay(args.replay, "actor", cfg.config_hash(), run_id, stop, _log,
+                              security=security)
     except ReplayError as e:
         _log(f"[actor {args.actor_id}] the replay refused us: {e}")
         weights.close()
@@ -493,7 +503,8 @@ def run(args: argparse.Namespace) -> int:
                         metrics_every_s=args.metrics_every_s, max_env_steps=args.max_env_steps)
     _log(f"[actor {args.actor_id}] run id {run_id}, config {cfg.config_hash()} ({cfg.preset}), "
          f"{cfg.actor.num_envs} envs, replay {args.replay}, weights "
-         f"{'shm ' + args.weights_shm if args.weights_shm else 'tcp ' + str(args.learner)}")
+         f"{'shm ' + args.weights_shm if args.weights_shm else 'tcp ' + str(args.learner)}, "
+         f"{security.describe()}")
     service = ActorService(cfg, sink, weights, opts, run_dir=args.run_dir, run_id=run_id,
                            log=_log, stop=stop)
     try:

@@ -2,7 +2,7 @@
 # Start N actors on this host for a run whose replay and learner live elsewhere.
 #
 #   bash launch/actor_host.sh --replay tcp://HOST:PORT --learner tcp://HOST:PORT \
-#        --config-json PATH [--actors N] [--first-id K] [--run-dir D]
+#        --config-json PATH [--actors N] [--first-id K] [--run-dir D] [--keys DIR]
 #
 #   --config-json PATH  a copy of the learner host's <run_dir>/config.json (required): every role
 #                       must run the same config; the replay and the learner refuse a mismatch
@@ -11,8 +11,14 @@
 #   --first-id K        id of the first actor (default 100: ids name seeds and metrics folders,
 #                       keep them apart from the learner host's actors)
 #   --run-dir D         where logs/ and actors/actor-K/ go (default runs/actors-<time>)
+#   --keys DIR          this host's CURVE keys: a copy of KEYS/NAME made by `lucidzero keys`
+#                       on the learner host (server.key, client.key, client.key_secret); needed
+#                       when the learner host runs with --keys
+#   --insecure          passed to the actors as is (only for a learner host run --insecure)
 #
-# The learner host must bind reachable addresses (launch/local.sh with LUCIDZERO_HOST=0.0.0.0).
+# The learner host must bind reachable addresses (launch/local.sh with LUCIDZERO_HOST set to its
+# address or 0.0.0.0, and --keys KEYS/server); the ports are the replay's (5555) and the
+# learner's fetch (5557) and announce (5558) ports.
 # Remote actors fetch weights over TCP (announce on PUB at the learner port + 1, fetch on the
 # learner port). Ctrl-C or SIGTERM stops them all; each waits briefly for its last acks.
 set -Eeuo pipefail
@@ -24,6 +30,7 @@ say() { echo "[actor-host] $*"; }
 die() { echo "[actor-host] ERROR: $*" >&2; exit 2; }
 
 REPLAY="" LEARNER="" CONFIG_JSON="" RUN_DIR=""
+SEC_ARGS=()
 ACTORS="$(nproc 2>/dev/null || echo 2)"
 FIRST_ID=100
 while [[ $# -gt 0 ]]; do
@@ -34,7 +41,11 @@ while [[ $# -gt 0 ]]; do
     --actors) ACTORS="${2:?}"; shift 2 ;;
     --first-id) FIRST_ID="${2:?}"; shift 2 ;;
     --run-dir) RUN_DIR="${2:?}"; shift 2 ;;
-    -h|--help) sed -n '2,19p' "${BASH_SOURCE[0]}"; exit 0 ;;
+    --keys) KEYS="${2:?--keys needs a directory}"; shift 2
+            [[ -d "$KEYS" ]] || die "--keys $KEYS is not a directory"
+            SEC_ARGS+=(--keys "$(cd "$KEYS" && pwd -P)") ;;
+    --insecure) SEC_ARGS+=(--insecure); shift ;;
+    -h|--help) sed -n '2,23p' "${BASH_SOURCE[0]}"; exit 0 ;;
     *) die "unknown argument $1 (see --help)" ;;
   esac
 done
@@ -74,7 +85,7 @@ trap 'shutdown' EXIT
 for ((i = 0; i < ACTORS; i++)); do
   k=$((FIRST_ID + i))
   "$VPY" -m launch.cli actor --config-json "$CONFIG_JSON" --replay "$REPLAY" --learner "$LEARNER" \
-    --id "$k" --run-dir "$RUN_DIR" >>"$RUN_DIR/logs/actor-$k.log" 2>&1 &
+    --id "$k" --run-dir "$RUN_DIR" "${SEC_ARGS[@]}" >>"$RUN_DIR/logs/actor-$k.log" 2>&1 &
   PIDS+=($!)
   say "started actor $k (pid $!), log $RUN_DIR/logs/actor-$k.log"
 done

@@ -10,11 +10,14 @@
 #   --steps S     stop by itself once the learner has made S updates in all
 #   --set k=v     config override (repeatable), e.g. --set actor.num_envs=4
 #   --no-eval     do not start the evaluator
+#   --keys DIR    CURVE keys of this host (`lucidzero keys --out KEYS` makes KEYS/server): every
+#                 socket speaks CURVE and takes only clients in DIR/allowed/
+#   --insecure    bind a non-loopback LUCIDZERO_HOST without keys (no encryption, no auth)
 #
 # Ports (environment): LUCIDZERO_REPLAY_PORT (5555), LUCIDZERO_LEARNER_PORT (5557; the weights
 # announce PUB binds LUCIDZERO_ANNOUNCE_PORT, default learner port + 1). LUCIDZERO_HOST (127.0.0.1)
-# is the address the sockets bind and connect on; use 0.0.0.0 to take remote actors
-# (launch/actor_host.sh) and give them this host's name.
+# is the address the sockets bind and connect on; use 0.0.0.0 or this host's address to take
+# remote actors (launch/actor_host.sh), which then needs --keys (or --insecure).
 # Logs: <run_dir>/logs/<role>.log. Ctrl-C (or SIGTERM) stops everything in order: actors and
 # evaluator, then the learner (it writes a last checkpoint), then the replay.
 set -Eeuo pipefail
@@ -31,6 +34,7 @@ RUN_DIR=""
 STEPS=0
 EVAL=1
 SETS=()
+SEC_ARGS=()
 while [[ $# -gt 0 ]]; do
   case "$1" in
     --actors) ACTORS="${2:?--actors needs a number}"; shift 2 ;;
@@ -39,6 +43,10 @@ while [[ $# -gt 0 ]]; do
     --steps) STEPS="${2:?--steps needs a number}"; shift 2 ;;
     --set) SETS+=("${2:?--set needs section.field=value}"); shift 2 ;;
     --no-eval) EVAL=0; shift ;;
+    --keys) KEYS="${2:?--keys needs a directory}"; shift 2
+            [[ -d "$KEYS" ]] || die "--keys $KEYS is not a directory"
+            SEC_ARGS+=(--keys "$(cd "$KEYS" && pwd -P)") ;;
+    --insecure) SEC_ARGS+=(--insecure); shift ;;
     -h|--help) sed -n '2,22p' "${BASH_SOURCE[0]}"; exit 0 ;;
     *) die "unknown argument $1 (see --help)" ;;
   esac
@@ -59,6 +67,24 @@ RUN_DIR="${RUN_DIR:-runs/local-$PRESET-$(date +%Y%m%d-%H%M%S)}"
 mkdir -p "$RUN_DIR/logs"
 RUN_DIR="$(cd "$RUN_DIR" && pwd -P)"
 SHM="lucidzero-$$-weights"
+
+# Refuse an unsecured non-loopback bind (or missing key files) before any role starts.
+"$VPY" - "$HOST" "$REPLAY_PORT" "$LEARNER_PORT" "$ANNOUNCE_PORT" "${SEC_ARGS[@]}" <<'EOF' || exit 2
+import argparse, sys
+from shared.security import SecurityConfig, SecurityError, add_security_arguments
+p = argparse.ArgumentParser()
+p.add_argument("host"); p.add_argument("ports", nargs=3)
+add_security_arguments(p)
+args = p.parse_args()
+sec = SecurityConfig.from_args(args)
+try:
+    for port in args.ports:
+        sec.check_bind(f"tcp://{args.host}:{port}")
+    sec.check_client()
+except SecurityError as e:
+    sys.exit(f"[local] ERROR: {e}")
+print(f"[local] sockets on {args.host}: {sec.describe()}")
+EOF
 
 # The resolved config, written once: every role reads it, so all run the same config and hash.
 "$VPY" - "$RUN_DIR" "$PRESET" "${SETS[@]}" <<'EOF' || die "config refused (see above)"
@@ -134,18 +160,18 @@ shutdown() {
 trap 'shutdown; exit 130' INT TERM
 trap 'shutdown' EXIT
 
-start replay replay --run-dir "$RUN_DIR" --bind "tcp://$HOST:$REPLAY_PORT"
+start replay replay --run-dir "$RUN_DIR" --bind "tcp://$HOST:$REPLAY_PORT" "${SEC_ARGS[@]}"
 LEARNER_ARGS=(learner --config-json "$CFG" --replay "$REPLAY" --run-dir "$RUN_DIR"
               --bind "tcp://$HOST:$LEARNER_PORT" --announce-bind "tcp://$HOST:$ANNOUNCE_PORT"
-              --weights-shm "$SHM")
+              --weights-shm "$SHM" "${SEC_ARGS[@]}")
 [[ "$STEPS" -gt 0 ]] && LEARNER_ARGS+=(--steps "$STEPS")
 start learner "${LEARNER_ARGS[@]}"
 for ((k = 0; k < ACTORS; k++)); do
   start "actor-$k" actor --config-json "$CFG" --replay "$REPLAY" --learner "$LEARNER" \
-    --weights-shm "$SHM" --id "$k" --run-dir "$RUN_DIR"
+    --weights-shm "$SHM" --id "$k" --run-dir "$RUN_DIR" "${SEC_ARGS[@]}"
 done
 [[ $EVAL == 1 ]] && start evaluator evaluator --config-json "$CFG" --weights-shm "$SHM" \
-  --run-dir "$RUN_DIR"
+  --run-dir "$RUN_DIR" "${SEC_ARGS[@]}"
 
 say "run directory: $RUN_DIR"
 say "logs:    $RUN_DIR/logs/{replay,learner,actor-K,evaluator}.log"

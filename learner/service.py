@@ -1,7 +1,8 @@
 """`lucidzero learner`: trains on replay batches, checkpoints, serves weights by version.
 
-    lucidzero learner --replay tcp://HOST:PORT --run-dir D [--bind tcp://*:PORT]
+    lucidzero learner --replay tcp://HOST:PORT --run-dir D [--bind tcp://127.0.0.1:PORT]
                       [--weights-shm NAME] [--steps S] [--publish-every 50] [--config-json F]
+                      [--keys DIR | --insecure]
 
 Phases, as in launch/inline.py: bootstrap (wait until the replay holds `train.bootstrap_samples`
 transitions, which actors make with random actions until weights version >= 1 exist), then
@@ -12,6 +13,8 @@ Batches are prefetched: a background thread with its own replay client keeps a s
 so the train step does not wait on a round trip while the replay has data. The time the train
 loop does wait is the starvation fraction. Weights go out on a PUB announce + DEALER/ROUTER fetch
 (remote actors) and into a shared-memory slot (actors on this host), see learner/weights.py.
+Binding a non-loopback address needs CURVE keys (`--keys`, shared/security.py) or --insecure;
+with keys the learner's own replay connection speaks CURVE too.
 
 On SIGINT/SIGTERM, or after `--steps` learner steps, it writes a last checkpoint and exits 0; on
 start it resumes from the run's latest checkpoint (step count, optimiser state, weights version).
@@ -39,6 +42,7 @@ from actor.service import (
 from learner.checkpoint import learner_payload, load_latest, restore_learner, save_checkpoint
 from shared.config import RunConfig
 from shared.metrics import CSV_COLUMNS, MetricsWriter
+from shared.security import NO_SECURITY, SecurityConfig, add_security_arguments
 from shared.types import Batch
 
 LEARNER_COLUMNS = CSV_COLUMNS + [
@@ -137,16 +141,26 @@ class BatchPrefetcher:
 
 class LearnerService:
     def __init__(self, cfg: RunConfig, run_dir: str | Path, replay_addr: str, *,
-                 bind: str | None = "tcp://*:5557", announce_bind: str | None = None,
+                 bind: str | None = "tcp://127.0.0.1:5557", announce_bind: str | None = None,
                  shm_name: str | None = None, steps: int = 0, publish_every: int = 50,
                  prefetch: int = 4, metrics_every_s: float = 10.0, log=print,
-                 stop: StopFlag | None = None) -> None:
+                 stop: StopFlag | None = None, security: SecurityConfig | None = None) -> None:
         import secrets
 
         from learner.trainer import Learner
-        from learner.weights import ShmWeightsWriter, WeightsManifest, WeightsServer
+        from learner.weights import (
+            ShmWeightsWriter,
+            WeightsManifest,
+            WeightsServer,
+            announce_address,
+        )
         from shared.envs import make_spec
 
+        self.security = security or NO_SECURITY
+        if bind:  # SecurityError before anything starts
+            for addr in (bind, announce_bind or announce_address(bind)):
+                self.security.check_bind(addr)
+        self.security.check_client()
         self.cfg, self.log = cfg, log
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -174,11 +188,12 @@ class LearnerService:
                 f"{self.learner.weights_version}")
         self._client_args = (replay_addr, "learner", self.config_hash)
         self.replay = connect_replay(replay_addr, "learner", self.config_hash, self.run_id,
-                                     self.stop, log)
+                                     self.stop, log, security=self.security)
         if self.replay is None:
             raise SystemExit(0)
         self.manifest = WeightsManifest.from_state_dict(self.learner.model.state_dict())
-        self.server = WeightsServer(bind, self.config_hash, announce_bind) if bind else None
+        self.server = WeightsServer(bind, self.config_hash, announce_bind,
+                                    security=self.security) if bind else None
         self.shm = ShmWeightsWriter(shm_name, self.manifest) if shm_name else None
         self.prefetch_depth = prefetch
         self.prefetcher: BatchPrefetcher | None = None
@@ -225,7 +240,8 @@ class LearnerService:
 
         addr, role, h = self._client_args
         rid = self.run_id + "-prefetch-" + secrets.token_hex(2)
-        self.prefetcher = BatchPrefetcher(lambda: ReplayClient(addr, role, h, rid),
+        sec = self.security
+        self.prefetcher = BatchPrefetcher(lambda: ReplayClient(addr, role, h, rid, security=sec),
                                           self.cfg.train.batch_size, self.prefetch_depth)
         return self.prefetcher
 
@@ -401,8 +417,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_config_arguments(p)
     p.add_argument("--replay", required=True, help="replay server, tcp://HOST:PORT")
     p.add_argument("--run-dir", required=True, help="checkpoints/, metrics.csv, status.json")
-    p.add_argument("--bind", default="tcp://*:5557",
-                   help="weights fetch socket (ROUTER); the announce PUB binds the next port")
+    p.add_argument("--bind", default="tcp://127.0.0.1:5557",
+                   help="weights fetch socket (ROUTER); the announce PUB binds the next port. "
+                        "A non-loopback address needs --keys (or --insecure)")
     p.add_argument("--announce-bind", default=None, help="announce PUB (default: --bind port+1)")
     p.add_argument("--weights-shm", default=None,
                    help="also publish into this shared-memory slot (actors on this host)")
@@ -411,6 +428,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--publish-every", type=int, default=50, help="updates between weight versions")
     p.add_argument("--prefetch", type=int, default=4, help="batches kept ready")
     p.add_argument("--metrics-every-s", type=float, default=10.0)
+    add_security_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -421,12 +439,19 @@ def run(args: argparse.Namespace) -> int:
     def log(line: str) -> None:
         print(line, flush=True)
 
-    service = LearnerService(cfg, args.run_dir, args.replay, bind=args.bind,
-                             announce_bind=args.announce_bind, shm_name=args.weights_shm,
-                             steps=args.steps, publish_every=args.publish_every,
-                             prefetch=args.prefetch, metrics_every_s=args.metrics_every_s,
-                             log=log, stop=stop)
+    from replay.server import ReplayError
+
+    try:
+        service = LearnerService(cfg, args.run_dir, args.replay, bind=args.bind,
+                                 announce_bind=args.announce_bind, shm_name=args.weights_shm,
+                                 steps=args.steps, publish_every=args.publish_every,
+                                 prefetch=args.prefetch, metrics_every_s=args.metrics_every_s,
+                                 log=log, stop=stop, security=SecurityConfig.from_args(args))
+    except ReplayError as e:
+        log(f"[learner] the replay refused us: {e}")
+        return 2
     log(f"[learner] config {service.config_hash} ({cfg.preset}), replay {args.replay}, weights "
-        f"tcp {args.bind}" + (f" + shm {args.weights_shm}" if args.weights_shm else "")
+        f"tcp {args.bind} ({service.security.describe()})"
+        + (f" + shm {args.weights_shm}" if args.weights_shm else "")
         + f", training to step {service.steps}, run dir {args.run_dir}")
     return service.run()

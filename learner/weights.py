@@ -15,7 +15,9 @@ Three parts (DESIGN.md Sec. 2):
   the version number on PUB (a lost announce costs nothing: clients also poll), and serves
   WEIGHTS_REQUEST(have_version) on ROUTER with WEIGHTS when it has newer ones, else with a
   WEIGHTS_ANNOUNCE naming its current version (the small "none newer" reply). The server runs in
-  its own thread, so a long train step never delays a fetch.
+  its own thread, so a long train step never delays a fetch. Both sockets are secured by
+  `shared.security` (CURVE with an allowlist when the learner has --keys; a non-loopback bind
+  without keys is refused unless --insecure), and so are the client's DEALER and SUB.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ import numpy as np
 import zmq
 
 from shared import wire
+from shared.security import NO_SECURITY, HandshakeWatch, SecurityConfig
 from shared.wire import Kind, WireError
 
 _log = logging.getLogger(__name__)
@@ -339,10 +342,13 @@ class WeightsServer:
     """
 
     def __init__(self, bind: str, config_hash: str, announce_bind: str | None = None,
-                 reannounce_s: float = 2.0) -> None:
+                 reannounce_s: float = 2.0, security: SecurityConfig | None = None) -> None:
         self.config_hash = config_hash
         self.bind = bind
         self.announce_bind = announce_bind or announce_address(bind)
+        self.security = security or NO_SECURITY
+        for addr in (self.bind, self.announce_bind):
+            self.security.check_bind(addr)  # SecurityError here, not in the thread
         self.reannounce_s = reannounce_s
         self.rejects = wire.RejectCounter("weights server", logger=_log)
         self.requests = 0
@@ -379,9 +385,11 @@ class WeightsServer:
             router = self._ctx.socket(zmq.ROUTER)
             configure_socket(router, max_msg=1024 * 1024)  # requests are small
             router.setsockopt(zmq.ROUTER_MANDATORY, 1)
+            self.security.configure_server(router, self.bind)
             router.bind(self.bind)
             pub = self._ctx.socket(zmq.PUB)
             configure_socket(pub, max_msg=1024 * 1024, hwm=10)
+            self.security.configure_server(pub, self.announce_bind)  # ZAP covers PUB too
             pub.bind(self.announce_bind)
             announce_port = int(pub.getsockopt_string(zmq.LAST_ENDPOINT).rsplit(":", 1)[1])
         except BaseException as e:  # noqa: BLE001 - handed to the constructor
@@ -457,9 +465,13 @@ class WeightsClient:
 
     def __init__(self, learner_addr: str | None, config_hash: str, run_id: str,
                  manifest: WeightsManifest, shm_name: str | None = None, poll_s: float = 3.0,
-                 log: Callable[[str], None] = print) -> None:
+                 log: Callable[[str], None] = print,
+                 security: SecurityConfig | None = None) -> None:
         self.config_hash, self.run_id, self.manifest = config_hash, run_id, manifest
         self.shm_name, self.poll_s, self.log = shm_name, poll_s, log
+        self.security = security or NO_SECURITY
+        self._handshake: HandshakeWatch | None = None
+        self._waiting_logged = 0.0
         self.have = -1
         self._shm: ShmWeightsReader | None = None
         self._shm_tried = 0.0
@@ -476,6 +488,14 @@ class WeightsClient:
         if learner_addr and not shm_name:
             self._dealer = self._ctx.socket(zmq.DEALER)
             configure_socket(self._dealer)
+            try:
+                self.security.configure_client(self._dealer)
+            except BaseException:
+                self._dealer.close(0)
+                raise
+            # Watched for the client's life: a key the learner's allowlist lacks is fatal.
+            self._handshake = HandshakeWatch(self._dealer, f"the learner at {learner_addr}",
+                                             self.security)
             self._dealer.connect(learner_addr)
             self._send_hello()
 
@@ -506,6 +526,11 @@ class WeightsClient:
     def _poll_tcp(self) -> WeightsSnapshot | None:
         now = time.monotonic()
         got: WeightsSnapshot | None = None
+        if self._handshake is not None and self.fatal is None:
+            denied = self._handshake.poll()
+            if denied:
+                self.fatal = denied
+                self.log(f"[weights] {denied}")
         while True:
             try:
                 frames = self._dealer.recv_multipart(zmq.NOBLOCK, copy=False)
@@ -553,6 +578,11 @@ class WeightsClient:
                     continue
                 self._announced = max(self._announced, msg.weights_version)
         if not self._hello_ok and now - self._hello_sent > self.poll_s:
+            if now - self._waiting_logged > 60.0 and self._handshake is not None:
+                if self._waiting_logged:  # not on the first resend: the learner may be starting
+                    self.log(f"[weights] no answer from the learner at {self._addr} yet"
+                             f"{self._handshake.timeout_hint()}")
+                self._waiting_logged = now
             self._send_hello()
         have = max(self.have, got.version if got else -1)
         stale = self._request_outstanding and now - self._last_request > 2 * self.poll_s
@@ -565,6 +595,7 @@ class WeightsClient:
         host = urlsplit(self._addr).hostname
         self._sub = self._ctx.socket(zmq.SUB)
         configure_socket(self._sub, max_msg=64 * 1024, hwm=10)
+        self.security.configure_client(self._sub)
         self._sub.setsockopt(zmq.SUBSCRIBE, b"")
         self._sub.connect(f"tcp://{host}:{port}")
 
@@ -580,6 +611,8 @@ class WeightsClient:
     def close(self) -> None:
         if self._shm is not None:
             self._shm.close()
+        if self._handshake is not None:
+            self._handshake.close()
         for s in (self._dealer, self._sub):
             if s is not None:
                 s.close(0)

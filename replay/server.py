@@ -2,6 +2,9 @@
 
     lucidzero replay --run-dir runs/R [--bind tcp://127.0.0.1:5555] [--fsync always|none]
                      [--log-file-mb 64] [--prioritized] [--preset P --config F --set k=v]
+                     [--keys DIR | --insecure]
+
+A non-loopback --bind needs CURVE keys (`--keys`, shared/security.py) or an explicit --insecure.
 
 One ROUTER socket (DESIGN.md Sec. 2). Every client first says HELLO with its role and config
 hash; the conversation, each message built and checked by `shared.wire`:
@@ -59,6 +62,13 @@ from replay.log import SegmentLog
 from shared import wire
 from shared.config import ConfigError, RunConfig, config_from_dict, load_config
 from shared.envs import EnvSpec, make_spec
+from shared.security import (
+    NO_SECURITY,
+    HandshakeWatch,
+    SecurityConfig,
+    add_security_arguments,
+    auth_denials,
+)
 from shared.types import Batch, Segment
 from shared.wire import Kind, WireError
 
@@ -233,7 +243,10 @@ class ReplayServer:
                  error_buffer: float | None = None, max_held_segments: int = 256,
                  max_held_bytes: int = 512 << 20, stats_every_s: float = 10.0, seed: int = 0,
                  context: zmq.Context | None = None,
-                 log: Callable[[str], None] | None = None) -> None:
+                 log: Callable[[str], None] | None = None,
+                 security: SecurityConfig | None = None) -> None:
+        self.security = security or NO_SECURITY
+        self.security.check_bind(bind)  # SecurityError before anything is touched
         self.cfg, self.spec = cfg, spec
         self.config_hash = cfg.config_hash()
         self.run_dir = Path(run_dir)
@@ -297,6 +310,7 @@ class ReplayServer:
         s.setsockopt(zmq.HEARTBEAT_IVL, HEARTBEAT_IVL_MS)
         s.setsockopt(zmq.HEARTBEAT_TIMEOUT, HEARTBEAT_TIMEOUT_MS)
         s.setsockopt(zmq.HEARTBEAT_TTL, HEARTBEAT_TTL_MS)
+        self.security_mode = self.security.configure_server(s, bind)
         s.bind(bind)
         self.address: str = s.getsockopt_string(zmq.LAST_ENDPOINT)
         self._poller = zmq.Poller()
@@ -685,6 +699,7 @@ class ReplayServer:
             "replay/log_files": len(self.log.file_numbers()),
             "replay/log_bytes": self.log.disk_bytes(),
             "replay/log_files_deleted": c["log_files_deleted"],
+            "replay/auth_denied": auth_denials(self._ctx),
             "replay/restored_segments": self.restore_report.segments,
             "replay/restored_transitions": self.restore_report.transitions,
             "replay/restored_torn": self.restore_report.torn,
@@ -754,7 +769,8 @@ class ReplayClient:
 
     def __init__(self, addr: str, role: str, config_hash: str, run_id: str = "", *,
                  hello_timeout_ms: int = 10_000, send_timeout_ms: int = 10_000,
-                 context: zmq.Context | None = None) -> None:
+                 context: zmq.Context | None = None,
+                 security: SecurityConfig | None = None) -> None:
         self.addr, self.role, self.config_hash = addr, role, config_hash
         self.run_id = run_id or secrets.token_hex(8)
         self._ctx = context or zmq.Context.instance()
@@ -769,6 +785,14 @@ class ReplayClient:
         s.setsockopt(zmq.HEARTBEAT_IVL, HEARTBEAT_IVL_MS)
         s.setsockopt(zmq.HEARTBEAT_TIMEOUT, HEARTBEAT_TIMEOUT_MS)
         s.setsockopt(zmq.HEARTBEAT_TTL, HEARTBEAT_TTL_MS)
+        security = security or NO_SECURITY
+        try:
+            security.configure_client(s)
+        except BaseException:
+            s.close(0)
+            raise
+        # Watched only during HELLO: a ZAP denial of our key is told apart from a slow server.
+        handshake = HandshakeWatch(s, f"the replay at {addr}", security)
         s.connect(addr)
         self.refused: collections.deque[tuple[int, str, str]] = collections.deque(maxlen=1000)
         self.errors: collections.deque[tuple[str, str]] = collections.deque(maxlen=100)
@@ -779,16 +803,30 @@ class ReplayClient:
         self._stats: dict[str, float] | None = None
         self._hello_ok = False
         self._sample_seq = 0
+        denied: list[str] = []
+
+        def hello_or_denied() -> bool:
+            fatal = handshake.poll()
+            if fatal:
+                denied.append(fatal)
+            return self._hello_ok or bool(denied)
+
         try:
             self._send(wire.hello_frames(role, self.run_id, config_hash))
-            ok = self._wait(lambda: self._hello_ok, hello_timeout_ms)
+            ok = self._wait(hello_or_denied, hello_timeout_ms, step_ms=100)
+            hint = "" if ok else handshake.timeout_hint()
         except BaseException:
+            handshake.close()
             self.close()
             raise
+        handshake.close()
+        if denied:
+            self.close()
+            raise ReplayError("auth_denied", denied[0])
         if not ok:
             self.close()
             raise ReplayError("timeout", f"no HELLO_OK from the replay at {addr} within "
-                                         f"{hello_timeout_ms} ms")
+                                         f"{hello_timeout_ms} ms{hint}")
 
     # ------------------------------------------------------------------------------------------
     def _send(self, frames: Sequence[Any]) -> None:
@@ -845,11 +883,15 @@ class ReplayClient:
                 n += 1
         return n
 
-    def _wait(self, done: Callable[[], bool], timeout_ms: int) -> bool:
+    def _wait(self, done: Callable[[], bool], timeout_ms: int,
+              step_ms: int | None = None) -> bool:
+        """Pump until done() or timeout_ms; `step_ms` bounds each wait (done() then also
+        watches something other than this socket)."""
         deadline = time.monotonic() + timeout_ms / 1000
         while not done():
             left = deadline - time.monotonic()
-            self._pump(max(0, math.ceil(left * 1000)))  # at least one look, even at timeout 0
+            wait_ms = max(0, math.ceil(left * 1000))  # at least one look, even at timeout 0
+            self._pump(wait_ms if step_ms is None else min(wait_ms, step_ms))
             if left <= 0:
                 return done()
         return True
@@ -930,6 +972,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="limiter slack in samples (default: one segment plus two batches)")
     p.add_argument("--stats-every", type=float, default=10.0,
                    help="seconds between rows of <run-dir>/replay_stats.csv")
+    add_security_arguments(p)
 
 
 def _resolve_config(args: argparse.Namespace) -> RunConfig:
@@ -958,6 +1001,8 @@ def _resolve_config(args: argparse.Namespace) -> RunConfig:
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    security = SecurityConfig.from_args(args)
+    security.check_bind(args.bind)  # before the config is written or the log is read
     cfg = _resolve_config(args)
     spec = make_spec(cfg.env)
     server = ReplayServer(cfg, spec, args.bind, args.run_dir, fsync=args.fsync,
@@ -965,7 +1010,7 @@ def run(args: argparse.Namespace) -> int:
                           prioritized=args.prioritized,
                           samples_per_insert=args.samples_per_insert,
                           min_size_to_sample=args.min_size, error_buffer=args.error_buffer,
-                          stats_every_s=args.stats_every)
+                          stats_every_s=args.stats_every, security=security)
 
     def on_signal(signum, frame):  # noqa: ARG001
         server.stop()
@@ -975,8 +1020,8 @@ def run(args: argparse.Namespace) -> int:
     lim = server.limiter
     print(f"[replay] listening on {server.address} (config {server.config_hash}, capacity "
           f"{server.buffer.capacity} transitions, limiter {lim.samples_per_insert:g} samples/"
-          f"insert, min size {lim.min_size_to_sample}, error buffer {lim.error_buffer:g})",
-          flush=True)
+          f"insert, min size {lim.min_size_to_sample}, error buffer {lim.error_buffer:g}; "
+          f"{server.security_mode}: {security.describe()})", flush=True)
     try:
         server.serve_forever()
     finally:

@@ -197,16 +197,25 @@ class BatchedMCTS:
             #    network call per depth level across the trees still descending, then one
             #    prediction call over all leaves.
             depth = np.array([len(p) for p in paths_actions])
-            noise = [draw_noise(rngs[t], int(depth[t]), model.noise_dim) for t in range(T)]
-            rewards = np.zeros((T, int(depth.max())))
+            D = int(depth.max())
+            noise = np.zeros((T, D, model.noise_dim), dtype=np.float32)
+            acts = np.zeros((T, D), dtype=np.int64)
+            for t in range(T):
+                noise[t, : depth[t]] = draw_noise(rngs[t], int(depth[t]), model.noise_dim)
+                acts[t, : depth[t]] = paths_actions[t]
+            noise_t, acts_t = torch.from_numpy(noise), torch.from_numpy(acts)
+            rewards = np.zeros((T, D))
             leaf_state = [None] * T
             state, live_prev = root_state, np.arange(T)
-            for level in range(int(depth.max())):
+            for level in range(D):
                 live = np.nonzero(depth > level)[0]
                 if len(live) < len(live_prev):
-                    state = state[torch.as_tensor(np.searchsorted(live_prev, live))]
-                act = torch.as_tensor([paths_actions[t][level] for t in live], dtype=torch.long)
-                nz = torch.as_tensor(np.stack([noise[t][level] for t in live]))
+                    state = state[torch.from_numpy(np.searchsorted(live_prev, live))]
+                if len(live) == T:
+                    act, nz = acts_t[:, level], noise_t[:, level]
+                else:
+                    sel = torch.from_numpy(live)
+                    act, nz = acts_t[sel, level], noise_t[sel, level]
                 state, r = model.dynamics_inference(state, act, nz)
                 rewards[live, level] = r.numpy()
                 for j in np.nonzero(depth[live] == level + 1)[0]:

@@ -23,6 +23,7 @@ Metrics go to <run_dir>/actors/actor-K/metrics.csv, a summary to summary.json be
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import secrets
@@ -120,6 +121,17 @@ def connect_replay(addr: str, role: str, config_hash: str, run_id: str, stop: St
 # ----------------------------------------------------------------------------------------------
 # The unacked-segment window
 # ----------------------------------------------------------------------------------------------
+
+
+def seq_ranges(seqs: set[int]) -> list[list[int]]:
+    """Sorted seqs as inclusive [first, last] runs: {0, 1, 2, 5} -> [[0, 2], [5, 5]]."""
+    out: list[list[int]] = []
+    for s in sorted(seqs):
+        if out and s == out[-1][1] + 1:
+            out[-1][1] = s
+        else:
+            out.append([s, s])
+    return out
 
 
 def segment_nbytes(seg: Segment) -> int:
@@ -270,6 +282,7 @@ class ActorService:
         self.refused = 0
         self.versions_received: list[int] = []
         self.acked_versions: dict[int, int] = {}  # weights version -> segments acked with it
+        self.acked_seqs: set[int] = set()  # every seq of this run the replay acked (summary)
         self.returns: deque[float] = deque(maxlen=20)
         self.episodes = 0
         self.window_wait_s = 0.0
@@ -330,6 +343,7 @@ class ActorService:
             p = self.window.ack(seq)
             if p is not None:
                 self.segments_acked += 1
+                self.acked_seqs.add(seq)
                 v = p.seg.weights_version
                 self.acked_versions[v] = self.acked_versions.get(v, 0) + 1
             self.duplicates += int(dup)
@@ -408,6 +422,7 @@ class ActorService:
                "perf/search_frac": (self.sp.timing["search"] - search) / dt}
         if self.metrics is not None:
             self.metrics.write(row)
+            self._write_summary()  # also while running: a killed actor leaves what it had
         self.log(f"[actor {self.opts.actor_id}] env steps {self.env_steps} "
                  f"({row['perf/env_steps_per_s']:.0f}/s), weights v{self.sp.weights_version}, "
                  f"sent {self.segments_sent} acked {self.segments_acked} unacked "
@@ -422,7 +437,17 @@ class ActorService:
                 "unacked_at_exit": len(self.window) + len(self.outbox),
                 "versions_received": self.versions_received,
                 "acked_versions": {str(k): v for k, v in sorted(self.acked_versions.items())},
+                # which (run id, seq) the replay acked, for checks against its log
+                "acked_count": len(self.acked_seqs),
+                "acked_ranges": seq_ranges(self.acked_seqs),
+                "acked_sha256": hashlib.sha256(
+                    ",".join(map(str, sorted(self.acked_seqs))).encode()).hexdigest(),
                 "wall_s": time.monotonic() - self.t0}
+
+    def _write_summary(self) -> None:
+        tmp = self.out_dir / ".summary.json.tmp"  # atomic: a reader never sees half a file
+        tmp.write_text(json.dumps(self.summary(), indent=1) + "\n")
+        tmp.replace(self.out_dir / "summary.json")
 
     def _finish(self) -> None:
         deadline = time.monotonic() + self.opts.drain_s
@@ -434,7 +459,7 @@ class ActorService:
         if self.metrics is not None:
             self._write_metrics(time.monotonic(), (self.t0, 0, 0.0))
             self.metrics.close()
-            (self.out_dir / "summary.json").write_text(json.dumps(self.summary(), indent=1) + "\n")
+            self._write_summary()
         self.log(f"[actor {self.opts.actor_id}] summary {json.dumps(self.summary())}")
         if self.reconnect is not None:
             self.reconnect.close()

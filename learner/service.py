@@ -41,7 +41,7 @@ from actor.service import (
 )
 from learner.checkpoint import learner_payload, load_latest, restore_learner, save_checkpoint
 from shared.config import RunConfig
-from shared.metrics import CSV_COLUMNS, MetricsWriter
+from shared.metrics import CSV_COLUMNS, MetricsWriter, TeeWriter, TensorBoardWriter
 from shared.security import NO_SECURITY, SecurityConfig, add_security_arguments
 from shared.types import Batch
 
@@ -68,6 +68,25 @@ def replay_transitions(stats: dict[str, Any]) -> float:
 def replay_env_steps(stats: dict[str, Any]) -> float:
     """Transitions the replay inserted since it started (actors' env steps that reached it)."""
     return _stat(stats, "replay/transitions_inserted", "replay/transitions")
+
+
+PUBLISHED_VERSION_FILE = "published_version"
+
+
+def write_published_version(run_dir: Path, version: int) -> None:
+    """Record the newest weights version handed to actors (atomic rename; a process kill
+    cannot lose it), so a learner resumed from an older checkpoint numbers on above it."""
+    tmp = run_dir / f".{PUBLISHED_VERSION_FILE}.tmp"
+    tmp.write_text(f"{version}\n")
+    tmp.replace(run_dir / PUBLISHED_VERSION_FILE)
+
+
+def read_published_version(run_dir: Path) -> int:
+    """The version `write_published_version` recorded last; -1 if none (or unreadable)."""
+    try:
+        return int((run_dir / PUBLISHED_VERSION_FILE).read_text())
+    except (OSError, ValueError):
+        return -1
 
 
 class EnvStepCounter:
@@ -144,7 +163,8 @@ class LearnerService:
                  bind: str | None = "tcp://127.0.0.1:5557", announce_bind: str | None = None,
                  shm_name: str | None = None, steps: int = 0, publish_every: int = 50,
                  prefetch: int = 4, metrics_every_s: float = 10.0, log=print,
-                 stop: StopFlag | None = None, security: SecurityConfig | None = None) -> None:
+                 stop: StopFlag | None = None, security: SecurityConfig | None = None,
+                 tb_images_every: int = 1000) -> None:
         import secrets
 
         from learner.trainer import Learner
@@ -186,6 +206,13 @@ class LearnerService:
             self.env_steps = EnvStepCounter(float(extra.get("env_steps", 0.0)), resumed=True)
             log(f"[learner] resumed from {path}: step {self.learner.step}, weights version "
                 f"{self.learner.weights_version}")
+            published = read_published_version(self.run_dir)
+            if published > self.learner.weights_version:
+                # Versions after the checkpoint went out before a crash: never reuse their
+                # numbers for other weights (actors would take them for ones they have).
+                log(f"[learner] versions up to {published} were published after that "
+                    f"checkpoint; the next one is {published + 1}")
+                self.learner.weights_version = published
         self._client_args = (replay_addr, "learner", self.config_hash)
         self.replay = connect_replay(replay_addr, "learner", self.config_hash, self.run_id,
                                      self.stop, log, security=self.security)
@@ -197,7 +224,12 @@ class LearnerService:
         self.shm = ShmWeightsWriter(shm_name, self.manifest) if shm_name else None
         self.prefetch_depth = prefetch
         self.prefetcher: BatchPrefetcher | None = None
-        self.metrics = MetricsWriter(self.run_dir, columns=LEARNER_COLUMNS)
+        # every metrics row also to TensorBoard (<run_dir>/tb): all its numeric keys, so each
+        # loss term, throughput and policy lag; eval.csv rows as they appear; pictures below
+        self.tb = TensorBoardWriter(self.run_dir / "tb")
+        self.metrics = TeeWriter(MetricsWriter(self.run_dir, columns=LEARNER_COLUMNS), self.tb)
+        self.tb_images_every = max(0, tb_images_every)
+        self._eval_rows_seen = 0
         self.t0 = time.monotonic()
         self.stats: dict[str, Any] = {}
         self.wait_s = 0.0  # time the train loop spent waiting for a batch (after bootstrap)
@@ -219,6 +251,7 @@ class LearnerService:
 
     def publish(self) -> int:
         version = self.learner.publish()
+        write_published_version(self.run_dir, version)  # before any actor can see it
         state = self.learner.model.state_dict()
         if self.shm is not None:
             self.shm.publish(version, state, self.learner.step)
@@ -322,6 +355,8 @@ class LearnerService:
             if batch is None:
                 break
             m = self.learner.update(batch)
+            if self.tb_images_every and self.learner.step % self.tb_images_every == 0:
+                self._tb_images(batch)
             if self.learner.step % self.publish_every == 0:
                 self.publish()
             if self.learner.step - self.last_ckpt_step >= self.cfg.checkpoint_every_updates:
@@ -351,6 +386,7 @@ class LearnerService:
                 "perf/env_steps_per_s": (env - win["env"]) / dt,
                 "learner/prefetch_queue": self.prefetcher.q.qsize() if self.prefetcher else 0}
         self.metrics.write(self._row(m, perf))
+        self._tb_eval_rows()
         self._write_status(perf)
         self.log(f"[learner] step {self.learner.step} v{self.learner.weights_version} "
                  f"{perf['perf/updates_per_s']:.1f} upd/s starved "
@@ -360,6 +396,40 @@ class LearnerService:
                  f"{m.get('learner/loss/total', float('nan')):.3f}")
         return {"t": now, "step": self.learner.step, "wait": self.wait_s, "env": env,
                 "upd": self.learner.update_seconds}
+
+    def _tb_images(self, batch: Batch) -> None:
+        """Latent-view and imagined-trajectory pictures of this batch into TensorBoard (none
+        for the muzero kind). A picture that fails is logged, never fatal to training."""
+        from explain.common import tensorboard_images
+
+        try:
+            images = tensorboard_images(self.learner.model, self.spec, self.cfg, batch)
+            self.tb.add_images(images, self.learner.step)
+        except Exception as e:  # noqa: BLE001 - drawing must not stop the learner
+            self.log(f"[learner] TensorBoard pictures at step {self.learner.step} failed: "
+                     f"{type(e).__name__}: {e}")
+
+    def _tb_eval_rows(self) -> None:
+        """New rows of the evaluator's eval.csv as eval/* scalars at their learner step."""
+        from shared.metrics import read_metrics
+
+        path = self.run_dir / "eval.csv"
+        if not path.exists():
+            return
+        try:
+            rows = read_metrics(path)
+        except (OSError, ValueError):
+            return
+        for r in rows[self._eval_rows_seen:]:
+            if r.get("learner_step") and r.get("return_mean"):  # a row written completely
+                self.tb.write({"learner/step": int(float(r["learner_step"])),
+                               **{f"eval/{k}": float(r[k]) for k in ("return_mean", "return_max",
+                                                                     "return_min",
+                                                                     "weights_version")
+                                  if r.get(k)}})
+                self._eval_rows_seen += 1
+            else:
+                break
 
     def _write_status(self, perf: dict[str, float]) -> None:
         self._last_perf = perf = {**getattr(self, "_last_perf", {}), **perf}
@@ -428,6 +498,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--publish-every", type=int, default=50, help="updates between weight versions")
     p.add_argument("--prefetch", type=int, default=4, help="batches kept ready")
     p.add_argument("--metrics-every-s", type=float, default=10.0)
+    p.add_argument("--tb-images-every", type=int, default=1000,
+                   help="learner steps between TensorBoard latent/imagination pictures (0: none)")
     add_security_arguments(p)
 
 
@@ -446,7 +518,8 @@ def run(args: argparse.Namespace) -> int:
                                  announce_bind=args.announce_bind, shm_name=args.weights_shm,
                                  steps=args.steps, publish_every=args.publish_every,
                                  prefetch=args.prefetch, metrics_every_s=args.metrics_every_s,
-                                 log=log, stop=stop, security=SecurityConfig.from_args(args))
+                                 log=log, stop=stop, security=SecurityConfig.from_args(args),
+                                 tb_images_every=args.tb_images_every)
     except ReplayError as e:
         log(f"[learner] the replay refused us: {e}")
         return 2

@@ -25,6 +25,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -170,8 +171,11 @@ class ShmWeightsWriter:
         try:
             self.shm = shared_memory.SharedMemory(name=name, create=True, size=_shm_size(manifest))
         except FileExistsError:
-            # A learner killed without cleanup left it; ours replaces it (readers re-attach).
+            # A learner killed without cleanup left it; ours replaces it. Its magic is cleared
+            # first, so readers still mapping it see it is dead and re-attach by name.
             stale = _attach_untracked(name)
+            if stale.size >= _HEADER_BYTES:
+                np.ndarray((_HEADER_INTS,), dtype=np.int64, buffer=stale.buf)[_H_MAGIC] = 0
             stale.close()
             stale.unlink()
             self.shm = shared_memory.SharedMemory(name=name, create=True, size=_shm_size(manifest))
@@ -214,6 +218,8 @@ class ShmWeightsWriter:
         return -1 if a < 0 else int(self._hdr[_H_VERSION + a])
 
     def close(self) -> None:
+        if self._hdr is not None:
+            self._hdr[_H_MAGIC] = 0  # readers of this mapping: the slot is gone, re-attach
         self._hdr = None  # drop the views before closing the mapping
         self._bufs = []
         try:
@@ -243,6 +249,10 @@ def _attach_untracked(name: str) -> shared_memory.SharedMemory:
         resource_tracker.register = register
 
 
+class SlotNotReady(ValueError):
+    """The named shared memory holds no valid weights slot header (yet, or any more)."""
+
+
 class ShmWeightsReader:
     """An actor's side of the slot. `read(newer_than)` returns a consistent snapshot or None."""
 
@@ -250,12 +260,14 @@ class ShmWeightsReader:
         self.manifest = manifest
         self.name = name
         self.shm = _attach_untracked(name)  # FileNotFoundError if not there yet
+        self._ino = os.fstat(self.shm._fd).st_ino  # which segment the name named (`stale`)
         if self.shm.size < _shm_size(manifest):
             raise ValueError(f"shared memory {name!r} is {self.shm.size} bytes; this model's "
                              f"slot needs {_shm_size(manifest)}")
         self._hdr = np.ndarray((_HEADER_INTS,), dtype=np.int64, buffer=self.shm.buf)
         if int(self._hdr[_H_MAGIC]) != _MAGIC:
-            raise ValueError(f"shared memory {name!r} is not a LucidZero weights slot")
+            raise SlotNotReady(f"shared memory {name!r} is not a LucidZero weights slot (or its "
+                               f"writer has not finished creating it, or has closed it)")
         if int(self._hdr[_H_DIGEST]) != manifest.digest():
             raise ValueError(f"shared memory {name!r} holds another model's weights (manifest "
                              f"digest {int(self._hdr[_H_DIGEST]):x}, this model "
@@ -264,6 +276,18 @@ class ShmWeightsReader:
         self._bufs = [np.ndarray((n,), dtype=np.float32, buffer=self.shm.buf,
                                  offset=_HEADER_BYTES + i * manifest.nbytes) for i in range(2)]
         self.retries = 0  # reads that found a buffer being written, or rewritten mid-copy
+
+    @property
+    def stale(self) -> bool:
+        """The writer closed this slot, or the name now names another segment (a restarted
+        learner's; the killed one's was unlinked by its resource tracker or by the new
+        writer): attach again by name to see newer versions."""
+        if int(self._hdr[_H_MAGIC]) != _MAGIC:
+            return True
+        try:
+            return os.stat(f"/dev/shm/{self.name.lstrip('/')}").st_ino != self._ino
+        except FileNotFoundError:
+            return True
 
     def latest_version(self) -> int:
         a = int(self._hdr[_H_ACTIVE])
@@ -475,6 +499,7 @@ class WeightsClient:
         self.have = -1
         self._shm: ShmWeightsReader | None = None
         self._shm_tried = 0.0
+        self._shm_checked = 0.0  # last look whether the slot was replaced
         self._ctx = zmq.Context.instance()
         self._dealer: zmq.Socket | None = None
         self._sub: zmq.Socket | None = None
@@ -508,7 +533,14 @@ class WeightsClient:
             self._shm_tried = now
             try:
                 self._shm = ShmWeightsReader(self.shm_name, self.manifest)
-            except FileNotFoundError:
+            except (FileNotFoundError, SlotNotReady):  # not there yet, or being replaced
+                return None
+        now = time.monotonic()
+        if now - self._shm_checked >= 0.5:  # a stat twice a second, not one per move
+            self._shm_checked = now
+            if self._shm.stale:  # the learner restarted: its new slot is another segment
+                self._shm.close()
+                self._shm = None
                 return None
         return self._shm.read(self.have)
 

@@ -28,7 +28,7 @@ from learner.trainer import Learner
 from replay.buffer import ReplayBuffer
 from shared.config import ConfigError, RunConfig
 from shared.envs import EnvSpec, make_spec
-from shared.metrics import MetricsWriter, Progress
+from shared.metrics import MetricsWriter, Progress, TeeWriter, TensorBoardWriter
 
 
 def make_replay(cfg: RunConfig, spec: EnvSpec) -> ReplayBuffer:
@@ -52,7 +52,8 @@ class InlineTrainer:
             "action_table": self.spec.action_table.tolist()}, indent=1))
         self.learner = Learner(cfg, self.spec)
         self.replay = make_replay(cfg, self.spec)
-        self.metrics = MetricsWriter(self.run_dir)
+        # every row to metrics.csv and to TensorBoard (<run_dir>/tb); closed with the metrics
+        self.metrics = TeeWriter(MetricsWriter(self.run_dir), TensorBoardWriter(self.run_dir / "tb"))
         self.rng = np.random.default_rng(cfg.train.seed)
         self.env_steps = 0
         self.episodes = 0

@@ -52,6 +52,61 @@ class MetricsWriter:
         self._f.close()
 
 
+class TensorBoardWriter:
+    """The same rows into TensorBoard event files under `log_dir` (<run_dir>/tb): every
+    numeric value of a row becomes a scalar under its key (`learner/loss/value`, ...), at the
+    row's `learner/step`. torch.utils.tensorboard's SummaryWriter; images as uint8 HWC.
+    Rows without a step, strings and non-finite values are skipped."""
+
+    def __init__(self, log_dir: str | Path, step_key: str = "learner/step",
+                 flush_secs: int = 10) -> None:
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.step_key = step_key
+        self.writer = SummaryWriter(str(log_dir), flush_secs=flush_secs)
+
+    def write(self, row: dict[str, Any]) -> None:
+        step = row.get(self.step_key)
+        if step is None or step == "":
+            return
+        step = int(step)
+        wall = time.time()
+        for key, value in row.items():
+            if key == self.step_key or isinstance(value, (bool, str)) or value is None:
+                continue
+            try:
+                v = float(value)
+            except (TypeError, ValueError):
+                continue
+            if math.isfinite(v):
+                self.writer.add_scalar(key, v, step, walltime=wall)
+
+    def add_images(self, images: dict[str, Any], step: int) -> None:
+        for tag, img in images.items():
+            self.writer.add_image(tag, img, int(step), dataformats="HWC")
+
+    def flush(self) -> None:
+        self.writer.flush()
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+class TeeWriter:
+    """Rows to several writers (the CSV and TensorBoard): `write` and `close` go to each."""
+
+    def __init__(self, *writers: Any) -> None:
+        self.writers = writers
+
+    def write(self, row: dict[str, Any]) -> None:
+        for w in self.writers:
+            w.write(row)
+
+    def close(self) -> None:
+        for w in self.writers:
+            w.close()
+
+
 def read_metrics(path: str | Path) -> list[dict[str, str]]:
     with open(path, newline="") as f:
         return list(csv.DictReader(f))

@@ -89,7 +89,7 @@ def best_path(nodes: list[dict], gamma: float) -> tuple[list[int], float]:
     return path[::-1], float(best_g)
 
 
-def prune(nodes: list[dict], top_k: int, max_nodes: int, keep: list[int]
+def prune(nodes: list[dict], top_k: int, max_nodes: int, keep: list[int], max_depth: int = 8
           ) -> tuple[set[int], dict[int, tuple[int, int]]]:
     """The node ids to draw, and for each drawn node the (count, visits) of what is hidden below
     it: the top_k children of each drawn node by visits (lower id on ties), then at most
@@ -110,6 +110,9 @@ def prune(nodes: list[dict], top_k: int, max_nodes: int, keep: list[int]
     if len(shown) > max_nodes:
         shown = set(sorted(shown, key=lambda c: (-nodes[c]["visits"], c))[:max(1, max_nodes)])
     shown.update(keep)
+    # A search with tiny priors (64+ joint actions, an untrained model) can grow a chain dozens
+    # of levels deep; past max_depth the drawing stops, and '+n pruned' counts the rest.
+    shown = {i for i in shown if nodes[i]["depth"] <= max_depth}
     hidden: dict[int, tuple[int, int]] = {}
     for n in nodes[1:]:
         if n["id"] in shown:
@@ -259,7 +262,7 @@ def _zoom(img: np.ndarray, inches: float) -> float:
 
 def run_tree(loaded: Loaded, step: int = 0, simulations: int | None = None, top_k: int = 3,
              max_nodes: int = 40, policy: str = "search", seed: int = 0,
-             render_size: int = 96) -> list[Path]:
+             render_size: int = 96, max_depth: int = 8) -> list[Path]:
     """Play to decision `step`, search there, draw the tree; write tree.{png,svg,json}."""
     episodes = play_episodes(loaded, max(step, 0), policy, seed, label="explain tree: playing")
     ep = episodes[0]
@@ -273,7 +276,8 @@ def run_tree(loaded: Loaded, step: int = 0, simulations: int | None = None, top_
     gamma = loaded.cfg.train.discount
     nodes = tree_nodes(res, loaded.spec)
     path, best_g = best_path(nodes, gamma)
-    shown, hidden = prune(nodes, top_k, max_nodes, path)
+    shown, hidden = prune(nodes, top_k, max_nodes, path, max_depth)
+    drawn_path = [i for i in path if i in shown]
     g = path_returns(nodes, gamma)
     for n in nodes:
         n["on_best_path"] = n["id"] in path
@@ -291,7 +295,7 @@ def run_tree(loaded: Loaded, step: int = 0, simulations: int | None = None, top_
     if not loaded.has_decoder:
         why = " No pictures of the path: the muzero baseline has no decoder."
     else:
-        dec = decode_path(loaded, stack, [nodes[i]["action"] for i in path[1:]])
+        dec = decode_path(loaded, stack, [nodes[i]["action"] for i in drawn_path[1:]])
         if pixels:
             thumbs = list(dec)
         elif renderer.mappable:
@@ -300,8 +304,11 @@ def run_tree(loaded: Loaded, step: int = 0, simulations: int | None = None, top_
             why = " No pictures of the path: " + renderer.why_not + "."
     if renderer is not None:
         renderer.close()
+    deeper = (f"; the red path goes {len(path) - len(drawn_path)} levels deeper than drawn"
+              if len(drawn_path) < len(path) else "")
     pruned_note = (f"{len(shown)} of {len(nodes)} nodes shown (top {top_k} children per node by "
-                   f"visits, at most {max_nodes} nodes, the red path always kept)"
+                   f"visits, at most {max_nodes} nodes, depth <= {max_depth}, the red path kept "
+                   f"to that depth{deeper})"
                    if len(shown) < len(nodes) else f"all {len(nodes)} nodes shown")
     caption = (f"Open-loop MCTS at decision {t} of a greedy episode, {sims} simulations, no root "
                f"noise, discount {gamma}. {pruned_note}; '+n pruned' counts nodes hidden below a "
@@ -311,7 +318,7 @@ def run_tree(loaded: Loaded, step: int = 0, simulations: int | None = None, top_
                + why)
     title = f"Search tree (paper Fig. 3) -- {loaded.describe()}"
     chosen = int(np.argmax(res.visits[0]))
-    fig = tree_figure(nodes, shown, hidden, path, best_g, loaded.spec, title, caption, thumbs,
+    fig = tree_figure(nodes, shown, hidden, drawn_path, best_g, loaded.spec, title, caption, thumbs,
                       real_frame, t, chosen)
     out = explain_dir(loaded.run_dir)
     paths = save_figure(fig, out / "tree")
@@ -319,7 +326,8 @@ def run_tree(loaded: Loaded, step: int = 0, simulations: int | None = None, top_
         "figure": "tree", "checkpoint": str(loaded.checkpoint), "learner_step": loaded.step,
         "env_id": loaded.spec.env_id, "obs_mode": loaded.spec.obs_mode, "step": t,
         "simulations": sims, "discount": gamma, "num_actions": loaded.spec.num_actions,
-        "top_k": top_k, "max_nodes": max_nodes, "num_nodes": len(nodes),
+        "top_k": top_k, "max_nodes": max_nodes, "max_depth_drawn": max_depth,
+        "num_nodes": len(nodes),
         "shown_nodes": len(shown), "best_path": path, "best_return": best_g,
         "chosen_action": chosen,
         "return_definition": "sum_{i=1..d} gamma^(i-1) mean_reward(n_i) + gamma^d mean_value(n_d)",

@@ -45,6 +45,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="tree: simulations of the search (default: the run's search.simulations)")
     p.add_argument("--top-k", type=int, default=3, help="tree: children kept per node")
     p.add_argument("--max-nodes", type=int, default=40, help="tree: most nodes drawn")
+    p.add_argument("--max-depth", type=int, default=8, help="tree: deepest level drawn")
     p.add_argument("--label", dest="labels", action="append", default=None,
                    help="curves: legend label per --run-dir (default: preset / model kind)")
     p.add_argument("--out", default=None, help="curves: output folder")
@@ -63,7 +64,8 @@ def _makers(args, loaded) -> dict:
         "imagine": lambda: run_imagine(loaded, args.horizon, args.dyn_samples, args.steps,
                                        args.start, args.policy, args.seed),
         "tree": lambda: run_tree(loaded, args.step, args.simulations, args.top_k,
-                                 args.max_nodes, args.policy, args.seed),
+                                 args.max_nodes, args.policy, args.seed,
+                                 max_depth=args.max_depth),
         "curves": lambda: run_curves(args.run_dirs, args.out, args.labels),
     }
 

@@ -381,16 +381,16 @@ class LucidModel(nn.Module):
             return nxt, reward * self.value_scale
         # The same computation as transition() + MixtureOut.sample(), with fewer tensor ops:
         # this runs once per depth level of every simulation, the search's inner loop.
-        d: MDNRNN = self.dynamics
-        L, H, K = d.L, d.H, d.K
+        L, H, K, w_ih, w_hh, b_ih, b_hh, w_out, b_out, lo, lat = self._fast_params()
         z, h, c = state[:, :L], state[:, L:L + H], state[:, L + H:]
-        h, c = d.cell(torch.cat([z, self._action_embedding()[action]], 1), (h, c))
-        out = F.linear(h, d.mdn.weight, d.mdn.bias)
+        x = torch.cat([z, self._action_embedding()[action]], 1)
+        h, c = torch.lstm_cell(x, (h, c), w_ih, w_hh, b_ih, b_hh)
+        out = F.linear(h, w_out, b_out)
         cdf = out[:, :K].softmax(-1).cumsum(-1)
         k = (cdf[:, :-1] < noise[:, :1]).sum(-1, keepdim=True)  # inverse-cdf component
-        idx = K + k * L + self._latent_range
+        idx = K + k * L + lat
         mu = out.gather(1, idx)
-        log_std = out.gather(1, idx + K * L).clamp(d.min_log_std, 2.0)
+        log_std = out.gather(1, idx + K * L).clamp(lo, 2.0)
         z = torch.addcmul(mu, log_std.exp(), noise[:, 1:])
         return torch.cat([z, h, c], 1), out[:, -1] * self.value_scale
 
@@ -404,12 +404,17 @@ class LucidModel(nn.Module):
             self._emb_key = key
         return self._emb
 
-    @property
-    def _latent_range(self) -> torch.Tensor:
-        r = getattr(self, "_lat_range", None)
-        if r is None:
-            r = self._lat_range = torch.arange(self.latent_dim)
-        return r
+    def _fast_params(self) -> tuple:
+        """The tensors of the MDN-RNN step, looked up once: module attribute access costs more
+        than the small ops it feeds. Optimiser steps and load_state_dict update these tensors in
+        place, so the references stay current."""
+        fp = getattr(self, "_fp", None)
+        if fp is None:
+            d: MDNRNN = self.dynamics
+            fp = self._fp = (d.L, d.H, d.K, d.cell.weight_ih, d.cell.weight_hh, d.cell.bias_ih,
+                             d.cell.bias_hh, d.mdn.weight, d.mdn.bias, d.min_log_std,
+                             torch.arange(self.latent_dim))
+        return fp
 
     @torch.inference_mode()
     def prediction_inference(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

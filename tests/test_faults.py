@@ -18,6 +18,7 @@ from __future__ import annotations
 import collections
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -25,6 +26,7 @@ import sys
 import time
 from pathlib import Path
 
+from learner.service import read_published_version
 from shared.config import preset
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -203,6 +205,9 @@ def test_sigkill_each_role_and_restart_keeps_every_acked_segment_once(tmp_path):
         procs.kill9(name)
         if name == "learner":
             info["checkpoint"] = _checkpoints(run_dir)[-1] if _checkpoints(run_dir) else ck
+            # what the killed learner handed out, read once it is dead: the actors' own records
+            # (`played` above) are written on a timer and can trail it by a version
+            info["published"] = read_published_version(run_dir)
             learner_kills.append(info)
         events.append({"role": name, "when": f"{now()} s, {when}", "acked_before": acked_before})
         time.sleep(0.5)
@@ -270,14 +275,25 @@ def test_sigkill_each_role_and_restart_keeps_every_acked_segment_once(tmp_path):
             _wait_for(lambda rnd=rnd: procs.log("learner").count("resumed from") >= rnd, 60,
                       "the learner to resume", procs)
             info = learner_kills[-1]
-            _wait_for(lambda c=info["checkpoint"][0]: learner_step() >= c + 10, 90,
-                      "the resumed learner to train 10 steps", procs)
-            info["resumed_step"] = learner_step()
-            # Actors take weights the restarted learner publishes (shm slot re-created, tcp
-            # fetch socket bound again), numbered above all the killed learner handed out.
-            _wait_for(lambda t=info["taken"]: all(len(versions(k2)) > t[k2] for k2 in (0, 1)),
-                      90, "actors to take weights from the restarted learner", procs)
-            info["first_taken_after"] = [versions(k2)[info["taken"][k2]] for k2 in (0, 1)]
+            # status.json still holds the killed learner's step: read the new metrics rows
+            _wait_for(lambda c=info["checkpoint"][0], r=info["rows"]: any(
+                int(float(row["learner/step"])) >= c + 10
+                for row in read_metrics(run_dir / "metrics.csv")[r:]), 90,
+                "the resumed learner to train 10 steps", procs)
+            info["resumed_step"] = int(float(read_metrics(run_dir / "metrics.csv")[-1][
+                "learner/step"]))
+            # The restarted learner numbers its weights above all the killed one handed out,
+            # and actors take them (shm slot re-created, tcp fetch socket bound again).
+            served = re.findall(r"serving restored weights as version (\d+)",
+                                procs.log("learner"))
+            assert len(served) == rnd, procs.log("learner")[-3000:]
+            info["first_served_after"] = int(served[rnd - 1])
+            _wait_for(lambda v=info["first_served_after"]: all(
+                max(versions(k2) or [0]) >= v for k2 in (0, 1)),
+                90, "actors to take weights from the restarted learner", procs)
+            info["first_taken_after"] = [next(v for v in versions(k2)
+                                              if v >= info["first_served_after"])
+                                         for k2 in (0, 1)]
 
         codes = procs.stop(["actor-0", "actor-1"])
         codes.update(procs.stop(["learner"]))
@@ -314,6 +330,8 @@ def test_sigkill_each_role_and_restart_keeps_every_acked_segment_once(tmp_path):
                      "checkpoint_version": i["checkpoint"][1],
                      "steps_redone": i["status"]["learner_step"] - i["checkpoint"][0],
                      "max_version_played_before_kill": i["played"],
+                     "max_version_published_before_kill": i["published"],
+                     "first_version_served_after": i["first_served_after"],
                      "first_versions_taken_after": i["first_taken_after"],
                      "step_10+_after_resume": i["resumed_step"]} for i in learner_kills]
     summaries = [_read_json(run_dir / "actors" / f"actor-{k}" / "summary.json") for k in (0, 1)]
@@ -342,7 +360,11 @@ def test_sigkill_each_role_and_restart_keeps_every_acked_segment_once(tmp_path):
         step, version = i["checkpoint"]
         assert f"step {step}, weights version {version}" in line, (line, i["checkpoint"])
         assert inc and min(inc) >= step, "a resumed learner went below its checkpoint"
-        assert min(i["first_taken_after"]) > i["played"], "a weights version number was reused"
+        assert i["published"] >= i["played"], "actors played a version nobody published"
+        assert i["first_served_after"] > i["published"], "a weights version number was reused"
+    for k in (0, 1):
+        got = versions(k)
+        assert got == sorted(set(got)), f"actor-{k} took a version number twice or went back: {got}"
     assert all(inc == sorted(inc) for inc in incarnations), "a step count went backwards"
     assert final["learner_step"] > learner_kills[-1]["checkpoint"][0]
 

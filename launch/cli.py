@@ -27,7 +27,7 @@ def _thread_caps(threads: int) -> None:
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="inverted-pendulum",
-                   help="hopper, halfcheetah, humanoid, inverted-pendulum, smoke")
+                   help="hopper, halfcheetah, humanoid, inverted-pendulum, inverted-pendulum-pixels, smoke")
     p.add_argument("--config", help="TOML file of overrides ([train] lr = 3e-4 ...)")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                    help="override one field, e.g. --set env.obs_mode=pixels (repeatable)")

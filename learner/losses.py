@@ -1,6 +1,6 @@
 """The loss l = l_g + l_v + l_p + l_h (paper Sec. III-C), with backpropagation through the unroll.
 
-l_h: Huber reconstruction of the newest frame from a reparametrised sample of the VAE latent,
+l_h: Huber reconstruction of the frame stack (or its newest frame, model.decode_stack) from a reparametrised sample of the VAE latent,
      plus KL(q(z|o) || N(0, I)).
 l_g: negative log-likelihood of the next latent (the encoder's mean of the next observation, a
      fixed target as in World Models) under the MDN, plus the reward term. The paper writes l_g as
@@ -71,11 +71,6 @@ def scale_gradient(x: torch.Tensor, scale: float) -> torch.Tensor:
     return x * scale + x.detach() * (1 - scale)
 
 
-def newest_frame(model: LucidModel, obs: torch.Tensor) -> torch.Tensor:
-    """The reconstruction target: the newest frame of a stack in [0, 1], or the state vector."""
-    if model.representation.pixels:
-        return obs[:, -3:].float() / 255.0
-    return obs.float()
 
 
 def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
@@ -98,7 +93,7 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
     if lucid:
         z0 = mu0 + (0.5 * logvar0).exp() * torch.randn_like(mu0)
         recon = model.representation.decode_raw(z0)
-        target = newest_frame(model, b.obs[:, 0])
+        target = model.representation.recon_target(b.obs[:, 0])
         if model.representation.pixels:  # a Huber likelihood with scale recon_pixel_scale
             recon, target = recon / cfg.recon_pixel_scale, target / cfg.recon_pixel_scale
         recon_loss = F.smooth_l1_loss(recon, target, reduction="none").flatten(1).sum(-1).mean()

@@ -75,6 +75,12 @@ class ModelConfig:
     """Size of the learned action embedding fed to the dynamics."""
     min_log_std: float = -4.0
     """Floor of the MDN's per-dimension log standard deviation."""
+    decode_stack: bool = True
+    """Pixels: the VAE decoder reconstructs every frame of the stack it encodes, not only the
+    newest. With the newest frame alone the latent need only hold the pose: the motion that the
+    older frames show (velocities, which balance and gait depend on) then gets into the latent
+    only through the value and dynamics gradients, and on InvertedPendulum it did not (a linear
+    probe read the pole's angle from the latent with R^2 0.999, its angular velocity with 0.34)."""
     policy_head: Literal["joint", "factorized"] = "joint"
     """`joint`: one logit per joint action (the paper); `factorized`: one softmax per actuator
     over its bins, the joint prior being their product (grid action sets only). 4^6 joint logits
@@ -247,8 +253,8 @@ def _preset_humanoid() -> RunConfig:
 
 
 def _preset_inverted_pendulum() -> RunConfig:
-    # The learning check: a random policy scores 5.5, the maximum is 1000. State observations
-    # by default; `--set env.obs_mode=pixels` gives the pixel check.
+    # The learning check: a random policy scores 5.5, the maximum is 1000. State observations;
+    # `inverted-pendulum-pixels` is the pixel check.
     return RunConfig(
         preset="inverted-pendulum",
         env=EnvConfig(env_id="InvertedPendulum-v5", obs_mode="state", bins=5, frame_stack=2),
@@ -263,6 +269,20 @@ def _preset_inverted_pendulum() -> RunConfig:
         max_wall_seconds=3600.0,
         checkpoint_every_updates=1000,
     )
+
+
+def _preset_inverted_pendulum_pixels() -> RunConfig:
+    # The pixel learning check: the same task and model from 64x64 frames, two per stack (the
+    # pole's angular velocity is the difference of their poses), the decoder rebuilding both
+    # frames so the latent holds both poses. On random play the latent's velocity content (R^2 of
+    # a linear probe) grows from 0.45 to 0.86 between 2000 and 3000 pretraining updates, hence
+    # the longer bootstrap.
+    cfg = _preset_inverted_pendulum()
+    return dataclasses.replace(
+        cfg, preset="inverted-pendulum-pixels",
+        env=dataclasses.replace(cfg.env, obs_mode="pixels", frame_stack=2),
+        model=dataclasses.replace(cfg.model, decode_stack=True),
+        train=dataclasses.replace(cfg.train, pretrain_steps=2000))
 
 
 def _preset_smoke() -> RunConfig:
@@ -289,6 +309,7 @@ PRESETS: dict[str, typing.Callable[[], RunConfig]] = {
     "halfcheetah": _preset_halfcheetah,
     "humanoid": _preset_humanoid,
     "inverted-pendulum": _preset_inverted_pendulum,
+    "inverted-pendulum-pixels": _preset_inverted_pendulum_pixels,
     "smoke": _preset_smoke,
 }
 

@@ -133,8 +133,11 @@ class Representation(nn.Module):
         if self.pixels:
             c, h, _ = shapes.stacked_shape
             self.encoder: nn.Module = ConvEncoder(c, h, cfg.channels, out)
+            # decode_stack: reconstruct all c channels (every frame), else the newest frame
+            self.recon_channels = c if cfg.decode_stack else shapes.frame_channels
+            self.frame_channels = shapes.frame_channels
             self.decoder: nn.Module | None = (
-                DeconvDecoder(L, h, cfg.channels, shapes.frame_channels) if variational else None)
+                DeconvDecoder(L, h, cfg.channels, self.recon_channels) if variational else None)
         else:
             (d,) = shapes.stacked_shape
             w = cfg.state_hidden
@@ -155,16 +158,26 @@ class Representation(nn.Module):
         mu, logvar = out.chunk(2, dim=-1)
         return mu, logvar.clamp(-8.0, 4.0)
 
+    def recon_target(self, obs: torch.Tensor) -> torch.Tensor:
+        """What decode_raw reconstructs from obs: the whole stack or its newest frame, in
+        [0, 1] (pixels); the newest state vector (state)."""
+        if self.pixels:
+            return obs[:, -self.recon_channels:].float() / 255.0
+        return obs.float()
+
     def decode_raw(self, z: torch.Tensor) -> torch.Tensor:
-        """The decoder's output before clamping: what the reconstruction loss sees."""
+        """The decoder's output before clamping: what the reconstruction loss sees (pixels: the
+        whole stack when model.decode_stack, oldest frame first)."""
         if self.decoder is None:
             raise RuntimeError("the muzero model has no decoder")
         return self.decoder(z)
 
     def decode(self, z: torch.Tensor) -> torch.Tensor:
-        """The reconstruction: frames in [0, 1] (pixels) or the state vector."""
+        """The reconstruction of the newest frame in [0, 1] (pixels) or the state vector."""
         out = self.decode_raw(z)
-        return out.clamp(0.0, 1.0) if self.pixels else out
+        if not self.pixels:
+            return out
+        return out[:, -self.frame_channels:].clamp(0.0, 1.0)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -13,7 +13,7 @@ import torch
 from torch import distributions as td
 
 from actor.self_play import SelfPlay
-from learner.losses import TorchBatch, compute_losses, newest_frame
+from learner.losses import TorchBatch, compute_losses
 from learner.trainer import Learner
 from replay.buffer import ReplayBuffer
 from shared.config import RunConfig, preset
@@ -168,20 +168,35 @@ def test_kl_term_equals_torch_kl_to_standard_normal(data, request, smoke_cfg, st
 
 def test_reconstruction_shapes_and_range(pixel_data, state_data, smoke_cfg, state_cfg):
     spec, _, b = pixel_data
-    model = _model(smoke_cfg, spec)
+    H, W, C = spec.frame_shape
     obs0 = torch.as_tensor(b.obs[:, 0])
+    S = obs0.shape[1]  # stacked channels
+    # decode_stack (the default): the loss reconstructs the whole stack, oldest frame first
+    model = _model(smoke_cfg, spec)
     with torch.no_grad():
         mu, _ = model.representation.encode(obs0)
+        raw = model.representation.decode_raw(mu)
         recon = model.representation.decode(mu)
-    target = newest_frame(model, obs0)
-    H, W, C = spec.frame_shape
-    assert recon.shape == target.shape == (b.size, C, H, W)
+    target = model.representation.recon_target(obs0)
+    assert raw.shape == target.shape == (b.size, S, H, W)
+    np.testing.assert_array_equal(target.numpy(), obs0.float().numpy() / 255)
+    # decode() is the newest frame: the last C channels of the reconstruction, clamped
+    assert recon.shape == (b.size, C, H, W)
     assert recon.min() >= 0 and recon.max() <= 1
-    # the target is the newest frame of the stack, i.e. the sampled row's own frame
-    own = torch.as_tensor(b.obs[:, 0, -3:]).float() / 255
-    np.testing.assert_array_equal(target.numpy(), own.numpy())
+    torch.testing.assert_close(recon, raw[:, -C:].clamp(0, 1))
+    # the newest frame of the stack is the sampled row's own frame
     np.testing.assert_array_equal(
         b.obs[:, 0, -3:], pixel_data[1].frames[b.indices].transpose(0, 3, 1, 2))
+
+    # decode_stack off: only the newest frame is reconstructed
+    cfg1 = replace(smoke_cfg, model=replace(smoke_cfg.model,
+                                                                    decode_stack=False))
+    model1 = _model(cfg1, spec)
+    with torch.no_grad():
+        raw1 = model1.representation.decode_raw(model1.representation.encode(obs0)[0])
+    target1 = model1.representation.recon_target(obs0)
+    assert raw1.shape == target1.shape == (b.size, C, H, W)
+    np.testing.assert_array_equal(target1.numpy(), b.obs[:, 0, -3:].astype(np.float32) / 255)
 
     spec_s, buf_s, bs = state_data
     model_s = _model(state_cfg, spec_s)
@@ -189,7 +204,8 @@ def test_reconstruction_shapes_and_range(pixel_data, state_data, smoke_cfg, stat
     with torch.no_grad():
         recon = model_s.representation.decode(model_s.representation.encode(obs0)[0])
     assert recon.shape == obs0.shape == (bs.size, *spec_s.frame_shape)
-    np.testing.assert_array_equal(newest_frame(model_s, obs0).numpy(), buf_s.frames[bs.indices])
+    np.testing.assert_array_equal(model_s.representation.recon_target(obs0).numpy(),
+                                  buf_s.frames[bs.indices])
 
 
 def test_all_loss_terms_finite_and_named(pixel_data, smoke_cfg):

@@ -42,12 +42,18 @@ class SearchModel(Protocol):
         ...
 
 
-def draw_noise(rng: np.random.Generator, depth: int, noise_dim: int) -> np.ndarray:
+def draw_noise(rng: np.random.Generator, depth: int, noise_dim: int,
+               out: np.ndarray | None = None) -> np.ndarray:
     """Noise for one simulation's `depth` dynamics steps: [depth, noise_dim] float32; column 0
-    uniform (mixture component), the rest standard normal. Shared by both implementations."""
-    u = rng.random(depth)
-    eps = rng.standard_normal((depth, noise_dim - 1)) if noise_dim > 1 else np.zeros((depth, 0))
-    return np.concatenate([u[:, None], eps], axis=1).astype(np.float32)
+    uniform (mixture component), the rest standard normal. Shared by both implementations.
+    `out` ([depth, noise_dim] float32) receives the draws in place of a new array: the batched
+    search writes each tree's rows straight into its level-major [D, T, noise_dim] buffer."""
+    if out is None:
+        out = np.empty((depth, noise_dim), dtype=np.float32)
+    out[:, 0] = rng.random(depth)  # float64 draws rounded to float32, as astype would
+    if noise_dim > 1:
+        out[:, 1:] = rng.standard_normal((depth, noise_dim - 1))
+    return out
 
 
 def softmax(logits: np.ndarray) -> np.ndarray:
@@ -60,9 +66,15 @@ def softmax(logits: np.ndarray) -> np.ndarray:
 def root_prior(logits: np.ndarray, rng: np.random.Generator, cfg: SearchConfig, add_noise: bool
                ) -> np.ndarray:
     """Softmax prior at the root, mixed with Dirichlet noise when exploring (MuZero)."""
-    p = softmax(logits)
+    return _mix_noise(softmax(logits), [rng], cfg, add_noise)
+
+
+def _mix_noise(p: np.ndarray, rngs: list[np.random.Generator], cfg: SearchConfig,
+               add_noise: bool) -> np.ndarray:
+    """Priors p ([A], or [T, A] with one generator per row) mixed with Dirichlet noise."""
     if add_noise and cfg.exploration_fraction > 0:
-        noise = rng.dirichlet([cfg.dirichlet_alpha] * p.shape[-1])
+        alpha = np.full(p.shape[-1], cfg.dirichlet_alpha)
+        noise = np.stack([rng.dirichlet(alpha) for rng in rngs]).reshape(p.shape)
         p = (1 - cfg.exploration_fraction) * p + cfg.exploration_fraction * noise
     return p
 
@@ -102,7 +114,7 @@ class SearchResult:
         return self.visits / np.maximum(self.visits.sum(-1, keepdims=True), 1)
 
 
-def top_candidates(p: np.ndarray, c: int) -> np.ndarray:
+def top_candidates(p: np.ndarray | torch.Tensor, c: int) -> np.ndarray:
     """Per row of p [T, A]: the c actions of highest prior, ties broken towards the lower action
     index, returned sorted by action index [T, c].
 
@@ -110,21 +122,56 @@ def top_candidates(p: np.ndarray, c: int) -> np.ndarray:
     child is always the highest-prior one; a search of S simulations visits at most S children
     of a node, so the S + 1 highest priors always contain the child a full argmax over all A
     would pick (with the same lowest-index tie rule). Selection then costs O(S), not O(A).
+    p may be the float32 softmax itself: float64 priors are its exact widening, so the order
+    and the ties are the same and the widening can wait until the c winners are known.
     """
     T, A = p.shape
     if c >= A:
         return np.broadcast_to(np.arange(A, dtype=np.int64), (T, A)).copy()
-    vals, idx = torch.topk(torch.from_numpy(p), c, dim=1, sorted=True)
-    thr_t = vals[:, -1:]
-    # fast path: no value equal to the c-th largest outside the chosen set, so no tie to break
-    if bool(((torch.from_numpy(p) == thr_t).sum(1) == (vals == thr_t).sum(1)).all()):
+    pt = torch.from_numpy(p) if isinstance(p, np.ndarray) else p
+    vals, idx = torch.topk(pt, c, dim=1, sorted=True)
+    pn, thr = pt.numpy(), vals[:, -1:].numpy()
+    # fast path: exactly c values per row reach the c-th largest (each row has at least c), so
+    # no value equal to it lies outside the chosen set and there is no tie to break
+    if np.count_nonzero(pn >= thr) == T * c:
         return np.sort(idx.numpy(), axis=1)
-    thr = thr_t.numpy()
-    above = p > thr
+    above = pn > thr
     need = c - above.sum(1, keepdims=True)
-    tie = p == thr
+    tie = pn == thr
     take = above | (tie & (np.cumsum(tie, axis=1) <= need))
     return np.nonzero(take)[1].reshape(T, c)
+
+
+def _row_take(p: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """p[i, idx[i]] per row as float64 (np.take_along_axis, at a third of its cost here)."""
+    return p.ravel().take(idx + (np.arange(p.shape[0]) * p.shape[1])[:, None]).astype(np.float64)
+
+
+@dataclass
+class _Trees:
+    """The node and slot arrays of T trees of at most N nodes (see BatchedMCTS).
+
+    Node n of tree t has the flat id t (N + 1) + n in the per-node arrays, so the search reads
+    and writes them with one `take` / `put` per step instead of two-axis fancy indexing (the
+    arrays hold a few hundred numbers, where numpy's per-call cost is all there is). Node N of
+    each tree is a dummy that stands for "no child": an empty slot points at it, and its visits
+    stay 0, so selection reads the children of a slot without masking empty ones.
+    """
+
+    cand: np.ndarray  # int64 [T (N + 1), C] action of each candidate slot
+    cand_prior: np.ndarray  # float64 [T (N + 1), C]
+    cand_child: np.ndarray  # int64 [T (N + 1), C] flat id of the slot's child, the dummy if none
+    visits: np.ndarray  # int64 [T (N + 1)]
+    value_sum: np.ndarray  # float64 [T (N + 1)]
+    reward_sum: np.ndarray  # float64 [T (N + 1)]
+    q: np.ndarray  # float64 [T (N + 1)] mean Q of a visited node (selection reads it per slot)
+    v: np.ndarray  # float64 [T (N + 1)] mean backed-up value, the network's until first visited
+    parent: np.ndarray  # int32 [T, N] (node numbers within the tree from here on)
+    action_in: np.ndarray  # int32 [T, N]
+    edge_prior: np.ndarray  # float64 [T, N]
+    num_nodes: np.ndarray  # int32 [T]
+    qmin: np.ndarray  # float64 [T]
+    qmax: np.ndarray  # float64 [T]
 
 
 class BatchedMCTS:
@@ -132,7 +179,9 @@ class BatchedMCTS:
 
     Tree storage is per node and per candidate slot (see `top_candidates`): the slot's action, its
     prior and its child node. Node statistics: visits, the sum of values backed up from the node
-    on, the sum of sampled incoming rewards, and the network value at expansion.
+    on, the sum of sampled incoming rewards, and the network value at expansion. Every step
+    (selection, evaluation, expansion, backup) works on all trees with numpy array operations,
+    one depth level at a time; only the per-tree random draws loop over the trees.
     """
 
     def __init__(self, cfg: SearchConfig, num_actions: int, discount: float) -> None:
@@ -140,7 +189,16 @@ class BatchedMCTS:
         self.A = num_actions
         self.discount = discount
         self.C = min(num_actions, cfg.simulations + 1)
+        # pUCT's exploration factor depends only on the parent's visit count (<= simulations),
+        # so it is a table lookup. A node's count includes the evaluation that expanded it, so
+        # the root's first choice follows the prior instead of a tie at zero: count 0 -> 1.
+        # The prior's factor pb / (child visits + 1) is a table over both counts.
+        pvf = np.maximum(np.arange(cfg.simulations + 2), 1).astype(np.float64)
+        c1, c2 = cfg.pb_c_init, cfg.pb_c_base
+        pb = (np.log((pvf + c2 + 1) / c2) + c1) * np.sqrt(pvf)
+        self.pb_div = pb[:, None] / (np.arange(cfg.simulations + 2) + 1)[None, :]
 
+    @torch.inference_mode()
     def run(self, model: SearchModel, root_state: torch.Tensor, root_logits: np.ndarray,
             root_value: np.ndarray, rngs: list[np.random.Generator], add_noise: bool
             ) -> SearchResult:
@@ -148,171 +206,191 @@ class BatchedMCTS:
         cfg, C, gamma = self.cfg, self.C, self.discount
         T = root_state.shape[0]
         N = cfg.simulations + 1  # each simulation adds at most one node
-        cand = np.zeros((T, N, C), dtype=np.int64)  # action of each candidate slot
-        cand_prior = np.zeros((T, N, C), dtype=np.float64)
-        cand_child = np.full((T, N, C), -1, dtype=np.int64)
-        visits = np.zeros((T, N), dtype=np.int64)
-        value_sum = np.zeros((T, N), dtype=np.float64)
-        reward_sum = np.zeros((T, N), dtype=np.float64)
-        net_value = np.zeros((T, N), dtype=np.float64)  # the network's value when expanded
-        parent = np.full((T, N), -1, dtype=np.int32)
-        action_in = np.full((T, N), -1, dtype=np.int32)
-        edge_prior = np.zeros((T, N), dtype=np.float64)
-        depth_of = np.zeros((T, N), dtype=np.int32)
-        num_nodes = np.ones(T, dtype=np.int32)
-        qmin = np.full(T, np.inf)
-        qmax = np.full(T, -np.inf)
-        net_value[:, 0] = root_value
-        full_root_prior = np.stack([root_prior(root_logits[t], rngs[t], cfg, add_noise)
-                                    for t in range(T)])
-        cand[:, 0] = top_candidates(full_root_prior, C)
-        cand_prior[:, 0] = np.take_along_axis(full_root_prior, cand[:, 0], 1)
-        c1, c2 = cfg.pb_c_init, cfg.pb_c_base
+        M = T * (N + 1)
+        trees = np.arange(T)
+        base = trees * (N + 1)  # flat id of each root
+        dummy = base + N
+        tr = _Trees(
+            cand=np.zeros((M, C), dtype=np.int64),
+            cand_prior=np.zeros((M, C), dtype=np.float64),
+            cand_child=np.repeat(dummy, (N + 1) * C).reshape(M, C),
+            visits=np.zeros(M, dtype=np.int64),
+            value_sum=np.zeros(M, dtype=np.float64),
+            reward_sum=np.zeros(M, dtype=np.float64),
+            q=np.zeros(M, dtype=np.float64),
+            v=np.zeros(M, dtype=np.float64),
+            parent=np.full((T, N), -1, dtype=np.int32),
+            action_in=np.full((T, N), -1, dtype=np.int32),
+            edge_prior=np.zeros((T, N), dtype=np.float64),
+            num_nodes=np.ones(T, dtype=np.int32),
+            qmin=np.full(T, np.inf), qmax=np.full(T, -np.inf))
+        cand_f, prior_f, child_f = (a.reshape(-1) for a in (tr.cand, tr.cand_prior, tr.cand_child))
+        tr.v[base] = root_value
+        full_root_prior = _mix_noise(softmax(root_logits), rngs, cfg, add_noise)
+        tr.cand[base] = top_candidates(full_root_prior, C)
+        tr.cand_prior[base] = _row_take(full_root_prior, tr.cand[base])
+
+        # Per simulation, level-major ([depth, tree]) so that a level's rows are one slice.
+        cap = max(cfg.max_depth, 1)  # a path takes at least one action
+        P = min(cap, cfg.simulations)  # the longest path: actions from the root
+        path_nodes = np.zeros((P + 1, T), dtype=np.int64)  # flat node id at each depth
+        path_nodes[0] = base
+        path_acts = np.zeros((P, T), dtype=np.int64)
+        depth = np.zeros(T, dtype=np.int64)  # actions on this simulation's path
+        leaf_parent = np.zeros(T, dtype=np.int64)  # flat id of a new leaf's parent, -1 none
+        leaf_slot = np.zeros(T, dtype=np.int64)  # and its flat slot index
+        noise = np.zeros((P, T, model.noise_dim), dtype=np.float32)
+        rewards = np.zeros((P, T))
+        levels = np.arange(P)[:, None]
 
         for _ in range(cfg.simulations):
             # 1. selection: descend all trees together, one vectorised pUCT step per level,
             #    until each reaches an edge without a child (or the depth cap)
-            paths_nodes: list[list[int]] = [[0] for _ in range(T)]
-            paths_actions: list[list[int]] = [[] for _ in range(T)]
-            leaf_slot = [(-1, -1)] * T  # (parent node, slot) of a new leaf
-            ids = np.arange(T)
-            nd = np.zeros(T, dtype=np.int64)
+            leaf_parent.fill(-1)
+            ids, nd, dm, level = trees, base, dummy, 0
             while ids.size:
-                j = self._select(ids, nd, cand_prior, cand_child, visits, value_sum, reward_sum,
-                                 net_value, qmin, qmax, c1, c2)
-                acts = cand[ids, nd, j]
-                ch = cand_child[ids, nd, j]
-                keep = np.zeros(ids.size, dtype=bool)
-                for k, t in enumerate(ids.tolist()):
-                    paths_actions[t].append(int(acts[k]))
-                    c = int(ch[k])
-                    if c < 0:
-                        leaf_slot[t] = (int(nd[k]), int(j[k]))
-                    else:
-                        paths_nodes[t].append(c)
-                        keep[k] = depth_of[t, c] < cfg.max_depth  # rollout length cap
-                ids, nd = ids[keep], ch[keep]
+                slot = nd * C + self._select(tr, ids, nd, dm)
+                ch = child_f.take(slot)
+                path_acts[level, ids] = cand_f.take(slot)
+                depth[ids] = level + 1
+                level += 1
+                path_nodes[level, ids] = ch  # a new leaf's id is filled in at expansion
+                new = ch == dm
+                if new.any():
+                    leaf_parent[ids[new]] = nd[new]
+                    leaf_slot[ids[new]] = slot[new]
+                if level >= cap:  # rollout length cap
+                    break
+                keep = ~new
+                ids, nd, dm = ids[keep], ch[keep], dm[keep]
 
             # 2. open-loop evaluation: run the dynamics from the root along each path, one
-            #    network call per depth level across the trees still descending, then one
-            #    prediction call over all leaves.
-            depth = np.array([len(p) for p in paths_actions])
-            D = int(depth.max())
-            noise = np.zeros((T, D, model.noise_dim), dtype=np.float32)
-            acts = np.zeros((T, D), dtype=np.int64)
+            #    network call per depth level across the trees still descending (in tree
+            #    order, so every batch is the one the plain per-level loop would make), then
+            #    one prediction call over all leaves.
+            D = level
             for t in range(T):
-                noise[t, : depth[t]] = draw_noise(rngs[t], int(depth[t]), model.noise_dim)
-                acts[t, : depth[t]] = paths_actions[t]
-            noise_t, acts_t = torch.from_numpy(noise), torch.from_numpy(acts)
-            rewards = np.zeros((T, D))
-            leaf_state = [None] * T
-            state, live_prev = root_state, np.arange(T)
-            for level in range(D):
-                live = np.nonzero(depth > level)[0]
-                if len(live) < len(live_prev):
-                    state = state[torch.from_numpy(np.searchsorted(live_prev, live))]
-                if len(live) == T:
-                    act, nz = acts_t[:, level], noise_t[:, level]
-                else:
-                    sel = torch.from_numpy(live)
-                    act, nz = acts_t[sel, level], noise_t[sel, level]
-                state, r = model.dynamics_inference(state, act, nz)
-                rewards[live, level] = r.numpy()
-                for j in np.nonzero(depth[live] == level + 1)[0]:
-                    leaf_state[live[j]] = state[j]
-                live_prev = live
-            leaf_logits, leaf_value = model.prediction_inference(torch.stack(leaf_state))
+                draw_noise(rngs[t], int(depth[t]), model.noise_dim, out=noise[: depth[t], t])
+            state, live = root_state, trees
+            ends: list[np.ndarray] = []  # trees whose path ends at a level, and their states
+            leaves: list[torch.Tensor] = []
+            for lv in range(D):
+                state, r = model.dynamics_inference(
+                    state, torch.from_numpy(path_acts[lv, live]), torch.from_numpy(noise[lv, live]))
+                rewards[lv, live] = r.numpy()
+                going = depth[live] > lv + 1
+                if not going.all():
+                    ends.append(live[~going])
+                    if going.any():
+                        leaves.append(state[torch.from_numpy(np.nonzero(~going)[0])])
+                        state = state[torch.from_numpy(np.nonzero(going)[0])]
+                        live = live[going]
+                    else:
+                        leaves.append(state)
+            if len(leaves) == 1:  # every path ended at the same depth: already in tree order
+                leaf_state = leaves[0]
+            else:
+                leaf_state = torch.cat(leaves)[torch.from_numpy(np.argsort(np.concatenate(ends)))]
+            leaf_logits, leaf_value = model.prediction_inference(leaf_state)
             leaf_value = leaf_value.numpy().astype(np.float64)
-            new = [t for t in range(T) if leaf_slot[t][0] >= 0]
-            if new:
-                lp = softmax(leaf_logits.numpy()[new])
+
+            # 3. expansion: every tree that stopped at an empty slot gets a node there
+            new_t = np.nonzero(leaf_parent >= 0)[0]
+            if new_t.size:
+                logits = leaf_logits if new_t.size == T else leaf_logits[torch.from_numpy(new_t)]
+                lp = torch.softmax(logits.float().contiguous(), -1)  # = softmax(), in float32
                 lc = top_candidates(lp, C)
-                lcp = np.take_along_axis(lp, lc, 1)
+                slot = leaf_slot[new_t]
+                local = tr.num_nodes[new_t]
+                tr.num_nodes[new_t] += 1
+                leaf = base[new_t] + local
+                child_f[slot] = leaf
+                tr.parent[new_t, local] = leaf_parent[new_t] - base[new_t]
+                tr.action_in[new_t, local] = cand_f.take(slot)
+                tr.edge_prior[new_t, local] = prior_f.take(slot)
+                tr.cand[leaf] = lc
+                tr.cand_prior[leaf] = _row_take(lp.numpy(), lc)
+                tr.v[leaf] = leaf_value[new_t]
+                path_nodes[depth[new_t], new_t] = leaf
 
-            # 3. expansion and backup
-            for t in range(T):
-                path = paths_nodes[t]
-                p, j = leaf_slot[t]
-                if p >= 0:
-                    leaf = int(num_nodes[t])
-                    num_nodes[t] += 1
-                    cand_child[t, p, j] = leaf
-                    parent[t, leaf] = p
-                    action_in[t, leaf] = cand[t, p, j]
-                    edge_prior[t, leaf] = cand_prior[t, p, j]
-                    depth_of[t, leaf] = depth_of[t, p] + 1
-                    k = new.index(t)
-                    cand[t, leaf] = lc[k]
-                    cand_prior[t, leaf] = lcp[k]
-                    net_value[t, leaf] = leaf_value[t]
-                    path = path + [leaf]
-                g = float(leaf_value[t])
-                for i in range(len(path) - 1, 0, -1):  # path: root ... leaf
-                    nd = path[i]
-                    r = float(rewards[t, i - 1])
-                    value_sum[t, nd] += g
-                    reward_sum[t, nd] += r
-                    visits[t, nd] += 1
-                    g = r + gamma * g
-                    qv = (reward_sum[t, nd] + gamma * value_sum[t, nd]) / visits[t, nd]
-                    qmin[t] = min(qmin[t], qv)
-                    qmax[t] = max(qmax[t], qv)
-                value_sum[t, 0] += g
-                visits[t, 0] += 1
+            # 4. backup, leaf to root, one depth level at a time across the trees. Sorted
+            #    deepest path first, the trees with a path at least i long are a prefix.
+            order = np.argsort(-depth, kind="stable")
+            longer = (depth > levels[:D]).sum(1).tolist()  # paths longer than each level
+            nodes, rew, g = path_nodes[: D + 1, order], rewards[:D, order], leaf_value[order]
+            for i in range(D, 0, -1):
+                n = longer[i - 1]
+                nd, r, gi, sel = nodes[i, :n], rew[i - 1, :n], g[:n], order[:n]
+                vs = tr.value_sum.take(nd) + gi
+                rs = tr.reward_sum.take(nd) + r
+                vn = tr.visits.take(nd) + 1
+                tr.value_sum.put(nd, vs)
+                tr.reward_sum.put(nd, rs)
+                tr.visits.put(nd, vn)
+                tr.v.put(nd, vs / vn)
+                g[:n] = r + gamma * gi
+                qv = (rs + gamma * vs) / vn
+                tr.q.put(nd, qv)
+                tr.qmin.put(sel, np.minimum(tr.qmin.take(sel), qv))
+                tr.qmax.put(sel, np.maximum(tr.qmax.take(sel), qv))
+            roots = nodes[0]
+            vs, vn = tr.value_sum.take(roots) + g, tr.visits.take(roots) + 1
+            tr.value_sum.put(roots, vs)
+            tr.visits.put(roots, vn)
+            tr.v.put(roots, vs / vn)
 
-        return self._result(cand, cand_child, visits, value_sum, reward_sum, full_root_prior,
-                            parent, action_in, edge_prior, num_nodes)
+        return self._result(tr, full_root_prior)
 
-    def _select(self, ids, nd, cand_prior, cand_child, visits, value_sum, reward_sum, net_value,
-                qmin, qmax, c1, c2) -> np.ndarray:
-        """pUCT over the candidate slots of node nd[i] of tree ids[i] (MuZero Appendix B), with
-        min-max normalised Q; returns the chosen slot per tree.
+    def _select(self, tr: _Trees, ids: np.ndarray, nd: np.ndarray, dm: np.ndarray
+                ) -> np.ndarray:
+        """pUCT over the candidate slots of flat node nd[i] of tree ids[i] (MuZero Appendix B),
+        with min-max normalised Q; dm[i] is the tree's dummy node. Returns the chosen slot per
+        tree.
 
         An unvisited child is scored with its parent's value estimate rather than 0: with
         rewards that barely differ between actions (a balancing task), min-max normalisation
         stretches tiny Q differences to [0, 1], and scoring unvisited children as the worst
         would make the search commit to whichever child it tried first.
         """
-        ch = cand_child[ids, nd]  # [n, C]
-        has = ch >= 0
-        chs = np.where(has, ch, 0)
-        rows = ids[:, None]
-        cv = np.where(has, visits[rows, chs], 0)
-        pv = visits[ids, nd]
-        parent_v = np.where(pv > 0, value_sum[ids, nd] / np.maximum(pv, 1), net_value[ids, nd])
-        q = np.where(cv > 0, (reward_sum[rows, chs] + self.discount * value_sum[rows, chs])
-                     / np.maximum(cv, 1), parent_v[:, None])
-        lo = np.minimum(qmin[ids], parent_v)
-        hi = np.maximum(qmax[ids], parent_v)
+        # take(axis=0): the rows of nd, at a third of fancy indexing's cost on these sizes
+        ch = tr.cand_child.take(nd, 0)  # [n, C]; the tree's dummy node where a slot has no child
+        parent_v = tr.v.take(nd)
+        # Every child node was backed up through when it was made, so a slot is unvisited
+        # exactly when it points at the dummy; giving the dummy the parent's value scores
+        # unvisited children with it without a mask (one node per tree is selected from).
+        tr.q.put(dm, parent_v)
+        cv = tr.visits.take(ch)
+        q = tr.q.take(ch)
+        lo = np.minimum(tr.qmin.take(ids), parent_v)
+        hi = np.maximum(tr.qmax.take(ids), parent_v)
         span = hi - lo
-        ok = span > 0
-        qn = np.where(ok[:, None], (q - lo[:, None]) / np.where(ok, span, 1.0)[:, None], 0.0)
-        # A node's count includes the evaluation that expanded it, so the root's first choice
-        # follows the prior instead of a tie at zero.
-        pvf = np.maximum(pv, 1).astype(np.float64)
-        pb = (np.log((pvf + c2 + 1) / c2) + c1) * np.sqrt(pvf)
-        score = qn + cand_prior[ids, nd] * (pb[:, None] / (cv + 1))
-        return score.argmax(axis=1)
+        # every q lies in [lo, hi] (qmin / qmax saw each node's q when it was last updated), so
+        # with span 0, q - lo is 0 and dividing by 1 instead gives the normalised 0 unmasked
+        qn = (q - lo[:, None]) / (span + (span == 0))[:, None]
+        return (qn + tr.cand_prior.take(nd, 0) * self.pb_div[tr.visits.take(nd)[:, None], cv]
+                ).argmax(axis=1)
 
-    def _result(self, cand, cand_child, visits, value_sum, reward_sum, full_root_prior, parent,
-                action_in, edge_prior, num_nodes) -> SearchResult:
-        T, A, gamma = cand.shape[0], self.A, self.discount
-        rc = cand_child[:, 0]
-        has = rc >= 0
-        idx = np.where(has, rc, 0)
-        tt = np.arange(T)[:, None]
-        cv = np.where(has, visits[tt, idx], 0).astype(np.float64)
-        cq = np.where(cv > 0, (reward_sum[tt, idx] + gamma * value_sum[tt, idx]) / np.maximum(cv, 1),
+    def _result(self, tr: _Trees, full_root_prior: np.ndarray) -> SearchResult:
+        T, N, A, gamma = tr.parent.shape[0], tr.parent.shape[1], self.A, self.discount
+        visits, value_sum, reward_sum = (a.reshape(T, N + 1) for a in
+                                         (tr.visits, tr.value_sum, tr.reward_sum))
+        root_cand = tr.cand[:: N + 1]
+        rc = tr.cand_child[:: N + 1]  # flat ids; the dummy has 0 visits
+        cv = tr.visits[rc].astype(np.float64)
+        cq = np.where(cv > 0, (tr.reward_sum[rc] + gamma * tr.value_sum[rc]) / np.maximum(cv, 1),
                       np.nan)
         full_v = np.zeros((T, A))
         full_q = np.full((T, A), np.nan)
-        np.put_along_axis(full_v, cand[:, 0], cv, 1)
-        np.put_along_axis(full_q, cand[:, 0], cq, 1)
+        np.put_along_axis(full_v, root_cand, cv, 1)
+        np.put_along_axis(full_q, root_cand, cq, 1)
         root_value = value_sum[:, 0] / np.maximum(visits[:, 0], 1)
         return SearchResult(visits=full_v, root_value=root_value, q=full_q,
-                            root_prior=full_root_prior, node_parent=parent, node_action=action_in,
-                            node_visits=visits, node_value_sum=value_sum,
-                            node_reward_sum=reward_sum, node_prior=edge_prior, num_nodes=num_nodes)
+                            root_prior=full_root_prior, node_parent=tr.parent,
+                            node_action=tr.action_in,
+                            node_visits=np.ascontiguousarray(visits[:, :N]),
+                            node_value_sum=np.ascontiguousarray(value_sum[:, :N]),
+                            node_reward_sum=np.ascontiguousarray(reward_sum[:, :N]),
+                            node_prior=tr.edge_prior, num_nodes=tr.num_nodes)
 
 
 def mean_q(reward_sum: float, value_sum: float, visits: int, gamma: float) -> float:

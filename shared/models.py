@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -381,59 +382,129 @@ class LucidModel(nn.Module):
         The root latent is the encoder mean: the search's randomness is the dynamics'."""
         mu, _ = self.representation.encode(obs)
         state = self.root_from_latent(mu)
-        logits, value = self.predict(state)
-        return state, logits, value * self.value_scale
+        logits, value = self.prediction_inference(state)  # = predict(), fewer dispatches
+        return state, logits, value
 
-    @torch.inference_mode()
     def dynamics_inference(self, state: torch.Tensor, action: torch.Tensor, noise: torch.Tensor
                            ) -> tuple[torch.Tensor, torch.Tensor]:
         """g for the search: (state, action [B] long, noise [B, noise_dim]) -> (next state,
         reward in real units). The latent is sampled from the MDN (open-loop re-sampling)."""
+        if not torch.is_inference_mode_enabled():  # the batched search enters it once per run
+            with torch.inference_mode():
+                return self.dynamics_inference(state, action, noise)
         if self.kind != "lucid":
             nxt, reward, _ = self.transition(state, action, None)
             return nxt, reward * self.value_scale
         # The same computation as transition() + MixtureOut.sample(), with fewer tensor ops:
-        # this runs once per depth level of every simulation, the search's inner loop.
-        L, H, K, w_ih, w_hh, b_ih, b_hh, w_out, b_out, lo, lat = self._fast_params()
-        z, h, c = state[:, :L], state[:, L:L + H], state[:, L + H:]
-        x = torch.cat([z, self._action_embedding()[action]], 1)
-        h, c = torch.lstm_cell(x, (h, c), w_ih, w_hh, b_ih, b_hh)
-        out = F.linear(h, w_out, b_out)
-        cdf = out[:, :K].softmax(-1).cumsum(-1)
-        k = (cdf[:, :-1] < noise[:, :1]).sum(-1, keepdim=True)  # inverse-cdf component
-        idx = K + k * L + lat
-        mu = out.gather(1, idx)
-        log_std = out.gather(1, idx + K * L).clamp(lo, 2.0)
-        z = torch.addcmul(mu, log_std.exp(), noise[:, 1:])
-        return torch.cat([z, h, c], 1), out[:, -1] * self.value_scale
+        # this runs once per depth level of every simulation, the search's inner loop, where
+        # each small op costs microseconds of dispatch whatever its size.
+        fp = self._fast_params()
+        # torch.split_with_sizes and chunk: Tensor.split is a Python wrapper that costs more
+        z, h, c = torch.split_with_sizes(state, fp.sizes, 1)
+        x = torch.cat([z, self._action_embedding().index_select(0, action)], 1)
+        h, c = torch.lstm_cell(x, (h, c), fp.w_ih, fp.w_hh, fp.b_ih, fp.b_hh)
+        out = F.linear(h, fp.w_out, fp.b_out)
+        u, eps = torch.split_with_sizes(noise, fp.noise_sizes, 1)
+        cdf = out[:, :fp.K].softmax(-1).cumsum(-1)
+        k = (cdf[:, :-1] < u).sum(-1, keepdim=True)  # inverse-cdf component
+        # mu and log std of component k in one gather: columns K + k L + [0, L) and + K L
+        mu, log_std = out.gather(1, torch.add(fp.mix_cols, k, alpha=fp.L)).chunk(2, 1)
+        z = torch.addcmul(mu, log_std.clamp(fp.min_log_std, 2.0).exp(), eps)
+        reward = out[:, -1]
+        if self.value_scale != 1.0:  # x * 1.0 is x: skip a dispatch in the common case
+            reward = reward * self.value_scale
+        return torch.cat([z, h, c], 1), reward
 
     def _action_embedding(self) -> torch.Tensor:
         """relu(action_in(a)) for every discrete action, cached until the weights change."""
-        lin = self.dynamics.action_in
-        key = (lin.weight._version, lin.bias._version, lin.weight.data_ptr())
+        fp = self._fast_params()
+        w, b = fp.emb_weight, fp.emb_bias
+        key = (w._version, b._version, w.data_ptr())
         if getattr(self, "_emb_key", None) != key:
             with torch.inference_mode():
-                self._emb = F.relu(lin(self.action_norm))
+                self._emb = F.relu(F.linear(self.action_norm, w, b))
             self._emb_key = key
         return self._emb
 
-    def _fast_params(self) -> tuple:
+    def _fast_params(self) -> _StepParams:
         """The tensors of the MDN-RNN step, looked up once: module attribute access costs more
         than the small ops it feeds. Optimiser steps and load_state_dict update these tensors in
         place, so the references stay current."""
         fp = getattr(self, "_fp", None)
         if fp is None:
             d: MDNRNN = self.dynamics
-            fp = self._fp = (d.L, d.H, d.K, d.cell.weight_ih, d.cell.weight_hh, d.cell.bias_ih,
-                             d.cell.bias_hh, d.mdn.weight, d.mdn.bias, d.min_log_std,
-                             torch.arange(self.latent_dim))
+            L, K = d.L, d.K
+            lat = torch.arange(L)
+            fp = self._fp = _StepParams(
+                L=L, K=K, sizes=[L, d.H, d.H], noise_sizes=[1, L],
+                w_ih=d.cell.weight_ih, w_hh=d.cell.weight_hh, b_ih=d.cell.bias_ih,
+                b_hh=d.cell.bias_hh, w_out=d.mdn.weight, b_out=d.mdn.bias,
+                min_log_std=d.min_log_std, mix_cols=torch.cat([K + lat, K + K * L + lat]),
+                emb_weight=d.action_in.weight, emb_bias=d.action_in.bias)
         return fp
 
-    @torch.inference_mode()
     def prediction_inference(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """f for the search: state -> (policy logits, value in real units)."""
-        logits, value = self.predict(state)
-        return logits, value * self.value_scale
+        """f for the search: state -> (policy logits, value in real units).
+
+        predict() with the trunk's layers called as functions on tensors looked up once (module
+        calls cost more than these batch-8 layers) and the factorized joint table built with
+        fewer ops; the same float operations in the same order, so the same numbers."""
+        if not torch.is_inference_mode_enabled():  # the batched search enters it once per run
+            with torch.inference_mode():
+                return self.prediction_inference(state)
+        inp, blocks, norm, head = self._trunk_params()
+        x = F.relu(F.linear(self.features(state), *inp))
+        for ln, fc1, fc2 in blocks:
+            x = x + F.linear(F.relu(F.linear(F.layer_norm(x, *ln), *fc1)), *fc2)
+        out = F.linear(F.relu(F.layer_norm(x, *norm)), *head)
+        logits, value = out[:, :-1], out[:, -1]
+        if self.factorized:
+            B = logits.shape[0]
+            # [B, act_dim, 1, bins]: per[i] broadcasts against the table so far as a new last axis
+            per = F.log_softmax(logits.view(B, -1, self.bins), -1).unsqueeze(2).unbind(1)
+            joint = per[0].view(B, -1)
+            for p in per[1:]:
+                joint = (joint.unsqueeze(-1) + p).view(B, -1)
+            logits = joint if self.product_order else joint[:, self.joint_order]
+        if self.value_scale != 1.0:
+            value = value * self.value_scale
+        return logits, value
+
+    def _trunk_params(self) -> tuple:
+        """The prediction trunk's tensors as F.linear / F.layer_norm arguments (see
+        _fast_params: updated in place, so the references stay current)."""
+        tp = getattr(self, "_tp", None)
+        if tp is None:
+            m: ResidualMLP = self.prediction
+
+            def ln(n: nn.LayerNorm) -> tuple:
+                return (n.normalized_shape, n.weight, n.bias, n.eps)
+
+            def lin(f: nn.Linear) -> tuple:
+                return (f.weight, f.bias)
+
+            tp = self._tp = (lin(m.inp), [(ln(b.norm), lin(b.fc1), lin(b.fc2)) for b in m.blocks],
+                             ln(m.norm), lin(m.out))
+        return tp
+
+
+class _StepParams(NamedTuple):
+    """What LucidModel.dynamics_inference reads of the MDN-RNN, gathered once."""
+
+    L: int
+    K: int
+    sizes: list[int]  # (z, h, c) widths of the search state
+    noise_sizes: list[int]  # (component uniform, latent normals)
+    w_ih: torch.Tensor
+    w_hh: torch.Tensor
+    b_ih: torch.Tensor
+    b_hh: torch.Tensor
+    w_out: torch.Tensor
+    b_out: torch.Tensor
+    min_log_std: float
+    mix_cols: torch.Tensor  # [2L] output columns of component 0's mu, then its log std
+    emb_weight: torch.Tensor
+    emb_bias: torch.Tensor
 
 
 def grid_bins(table) -> tuple[torch.Tensor | None, int]:

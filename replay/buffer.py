@@ -69,8 +69,9 @@ class ReplayBuffer:
     def num_transitions(self) -> int:
         return self._transitions
 
-    def add(self, seg: Segment) -> np.ndarray:
-        """Append a segment's rows; returns the ring indices written."""
+    def add(self, seg: Segment, num_transitions: int | None = None) -> np.ndarray:
+        """Append a segment's rows; returns the ring indices written. `num_transitions`: the
+        segment's, if the caller counted them already."""
         R = seg.num_rows
         if R > self.capacity:
             raise ValueError(f"segment of {R} rows exceeds the replay capacity {self.capacity}")
@@ -78,16 +79,23 @@ class ReplayBuffer:
             raise ValueError(f"segment obs shape {seg.obs.shape[1:]} != replay {self.frame_shape}")
         if seg.policies.shape[1] != self.num_actions:
             raise ValueError(f"segment has {seg.policies.shape[1]} actions, replay {self.num_actions}")
-        c = self.cursor
+        actions = seg.actions
+        n_new = int(np.count_nonzero(actions >= 0)) if num_transitions is None \
+            else num_transitions
+        c, cap = self.cursor, self.capacity
+        end = c + R
         # One slice when the segment does not wrap (the common case): no fancy-index copies.
-        w: slice | np.ndarray = slice(c, c + R) if c + R <= self.capacity else \
-            (c + np.arange(R)) % self.capacity
-        rows = np.arange(c, c + R) if isinstance(w, slice) else w
+        w: slice | np.ndarray
+        if end <= cap:
+            w = slice(c, end)
+            rows = np.arange(c, end)
+        else:
+            rows = (c + np.arange(R)) % cap
+            w = rows
         key = episode_key(seg.actor_run_id, seg.episode_id)
-        self._transitions -= int(np.count_nonzero(self.action[w] >= 0))
-        self._transitions += int(np.count_nonzero(seg.actions >= 0))
+        self._transitions += n_new - int(np.count_nonzero(self.action[w] >= 0))
         self.frames[w] = seg.obs
-        self.action[w] = seg.actions
+        self.action[w] = actions
         self.reward[w] = seg.rewards
         self.root_value[w] = seg.root_values
         self.key[w] = key
@@ -97,13 +105,31 @@ class ReplayBuffer:
         if seg.ends_episode:
             self.terminated[rows[-1]] = seg.terminated
         # sparse policy: the P largest entries of each row (all non-zero ones for a search)
-        top = self._top_policy_entries(seg.policies)
-        self.policy_idx[w] = top
-        self.policy_p[w] = np.take_along_axis(seg.policies, top, axis=1)
-        self.has_policy[w] = np.isfinite(seg.root_values) & (seg.actions >= 0)
+        if self.P >= self.num_actions:  # every column, in order: the rows as they are
+            self.policy_idx[w] = self._arange_P
+            self.policy_p[w] = seg.policies
+        else:
+            top = self._top_policy_entries(seg.policies)
+            self.policy_idx[w] = top
+            self.policy_p[w] = np.take_along_axis(seg.policies, top, axis=1)
+        # has_policy = finite root value on a decision row; the count of decision rows says
+        # where they are when they are all rows, or all but a final last row
+        if n_new == R:
+            self.has_policy[w] = np.isfinite(seg.root_values)
+        elif n_new == R - 1 and actions[-1] < 0:
+            self.has_policy[w] = np.isfinite(seg.root_values)
+            self.has_policy[rows[-1]] = False
+        else:
+            self.has_policy[w] = np.isfinite(seg.root_values) & (actions >= 0)
         # links within the episode
-        self.prev[w] = np.concatenate([[-1], rows[:-1]])
-        self.next[w] = np.concatenate([rows[1:], [-1]])
+        if end <= cap:
+            self.prev[c] = -1
+            self.prev[c + 1:end] = rows[:-1]
+            self.next[c:end - 1] = rows[1:]
+            self.next[end - 1] = -1
+        else:
+            self.prev[w] = np.concatenate([[-1], rows[:-1]])
+            self.next[w] = np.concatenate([rows[1:], [-1]])
         last = self._last_row.get(key, -1)
         if last >= 0 and self.key[last] == key and self.step[last] == seg.start_step - 1:
             self.next[last] = rows[0]
@@ -114,8 +140,88 @@ class ReplayBuffer:
             self._last_row[key] = int(rows[-1])
         if len(self._last_row) > 4096:  # forget episodes whose newest row was overwritten
             self._last_row = {k: v for k, v in self._last_row.items() if self.key[v] == k}
-        self.cursor = int((self.cursor + R) % self.capacity)
+        self.cursor = int(end % cap)
         self.rows_written += R
+        return rows
+
+    def add_many(self, segs: list[Segment], num_transitions: list[int] | None = None
+                 ) -> np.ndarray:
+        """`add` each of segs in order, to the same final state (links included; only entries
+        of `_last_row` already stale may be dropped at another moment), with one array write
+        per field for all of them; returns the ring indices written, in order.
+        `num_transitions`: each segment's, if the caller counted them already."""
+        if num_transitions is None:
+            num_transitions = [int(np.count_nonzero(s.actions >= 0)) for s in segs]
+        sizes = [s.num_rows for s in segs]
+        total = sum(sizes)
+        c, cap = self.cursor, self.capacity
+        end = c + total
+        if len(segs) < 2 or end > cap:  # a group that wraps is rare: one segment at a time
+            rows_each = [self.add(s, n) for s, n in zip(segs, num_transitions, strict=True)]
+            return np.concatenate(rows_each) if rows_each else np.zeros(0, np.int64)
+        for seg in segs:
+            if tuple(seg.obs.shape[1:]) != self.frame_shape:
+                raise ValueError(f"segment obs shape {seg.obs.shape[1:]} != replay "
+                                 f"{self.frame_shape}")
+            if seg.policies.shape[1] != self.num_actions:
+                raise ValueError(f"segment has {seg.policies.shape[1]} actions, replay "
+                                 f"{self.num_actions}")
+        w = slice(c, end)
+        rows = np.arange(c, end)
+        starts = [c]
+        for r in sizes[:-1]:
+            starts.append(starts[-1] + r)
+        keys = [episode_key(s.actor_run_id, s.episode_id) for s in segs]
+        # The links below are decided on the ring as `add` one by one would see it: rows a
+        # later segment of this group overwrites still hold their old key and step then.
+        old_key, old_step = self.key[w].copy(), self.step[w].copy()
+        actions = np.concatenate([s.actions for s in segs])
+        self._transitions += sum(num_transitions) - int(np.count_nonzero(self.action[w] >= 0))
+        for seg, a in zip(segs, starts, strict=True):
+            self.frames[a:a + seg.num_rows] = seg.obs
+        self.action[w] = actions
+        self.reward[w] = np.concatenate([s.rewards for s in segs])
+        root = np.concatenate([s.root_values for s in segs])
+        self.root_value[w] = root
+        self.key[w] = np.repeat(keys, sizes)
+        self.step[w] = rows - np.repeat([a - s.start_step for s, a in zip(segs, starts,
+                                                                        strict=True)], sizes)
+        self.version[w] = np.repeat([s.weights_version for s in segs], sizes)
+        self.terminated[w] = False
+        if self.P >= self.num_actions:
+            self.policy_idx[w] = self._arange_P
+            self.policy_p[w] = np.concatenate([s.policies for s in segs])
+        else:
+            for seg, a in zip(segs, starts, strict=True):
+                top = self._top_policy_entries(seg.policies)
+                self.policy_idx[a:a + seg.num_rows] = top
+                self.policy_p[a:a + seg.num_rows] = np.take_along_axis(seg.policies, top, axis=1)
+        self.has_policy[w] = np.isfinite(root) & (actions >= 0)
+        self.prev[w] = rows - 1
+        self.next[w] = rows + 1
+        for seg, a, key in zip(segs, starts, keys, strict=True):
+            b = a + seg.num_rows
+            self.prev[a] = -1
+            self.next[b - 1] = -1
+            if seg.ends_episode:
+                self.terminated[b - 1] = seg.terminated
+            last = self._last_row.get(key, -1)
+            if last >= 0:
+                later = b <= last < end  # written by a later segment of this group
+                k_last, s_last = (old_key[last - c], old_step[last - c]) if later else \
+                    (self.key[last], self.step[last])
+                if k_last == key and s_last == seg.start_step - 1:
+                    if not later:  # (a later segment's own link there is the final one)
+                        self.next[last] = a
+                    self.prev[a] = last
+            if seg.ends_episode:
+                self._last_row.pop(key, None)
+            else:
+                self._last_row[key] = b - 1
+        if len(self._last_row) > 4096:  # forget episodes whose newest row was overwritten
+            self._last_row = {k: v for k, v in self._last_row.items() if self.key[v] == k}
+        self.cursor = int(end % cap)
+        self.rows_written += total
         return rows
 
     def _top_policy_entries(self, pol: np.ndarray) -> np.ndarray:

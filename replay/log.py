@@ -76,18 +76,28 @@ def _fsync_dir(path: Path) -> None:
 
 def encode_record(frames: Sequence[Any]) -> list[memoryview | bytes]:
     """The pieces of one record (header, frame table, frames), ready for a gathered write."""
-    views = [memoryview(f).cast("B") if not isinstance(f, bytes) else memoryview(f)
-             for f in frames]
+    return _encode_record(frames)[0]
+
+
+def _encode_record(frames: Sequence[Any]) -> tuple[list[memoryview | bytes], int]:
+    """`encode_record` and the record's size in bytes."""
+    views = []
+    for f in frames:
+        v = memoryview(f)
+        if v.ndim != 1 or v.format != "B" or not v.c_contiguous:
+            v = v.cast("B")
+        views.append(v)
     if not 0 < len(views) <= MAX_FRAMES:
         raise ValueError(f"a record holds 1..{MAX_FRAMES} frames, got {len(views)}")
-    table = _U32.pack(len(views)) + b"".join(_U32.pack(v.nbytes) for v in views)
-    length = len(table) + sum(v.nbytes for v in views)
+    sizes = [v.nbytes for v in views]
+    table = struct.pack(f"<{len(sizes) + 1}I", len(sizes), *sizes)
+    length = len(table) + sum(sizes)
     if length > MAX_RECORD_BYTES:
         raise ValueError(f"record of {length} bytes exceeds {MAX_RECORD_BYTES}")
     crc = zlib.crc32(table)
     for v in views:
         crc = zlib.crc32(v, crc)
-    return [_HEAD.pack(MAGIC, length, crc), table, *views]
+    return [_HEAD.pack(MAGIC, length, crc), table, *views], _HEAD.size + length
 
 
 def decode_payload(payload: memoryview) -> list[memoryview]:
@@ -216,24 +226,43 @@ class SegmentLog:
         """Write one record; return (file number, offset). With the "always" policy it is on disk
         (fsync) when this returns, unless `sync=False` asks to defer that to `sync()` (group
         commit: several appends, one fsync, then the acks)."""
+        return self.append_many([frames], sync)[0]
+
+    def append_many(self, records: Sequence[Sequence[Any]], sync: bool | None = None
+                    ) -> list[tuple[int, int]]:
+        """Write several records, in order, with one gathered write per file they land in;
+        return (file number, offset) of each. Rotation and `sync` as for `append`: every record
+        is written (and under "always", unless sync=False, on disk) when this returns."""
         if not self._recovered:
             for _ in self.replay():
                 pass
-        pieces = encode_record(frames)
-        nbytes = sum(len(p) for p in pieces)
-        if self._fd is not None and self._size > 0 and self._size + nbytes > self.max_file_bytes:
-            self._rotate()
-        if self._fd is None:
-            self._open(self._file_no)
-        offset = self._size
-        _write_all(self._fd, pieces)
-        self._size += nbytes
-        self._dirty = True
+        out: list[tuple[int, int]] = []
+        pending: list[memoryview | bytes] = []  # pieces for the current file, not yet written
+        pending_bytes = 0
+        for frames in records:
+            pieces, nbytes = _encode_record(frames)
+            size = self._size + pending_bytes
+            if self._fd is not None and size > 0 and size + nbytes > self.max_file_bytes:
+                self._write_pending(pending, pending_bytes)
+                pending, pending_bytes = [], 0
+                self._rotate()
+            if self._fd is None:
+                self._open(self._file_no)
+            out.append((self._file_no, self._size + pending_bytes))
+            pending += pieces
+            pending_bytes += nbytes
+        self._write_pending(pending, pending_bytes)
         if sync is None:
             sync = self.fsync == "always"
         if sync:
             self.sync()
-        return self._file_no, offset
+        return out
+
+    def _write_pending(self, pieces: list[memoryview | bytes], nbytes: int) -> None:
+        if pieces:
+            _write_all(self._fd, pieces)  # type: ignore[arg-type]
+            self._size += nbytes
+            self._dirty = True
 
     def sync(self) -> None:
         """fsync the current file if it was written since the last sync (policy "always" only)."""
@@ -282,14 +311,14 @@ class SegmentLog:
 
 def _write_all(fd: int, pieces: list[memoryview | bytes]) -> None:
     views = [memoryview(p) for p in pieces]
-    while views:
-        n = os.writev(fd, views[:512])
-        while n:
-            if n >= views[0].nbytes:
-                n -= views[0].nbytes
-                views.pop(0)
+    i = 0
+    while i < len(views):
+        batch = views[i:i + 512]  # under IOV_MAX
+        n = os.writev(fd, batch)
+        for v in batch:  # skip what was written; a partial write resumes inside a piece
+            if n >= v.nbytes:
+                n -= v.nbytes
+                i += 1
             else:
-                views[0] = views[0][n:]
-                n = 0
-        while views and views[0].nbytes == 0:
-            views.pop(0)
+                views[i] = v[n:]
+                break

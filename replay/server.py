@@ -217,6 +217,7 @@ class _Held:
     seg: Segment
     frames: list[Any]
     nbytes: int
+    transitions: int  # seg.num_transitions, counted once
 
 
 @dataclass(frozen=True)
@@ -261,6 +262,11 @@ class ReplayServer:
         self.priority = np.zeros(self.buffer.capacity, dtype=np.float64)
         self._max_priority = 1.0
         self.limits, self.max_msg_size = segment_limits(cfg, spec)
+        # Checks a SEGMENT exactly as the full decode does, in far less Python per message;
+        # whatever it is not sure of goes through the full decode (and its precise errors).
+        self._segment_decoder = wire.SegmentDecoder(
+            self.limits, config_hash=self.config_hash, expected_obs_shape=spec.frame_shape,
+            expected_num_actions=spec.num_actions)
 
         # Limiter defaults: inline training's replay ratio, the bootstrap size, and a window
         # holding one actor segment plus two batches.
@@ -382,13 +388,34 @@ class ReplayServer:
         waiting segments the limiter admits, answer waiting SAMPLEs; return messages handled."""
         handled = 0
         if self._poller.poll(timeout_ms):
+            # Consecutive SEGMENTs from actors have their arrays checked together (one numpy
+            # pass per array kind), just before the next other message, so order is kept.
+            run: list[tuple[bytes, list[Any], wire.ParsedSegment]] = []
+            recv = self.sock.recv
             while handled < max_messages:
+                # recv_multipart without its getsockopt(RCVMORE) per part, which cost tens of
+                # us a message: parts arrive together, and each Frame knows if more follow.
                 try:
-                    parts = self.sock.recv_multipart(zmq.NOBLOCK, copy=False)
+                    part = recv(zmq.NOBLOCK, copy=False)
                 except zmq.Again:
                     break
+                ident, frames = part.bytes, []
+                while part.more:
+                    part = recv(zmq.NOBLOCK, copy=False)
+                    frames.append(part)
                 handled += 1
-                self._handle(parts[0].bytes, parts[1:])
+                peer = self._peers.get(ident)
+                parsed = self._segment_decoder.parse(frames) \
+                    if peer is not None and peer.role == "actor" else None
+                if parsed is not None:
+                    run.append((ident, frames, parsed))
+                    continue
+                if run:
+                    self._take_segments(run)
+                    run = []
+                self._handle(ident, frames)
+            if run:
+                self._take_segments(run)
         self._progress()
         now = time.monotonic()
         self.limiter.note_waiting(bool(self._held), bool(self._pending))
@@ -413,6 +440,33 @@ class ReplayServer:
     # ------------------------------------------------------------------------------------------
     # Messages
     # ------------------------------------------------------------------------------------------
+    def _take_segments(self, run: list[tuple[bytes, list[Any], wire.ParsedSegment]]) -> None:
+        """SEGMENTs whose headers `SegmentDecoder.parse` passed, in arrival order. Those the
+        fast checks pass are taken as `_on_segment` would; the rest (and any whose peer is
+        gone meanwhile) go through `_handle`, for the same answer, errors included."""
+        built = self._segment_decoder.build([p for _, _, p in run])
+        now = time.monotonic()
+        for (ident, frames, _), fast in zip(run, built, strict=True):
+            peer = self._peers.get(ident)
+            if fast is None or peer is None or peer.role != "actor":
+                self._handle(ident, frames)
+                continue
+            peer.last_seen = now
+            self.counters["segments_received"] += 1
+            seg = fast.segment
+            try:
+                self._take_segment(ident, seg, frames, fast.nbytes, fast.transitions)
+            except WireError as e:
+                self.rejects.reject(e, peer=self._peer_name(ident, peer))
+                self._send(ident, wire.error_frames_for(e, seq=seg.seq,
+                                                        config_hash=self.config_hash))
+            except Exception as e:  # a bug must not take the server down with it
+                self.counters["internal_errors"] += 1
+                _log.exception("replay: internal error on a message from %s",
+                               self._peer_name(ident, peer))
+                self._send(ident, wire.error_frames("internal", f"{type(e).__name__}: {e}",
+                                                    seq=seg.seq, config_hash=self.config_hash))
+
     def _handle(self, ident: bytes, frames: Sequence[Any]) -> None:
         peer = self._peers.get(ident)
         seq = 0
@@ -469,6 +523,12 @@ class ReplayServer:
         wire.check_config_hash(self.config_hash, msg.config_hash)
         self.counters["segments_received"] += 1
         seg = wire.segment_from_message(msg, self.spec.frame_shape, self.spec.num_actions)
+        self._take_segment(ident, seg, frames, sum(memoryview(f).nbytes for f in frames),
+                           seg.num_transitions)
+
+    def _take_segment(self, ident: bytes, seg: Segment, frames: Sequence[Any], nbytes: int,
+                      transitions: int) -> None:
+        """A validated SEGMENT: ack a repeat, or hold it for the limiter and the log."""
         if seg.num_rows > self.buffer.capacity:
             raise WireError("bad_segment", f"segment of {seg.num_rows} rows exceeds the replay "
                                            f"capacity of {self.buffer.capacity}")
@@ -481,12 +541,11 @@ class ReplayServer:
         if key in self._held_keys:  # a resend of one still waiting: its ack will come
             self.counters["segments_duplicate_waiting"] += 1
             return
-        nbytes = sum(memoryview(f).nbytes for f in frames)
         if (len(self._held) >= self.max_held_segments
                 or self._held_bytes + nbytes > self.max_held_bytes):
             self.counters["segments_dropped_busy"] += 1  # unacked: the actor resends it
             return
-        self._held.append(_Held(ident, seg, list(frames), nbytes))
+        self._held.append(_Held(ident, seg, list(frames), nbytes, transitions))
         self._held_keys.add(key)
         self._held_bytes += nbytes
 
@@ -521,20 +580,35 @@ class ReplayServer:
     # ------------------------------------------------------------------------------------------
     def _commit_held(self) -> int:
         done: list[_Held] = []
+        lim = self.limiter
         while self._held:
-            h = self._held[0]
-            n = h.seg.num_transitions
-            if not self.limiter.can_insert(n):
-                head = next(iter(self._pending.values()), None)
-                if head is None or self.limiter.can_sample(head[0]):
-                    break  # the learner is behind: the actors wait
-                self.counters["limiter_overrides"] += 1  # each side waits on the other
-            self._held.popleft()
-            self._held_keys.discard((h.seg.actor_run_id, h.seg.seq))
-            self._held_bytes -= h.nbytes
-            file_no, _ = self.log.append(h.frames, sync=False)
-            self._store(h.seg, file_no)
-            done.append(h)
+            # The longest run of waiting segments that `can_insert` admits one after another
+            # whatever the ring evicts meanwhile (its size-free test: inserts never wait with
+            # the ratio off) goes to the log in one write, then into the ring, in order.
+            group: list[_Held] = []
+            n = 0
+            for h in self._held:
+                if lim.ratio_on and ((lim.inserts + n + h.transitions) * lim.samples_per_insert
+                                     - lim.samples > lim.max_diff):
+                    break
+                group.append(h)
+                n += h.transitions
+            if not group:  # the head needs the limiter's full judgement
+                h = self._held[0]
+                if not lim.can_insert(h.transitions):
+                    head = next(iter(self._pending.values()), None)
+                    if head is None or lim.can_sample(head[0]):
+                        break  # the learner is behind: the actors wait
+                    self.counters["limiter_overrides"] += 1  # each side waits on the other
+                group.append(h)
+            for h in group:
+                self._held.popleft()
+                self._held_keys.discard((h.seg.actor_run_id, h.seg.seq))
+                self._held_bytes -= h.nbytes
+            placed = self.log.append_many([h.frames for h in group], sync=False)
+            self._store_many([h.seg for h in group], [f for f, _ in placed],
+                             [h.transitions for h in group])
+            done += group
         if not done:
             return 0
         self.log.sync()  # one fsync for the group, before any of its acks
@@ -548,15 +622,34 @@ class ReplayServer:
         self._evict_files()
         return len(done)
 
-    def _store(self, seg: Segment, file_no: int) -> None:
+    def _store(self, seg: Segment, file_no: int, n: int | None = None) -> None:
+        """Put a logged segment into the ring; `n`: its num_transitions, if counted already."""
         before = self.buffer.num_transitions
-        rows = self.buffer.add(seg)
-        n = seg.num_transitions
+        if n is None:
+            n = seg.num_transitions
+        rows = self.buffer.add(seg, n)
         self.limiter.insert(n, evicted=before + n - self.buffer.num_transitions)
         self.priority[rows] = self._max_priority
         self.dedupe.add(seg.actor_run_id, seg.seq)
         self._file_end[file_no] = self.buffer.rows_written
         self.counters["segments_stored"] += 1
+        self.counters["transitions_inserted"] += n
+
+    def _store_many(self, segs: list[Segment], file_nos: list[int], ns: list[int]) -> None:
+        """`_store` for each of segs in order, with one ring write per field for all."""
+        if len(segs) == 1:
+            self._store(segs[0], file_nos[0], ns[0])
+            return
+        before, written = self.buffer.num_transitions, self.buffer.rows_written
+        rows = self.buffer.add_many(segs, ns)
+        n = sum(ns)
+        self.limiter.insert(n, evicted=before + n - self.buffer.num_transitions)
+        self.priority[rows] = self._max_priority
+        for seg, file_no in zip(segs, file_nos, strict=True):
+            self.dedupe.add(seg.actor_run_id, seg.seq)
+            written += seg.num_rows
+            self._file_end[file_no] = written
+        self.counters["segments_stored"] += len(segs)
         self.counters["transitions_inserted"] += n
 
     def _serve_pending(self) -> int:

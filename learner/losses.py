@@ -101,7 +101,8 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
     else:
         z0 = mu0
         recon_loss = kl = zero
-    state = model.root_from_latent(z0)
+    # the heads and the dynamics start from the sample or from the mean the search acts on
+    state = model.root_from_latent(mu0 if cfg.root_latent == "mean" else z0)
 
     logits, values = [], []
     lg, lv = model.predict(state)

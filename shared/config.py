@@ -148,6 +148,10 @@ class TrainConfig:
     """Weight of the KL part of l_h."""
     reward_loss_weight: float = 1.0
     """Weight of the reward part of l_g inside l_g."""
+    root_latent: Literal["sample", "mean"] = "sample"
+    """Which latent of o_t the unroll (heads and dynamics) starts from in training: a
+    reparametrised `sample` of q(z|o) (the VAE's own, also what l_h decodes), or its `mean`,
+    the latent the search starts from when acting. The reconstruction always decodes a sample."""
     latent_consistency_weight: float = 0.0
     """Optional MSE between imagined latents and encoder means (0 = the paper's loss only)."""
     value_scale: float = 1.0

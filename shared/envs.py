@@ -282,16 +282,21 @@ class CameraView:
     elevation: float  # degrees; negative looks down
     azimuth: float = 90.0  # degrees; 90 looks along +y, i.e. sees the x-z plane side-on
     lookat: tuple[float, float, float] = (0.0, 0.0, 0.0)  # fixed cameras only
+    follow_x: bool = False  # with track_body: a fixed-height camera, its look-at x that body's
 
 
 # Chosen by rendering each task at 64x64 and looking at the frames (the body must fill the
 # frame and stay in view while it runs). Planar tasks move along x, hence azimuth 90.
 _CAMERA_VIEWS: dict[str, CameraView] = {
-    # A fixed camera (the black background gives a tracking camera no motion cue, so the cart's
-    # position and speed would be invisible). Close enough that the pole's angle, the thing that
-    # ends an episode at 0.2 rad, spans several pixels at 64x64; it shows x in about [-0.8, 0.8]
-    # of the cart's [-1, 1] rail.
-    "InvertedPendulum": CameraView(None, distance=2.0, elevation=0.0, lookat=(0.0, 0.0, 0.25)),
+    # The camera follows the cart along the rail at the pole's mid-height, close enough that the
+    # 0.6 m pole spans 46 of 64 pixels: the angle is what ends an episode (at 0.2 rad) and, from
+    # pixels, what the agent has to see early, when a push still saves the pole. A fixed camera
+    # showing most of the rail (distance 2) drew the pole 25 px tall: a 0.01 rad tilt moved its
+    # tip 0.2 px, and the learned search did nothing until the tilt was past 0.1 rad. The black
+    # background shows no motion, so the cart's own speed is not visible; the rail's end comes
+    # into view 0.4 m before the cart reaches it.
+    "InvertedPendulum": CameraView("cart", distance=1.0, elevation=0.0, lookat=(0.0, 0.0, 0.28),
+                                   follow_x=True),
     "InvertedDoublePendulum": CameraView(None, distance=2.6, elevation=0.0, lookat=(0.0, 0.0, 0.55)),
     "Hopper": CameraView("torso", distance=2.6, elevation=-10.0),
     "Walker2d": CameraView("torso", distance=2.7, elevation=-10.0),
@@ -325,7 +330,10 @@ def _make_camera(model: Any, view: CameraView) -> mujoco.MjvCamera:
     cam.elevation = view.elevation
     cam.azimuth = view.azimuth
     body_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, view.track_body) if view.track_body else -1
-    if body_id >= 0:
+    if body_id >= 0 and view.follow_x:  # a free camera that _FastRenderer moves along x
+        cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+        cam.lookat[:] = view.lookat
+    elif body_id >= 0:
         cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
         cam.trackbodyid = body_id
         cam.fixedcamid = -1
@@ -352,9 +360,14 @@ class _FastRenderer:
         flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = 0
         self.camera = _make_camera(model, view)
+        self.follow_body = -1  # follow_x: the body whose x the look-at point takes each frame
+        if view.follow_x and view.track_body and self.camera.type == mujoco.mjtCamera.mjCAMERA_FREE:
+            self.follow_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, view.track_body)
 
     def render(self, data: Any) -> np.ndarray:
         """uint8 [size, size, 3] of the current state (a fresh array each call)."""
+        if self.follow_body >= 0:
+            self.camera.lookat[0] = data.xpos[self.follow_body][0]
         self.renderer.update_scene(data, camera=self.camera)
         return self.renderer.render()
 

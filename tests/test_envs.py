@@ -131,8 +131,9 @@ def test_pixel_frames_have_the_right_shape_and_show_the_robot(env_id):
         qpos, qvel = env.get_state()
         moved = qpos.copy()
         moved[0] += 0.8  # cart along the rail / hopper's torso along x
-        if env_id == "Hopper-v5":
-            moved[2] += 1.0  # the tracking camera follows x, so also tilt the torso
+        moved[-1] += 0.2 if env_id == PENDULUM else 0.0  # both cameras follow x, so also
+        if env_id == "Hopper-v5":  # tilt the pole / the torso
+            moved[2] += 1.0
         env.set_state(moved, qvel)
         other = env.render_rgb()
         assert (np.abs(other.astype(int) - frame).max(-1) > 30).sum() > 50
@@ -140,6 +141,33 @@ def test_pixel_frames_have_the_right_shape_and_show_the_robot(env_id):
         np.testing.assert_array_equal(env.render_rgb(), frame)
         big = env.render_rgb(128)
         assert big.shape == (128, 128, 3) and big.dtype == np.uint8 and big.std() > 8.0
+    finally:
+        env.close()
+
+
+def test_pendulum_camera_follows_the_cart_and_shows_small_tilts():
+    # The pole stays centred wherever the cart is on the rail, and a 0.02 rad tilt (a tenth of
+    # the angle that ends an episode) changes pixels at 64x64.
+    cfg = EnvConfig(env_id=PENDULUM, obs_mode="pixels", image_size=64, bins=3)
+    env = _make(cfg)
+    try:
+        env.reset()
+        _, qvel = env.get_state()
+
+        def pole_columns(x: float, angle: float) -> np.ndarray:
+            env.set_state(np.array([x, angle]), qvel)
+            f = env.render_rgb().astype(int)
+            teal = (f[..., 1] > 60) & (f[..., 2] > 60) & (f[..., 0] < 60)  # the pole's colour
+            return teal
+
+        upright = pole_columns(0.0, 0.0)
+        assert upright.sum() > 60  # the pole is drawn large: ~44 px tall
+        cols = np.nonzero(upright.any(0))[0]
+        for x in (-0.6, 0.5):
+            shifted = np.nonzero(pole_columns(x, 0.0).any(0))[0]
+            assert abs(shifted.mean() - cols.mean()) <= 1.0, (x, cols, shifted)
+        tilted = pole_columns(0.0, 0.02)
+        assert (tilted != upright).sum() >= 4
     finally:
         env.close()
 

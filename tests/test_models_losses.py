@@ -278,3 +278,25 @@ def test_learner_overfits_one_fixed_batch(kind, pixel_data, smoke_cfg):
     assert after.value < before.value and after.policy < before.policy
     if kind == "muzero":
         assert after.recon == 0 and after.kl == 0
+
+
+@pytest.mark.parametrize("root_latent", ["sample", "mean"])
+def test_unroll_starts_from_the_configured_root_latent(root_latent, pixel_data, smoke_cfg):
+    # train.root_latent=mean: heads and dynamics start from the encoder mean, the latent the
+    # search starts from when acting; sample: from the reparametrised sample l_h decodes
+    spec, _, b = pixel_data
+    cfg = replace(smoke_cfg.train, root_latent=root_latent)
+    model = _model(smoke_cfg, spec)
+    seen = []
+    original = model.root_from_latent
+    model.root_from_latent = lambda z: seen.append(z.detach().clone()) or original(z)
+    tb = TorchBatch.from_batch(b)
+    compute_losses(model, tb, cfg)
+    with torch.no_grad():
+        mu, logvar = model.representation.encode(tb.obs[:, 0])
+    assert len(seen) == 1 and seen[0].shape == mu.shape
+    if root_latent == "mean":
+        torch.testing.assert_close(seen[0], mu)
+    else:
+        noise = (seen[0] - mu) / (0.5 * logvar).exp()  # the standard normal draw
+        assert noise.abs().max() > 0.1 and abs(float(noise.std()) - 1.0) < 0.2

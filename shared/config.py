@@ -280,13 +280,15 @@ def _preset_inverted_pendulum_pixels() -> RunConfig:
     # pole's angular velocity is the difference of their poses), the decoder rebuilding both
     # frames so the latent holds both poses. On random play the latent's velocity content (R^2 of
     # a linear probe) grows from 0.45 to 0.86 between 2000 and 3000 pretraining updates, hence
-    # the longer bootstrap.
+    # the longer bootstrap. The unroll starts from the encoder mean, as the search does: the
+    # measured run (README, "Does it learn?") used it; its share of the result was not isolated
+    # from the camera's (envs.py, InvertedPendulum), which was the change that made it learn.
     cfg = _preset_inverted_pendulum()
     return dataclasses.replace(
         cfg, preset="inverted-pendulum-pixels",
         env=dataclasses.replace(cfg.env, obs_mode="pixels", frame_stack=2),
         model=dataclasses.replace(cfg.model, decode_stack=True),
-        train=dataclasses.replace(cfg.train, pretrain_steps=2000))
+        train=dataclasses.replace(cfg.train, pretrain_steps=2000, root_latent="mean"))
 
 
 def _preset_smoke() -> RunConfig:

@@ -165,7 +165,9 @@ class InlineTrainer:
         window = {"t": time.time(), "steps": self.env_steps, "updates": self.learner.step,
                   "search": 0.0, "env": 0.0}
         m: dict = {}
-        prev = signal.signal(signal.SIGINT, self._on_signal)
+        # SIGINT (Ctrl-C) and SIGTERM (kill, a job scheduler) both stop after this move, with a
+        # last checkpoint and the summary written
+        prev = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
             while not self.stop_requested:
                 if budget_steps and self.env_steps >= budget_steps:
@@ -210,7 +212,8 @@ class InlineTrainer:
                 ret = f"return {np.mean(self.recent_returns[-20:]):.1f}" if self.recent_returns else ""
                 prog.update(done, f"step {self.learner.step} env {self.env_steps} {ret}")
         finally:
-            signal.signal(signal.SIGINT, prev)
+            for sig, handler in prev.items():
+                signal.signal(sig, handler)
             prog.close()
             sp.close()
         final_eval = self.run_eval()
@@ -237,5 +240,5 @@ class InlineTrainer:
     def _on_signal(self, signum, frame) -> None:
         if self.stop_requested:
             sys.exit(130)
-        self.log("[inline] stopping after this move (Ctrl-C again to abort)")
+        self.log(f"[inline] {signal.Signals(signum).name}: stopping after this move (again to abort)")
         self.stop_requested = True

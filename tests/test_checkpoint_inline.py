@@ -255,3 +255,37 @@ def test_inline_policy_lag_is_never_negative(tmp_path):
     assert max(v for _, v in seen) > 0  # searched rows were sampled, not only random ones
     negative = [(lag, v) for lag, v in seen if lag < 0]
     assert not negative, f"(policy_lag, newest row version) pairs: {negative[:5]}"
+
+
+def test_inline_sigterm_stops_after_the_move_with_a_last_checkpoint(tmp_path):
+    # kill / a job scheduler's SIGTERM stops an inline run as Ctrl-C does: the move finishes,
+    # the last evaluation and checkpoint are written, the exit status is 0
+    import signal
+    import time
+
+    run_dir = tmp_path / "run"
+    env = {**os.environ, "MUJOCO_GL": "egl", "LP_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "launch.cli", "train", "--inline", "--preset",
+                             "smoke", "--run-dir", str(run_dir), "--set", "max_env_steps=1000000",
+                             "--set", "train.training_steps=1000000"],
+                            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    try:
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline:  # training (past the bootstrap) once rows say so
+            rows = (run_dir / "metrics.csv").read_text() if (run_dir / "metrics.csv").exists() else ""
+            if ",train," in rows:
+                break
+            assert proc.poll() is None, proc.stdout.read()
+            time.sleep(0.5)
+        else:
+            raise AssertionError("the smoke run never got to training")
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, out[-2000:]
+    assert "SIGTERM: stopping after this move" in out
+    assert "[inline] stopped at learner step" in out
+    assert list((run_dir / "checkpoints").glob("ckpt-*.pt"))

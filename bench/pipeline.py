@@ -137,7 +137,9 @@ def _pump_window(send, recv_acks, frames_list: list, window: int) -> float:
     return time.perf_counter() - t0
 
 
-def bench_ingest(cfg, spec, n_segments: int = 300, window: int = 16) -> dict[str, float]:
+def bench_ingest(cfg, spec, n_segments: int = 2000, window: int = 16) -> dict[str, float]:
+    # 2000 smoke segments are 121 MB, ~0.2 s through raw ZeroMQ; 300 (18 MB) took 35 ms
+    # there, too short to time: the ratio swung from 0.37 to 0.62 between runs.
     import zmq
 
     from replay.server import ReplayClient

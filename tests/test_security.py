@@ -129,8 +129,9 @@ def test_keys_mean_curve_even_on_loopback_and_a_wrong_server_key_is_named(tmp_pa
     """Both ends decide by --keys alone (a server bound to 0.0.0.0 takes local clients on
     127.0.0.1 with the same rule); a client holding another server's public key is told which
     file to check."""
-    from replay.server import ReplayError
     from test_replay_server import acks_for, make_segment, serving
+
+    from replay.server import ReplayError
 
     keys = tmp_path / "keys"
     _make_keys(keys, "--name", "a")

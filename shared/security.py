@@ -327,7 +327,12 @@ def stop_authenticator(context: zmq.Context) -> None:
 # ----------------------------------------------------------------------------------------------
 
 _HANDSHAKE_EVENTS = (zmq.EVENT_HANDSHAKE_SUCCEEDED | zmq.EVENT_HANDSHAKE_FAILED_AUTH
-                     | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL)
+                     | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL
+                     | zmq.EVENT_DISCONNECTED)
+_EARLY_DROPS_MEAN_MISMATCH = 2
+"""A client without keys whose connection the server closed this many times before any
+handshake completed: the server wants CURVE. Which end notices a mechanism mismatch first is a
+race; when the server closes first, the client sees only the connection drop."""
 
 
 def _event_text(event: int, value: int) -> str:
@@ -359,6 +364,7 @@ class HandshakeWatch:
         self._mon.connect(addr)
         self.succeeded = False
         self.failure: str | None = None  # the last failure, fatal or not
+        self._early_drops = 0  # connections closed before any handshake completed
 
     def poll(self) -> str | None:
         from zmq.utils.monitor import recv_monitor_message
@@ -369,14 +375,17 @@ class HandshakeWatch:
             event, value = ev["event"], ev.get("value", 0)
             if event == zmq.EVENT_HANDSHAKE_SUCCEEDED:
                 self.succeeded = True
+            elif event == zmq.EVENT_DISCONNECTED:
+                if self.succeeded:
+                    continue
+                self._early_drops += 1
+                if not self.security.curve and self._early_drops >= _EARLY_DROPS_MEAN_MISMATCH:
+                    fatal = self.failure = self._mismatch_text()
             elif event == zmq.EVENT_HANDSHAKE_FAILED_AUTH:
                 fatal = self.failure = self._denied_text(value)
             elif event == zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL and value in (
                     zmq.PROTOCOL_ERROR_ZMTP_MECHANISM_MISMATCH,):
-                fatal = self.failure = (
-                    f"{self.what} speaks another security mechanism than this process ("
-                    f"{'CURVE' if self.security.curve else 'no keys'}): give every role of the "
-                    f"run --keys, or none")
+                fatal = self.failure = self._mismatch_text()
             elif event == zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL and self.security.curve:
                 # The server hung up mid-handshake: it could not read our HELLO, which is
                 # encrypted to the server key we were given.
@@ -386,6 +395,11 @@ class HandshakeWatch:
             else:
                 self.failure = f"handshake with {self.what} failed: {_event_text(event, value)}"
         return fatal
+
+    def _mismatch_text(self) -> str:
+        return (f"{self.what} speaks another security mechanism than this process ("
+                f"{'CURVE' if self.security.curve else 'no keys'}): give every role of the "
+                f"run --keys, or none")
 
     def _denied_text(self, status: int) -> str:
         mine = ""

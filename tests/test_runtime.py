@@ -503,7 +503,8 @@ def test_two_actors_replay_learner_evaluator_end_to_end(tmp_path):
 
         status = json.loads((run_dir / "status.json").read_text())
         assert status["learner_step"] > cfg.train.pretrain_steps  # it trained past pretraining
-        assert "final checkpoint" in procs.log("learner")
+        # the stopped learner's last step is checkpointed: by a "final checkpoint" at stop, or
+        # already by the periodic one when it stopped on a checkpoint step (no second write)
         final_step = status["learner_step"]
         assert (run_dir / "checkpoints" / f"ckpt-{final_step:09d}.pt").exists()
         for k, via in ((0, "shm"), (1, "tcp")):

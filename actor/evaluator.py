@@ -5,7 +5,8 @@
 
 An actor in `eval` mode (no root noise, temperature 0: the paper's test episodes) that plays
 `eval.episodes` episodes together whenever newer weights exist, and appends a row per evaluation
-to <run_dir>/eval.csv: the paper's maximum test reward against training step (Fig. 5).
+to <run_dir>/eval.csv (shared.metrics.EvalRecord, the rows inline training writes too): the
+paper's maximum test reward against training step (Fig. 5).
 Versions that arrive while an evaluation runs are skipped in favour of the newest; with
 `--every-updates N` a version is evaluated only when its learner step is at least N past the
 last one evaluated (default `eval.every_updates`; 0: every version).
@@ -14,56 +15,13 @@ last one evaluated (default `eval.every_updates`; 0: every version).
 from __future__ import annotations
 
 import argparse
-import csv
 import secrets
 import time
-from pathlib import Path
 
-import numpy as np
-
+from actor.self_play import evaluate
 from actor.service import StopFlag, add_config_arguments, cap_threads, resolve_config
+from shared.metrics import EvalRecord, EvalWriter
 from shared.security import SecurityConfig, add_security_arguments
-
-EVAL_COLUMNS = ["weights_version", "learner_step", "return_mean", "return_max", "return_min",
-                "episodes", "wall_s", "eval_s", "time_unix"]
-
-
-class EvalWriter:
-    """Appends rows to <run_dir>/eval.csv (header once)."""
-
-    def __init__(self, run_dir: str | Path) -> None:
-        self.path = Path(run_dir) / "eval.csv"
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        new = not self.path.exists() or self.path.stat().st_size == 0
-        self._f = open(self.path, "a", newline="")
-        self._w = csv.DictWriter(self._f, fieldnames=EVAL_COLUMNS)
-        if new:
-            self._w.writeheader()
-            self._f.flush()
-
-    def write(self, row: dict) -> None:
-        self._w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
-        self._f.flush()
-
-    def close(self) -> None:
-        self._f.close()
-
-
-def play_test_episodes(cfg, spec, model, episodes: int, seed: int, stop: StopFlag) -> list[float]:
-    """`actor.self_play.evaluate`, but stoppable between moves: the first episode of each of
-    `episodes` envs played together, greedily. Empty if stopped first."""
-    from actor.self_play import SelfPlay
-
-    sp = SelfPlay(cfg, spec, model, num_envs=episodes, seed=seed, mode="eval")
-    returns: dict[int, float] = {}
-    try:
-        while len(returns) < episodes and not stop.set:
-            stats, _ = sp.play_move()
-            for i, ret, _length in stats.finished:
-                returns.setdefault(i, ret)
-    finally:
-        sp.close()
-    return [] if len(returns) < episodes else [returns[i] for i in range(episodes)]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -121,21 +79,19 @@ def run(args: argparse.Namespace) -> int:
             load_snapshot(model, snap)
             model.eval()
             te = time.monotonic()
-            rets = play_test_episodes(cfg, spec, model, cfg.eval.episodes,
-                                      seed=10_000 + 97 * evals, stop=stop)
+            rets = evaluate(cfg, spec, model, cfg.eval.episodes, seed=10_000 + 97 * evals,
+                            stop=stop)
             if not rets:
                 break
-            row = {"weights_version": snap.version, "learner_step": snap.learner_step,
-                   "return_mean": float(np.mean(rets)), "return_max": float(np.max(rets)),
-                   "return_min": float(np.min(rets)), "episodes": len(rets),
-                   "wall_s": time.monotonic() - t0, "eval_s": time.monotonic() - te,
-                   "time_unix": round(time.time(), 3)}
+            row = EvalRecord.of(rets, weights_version=snap.version,
+                                learner_step=snap.learner_step, env_steps=snap.env_steps,
+                                wall_s=time.monotonic() - t0, eval_s=time.monotonic() - te)
             out.write(row)
             evals += 1
             last_step = snap.learner_step
-            log(f"[evaluator] weights v{snap.version} (learner step {snap.learner_step}): "
-                f"return mean {row['return_mean']:.1f} max {row['return_max']:.1f} "
-                f"min {row['return_min']:.1f} in {row['eval_s']:.1f} s")
+            log(f"[evaluator] weights v{snap.version} (learner step {snap.learner_step}, "
+                f"{snap.env_steps:.0f} env steps): return mean {row.return_mean:.1f} max "
+                f"{row.return_max:.1f} min {row.return_min:.1f} in {row.eval_s:.1f} s")
             if args.max_evals and evals >= args.max_evals:
                 break
         return 0

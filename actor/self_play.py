@@ -165,13 +165,17 @@ class SelfPlay:
             env.close()
 
 
-def evaluate(cfg: RunConfig, spec: EnvSpec, model: torch.nn.Module, episodes: int, seed: int
-             ) -> list[float]:
-    """Play `episodes` greedy test episodes (no noise, temperature 0) together; their returns."""
+def evaluate(cfg: RunConfig, spec: EnvSpec, model: torch.nn.Module, episodes: int, seed: int,
+             stop=None) -> list[float]:
+    """Play `episodes` greedy test episodes (no noise, temperature 0) together, one per env;
+    their returns. The one evaluation of inline training and of the evaluator role. `stop` (a
+    flag with `.set`) ends it between moves, returning [] then."""
     sp = SelfPlay(cfg, spec, model, num_envs=episodes, seed=seed, mode="eval")
     returns: dict[int, float] = {}
     try:
         while len(returns) < episodes:
+            if stop is not None and stop.set:
+                return []
             stats, _ = sp.play_move()
             for i, ret, _length in stats.finished:
                 returns.setdefault(i, ret)  # the first episode of each env counts

@@ -82,19 +82,31 @@ def cap_threads() -> None:
 
 
 class StopFlag:
-    """SIGINT / SIGTERM set it; loops check it between units of work."""
+    """SIGINT / SIGTERM set it; loops check it between units of work.
+
+    Installed with a `log`, it says so when the first signal comes, and a second signal aborts
+    at once (exit 130) instead of waiting for the unit of work to finish."""
 
     def __init__(self) -> None:
         self.set = False
         self.signum = 0
+        self._log: Callable[[str], None] | None = None
+        self._what = ""
 
-    def install(self) -> StopFlag:
+    def install(self, log: Callable[[str], None] | None = None, role: str = "",
+                what: str = "after this step") -> StopFlag:
+        self._log, self._what = log, f"[{role}] " if role else ""
+        self._what += f"{{}}: stopping {what} (again to abort)"
         for s in (signal.SIGINT, signal.SIGTERM):
             signal.signal(s, self._on_signal)
         return self
 
     def _on_signal(self, signum: int, frame: Any) -> None:
+        if self.set and self._log is not None:
+            sys.exit(130)
         self.set, self.signum = True, signum
+        if self._log is not None:
+            self._log(self._what.format(signal.Signals(signum).name))
 
 
 def connect_replay(addr: str, role: str, config_hash: str, run_id: str, stop: StopFlag,

@@ -1,11 +1,10 @@
 """`explain curves` (paper Fig. 5): test reward against training progress, one run or several.
 
-Greedy test episodes are read from `metrics.csv` (rows with phase == "eval", written by inline
-training) and from `eval.csv` (written by the distributed runtime's evaluator; preferred when it
-has rows). The maximum test reward (the paper's measure) is the solid line, the mean dashed, the
-band spans min..max; x is the learner step (left) and environment steps (right). eval.csv has no
-env-step column: its env steps are interpolated from metrics.csv's (learner/step,
-actor/env_steps) pairs when it has them.
+Greedy test episodes are read from `eval.csv` (shared.metrics.EvalRecord rows, written by inline
+training and by the distributed runtime's evaluator alike). The maximum test reward (the paper's
+measure) is the solid line, the mean dashed, the band spans min..max; x is the learner step
+(left) and environment steps (right). Runs written before eval.csv had an env_steps column take
+their env steps from metrics.csv's (learner/step, actor/env_steps) pairs, interpolated.
 """
 
 from __future__ import annotations
@@ -28,7 +27,7 @@ class Curve:
 
     label: str
     run_dir: str
-    source: str  # "metrics.csv" or "eval.csv"
+    source: str  # "eval.csv"
     learner_step: np.ndarray  # float64 [E]
     env_steps: np.ndarray | None  # float64 [E], or None when unknown
     mean: np.ndarray  # float64 [E]
@@ -61,36 +60,26 @@ def run_label(run_dir: Path) -> str:
 
 
 def read_curve(run_dir: str | Path, label: str | None = None) -> Curve | None:
-    """The run's evaluations (eval.csv if it has rows, else metrics.csv eval rows), or None."""
+    """The run's evaluations from eval.csv, or None if it has none."""
     run_dir = Path(run_dir)
-    metrics = _rows(run_dir / "metrics.csv")
     ev = [r for r in _rows(run_dir / "eval.csv") if math.isfinite(_float(r.get("return_max")))]
-    pairs = sorted({(_float(r.get("learner/step")), _float(r.get("actor/env_steps")))
-                    for r in metrics}, key=lambda p: p[0])
-    pairs = [(s, e) for s, e in pairs if math.isfinite(s) and math.isfinite(e)]
-    if ev:
-        source = "eval.csv"
-        step = np.array([_float(r.get("learner_step")) for r in ev])
-        mean = np.array([_float(r.get("return_mean")) for r in ev])
-        mx = np.array([_float(r.get("return_max")) for r in ev])
-        mn = np.array([_float(r.get("return_min")) for r in ev])
+    if not ev:
+        return None
+    step = np.array([_float(r.get("learner_step")) for r in ev])
+    mean = np.array([_float(r.get("return_mean")) for r in ev])
+    mx = np.array([_float(r.get("return_max")) for r in ev])
+    mn = np.array([_float(r.get("return_min")) for r in ev])
+    env: np.ndarray | None = np.array([_float(r.get("env_steps")) for r in ev])
+    if not np.isfinite(env).all():  # an older run: interpolate from metrics.csv
+        pairs = sorted({(_float(r.get("learner/step")), _float(r.get("actor/env_steps")))
+                        for r in _rows(run_dir / "metrics.csv")}, key=lambda p: p[0])
+        pairs = [(s, e) for s, e in pairs if math.isfinite(s) and math.isfinite(e)]
         env = None
         if len(pairs) >= 2 and max(e for _, e in pairs) > 0:
             xs, es = np.array(pairs).T
             env = np.interp(step, xs, es)
-    else:
-        rows = [r for r in metrics if r.get("phase") == "eval"
-                and math.isfinite(_float(r.get("eval/return_max")))]
-        if not rows:
-            return None
-        source = "metrics.csv"
-        step = np.array([_float(r.get("learner/step")) for r in rows])
-        env = np.array([_float(r.get("actor/env_steps")) for r in rows])
-        mean = np.array([_float(r.get("eval/return_mean")) for r in rows])
-        mx = np.array([_float(r.get("eval/return_max")) for r in rows])
-        mn = np.array([_float(r.get("eval/return_min")) for r in rows])
     order = np.argsort(step, kind="stable")
-    return Curve(label=label or run_label(run_dir), run_dir=str(run_dir), source=source,
+    return Curve(label=label or run_label(run_dir), run_dir=str(run_dir), source="eval.csv",
                  learner_step=step[order], env_steps=None if env is None else env[order],
                  mean=mean[order], max=mx[order], min=mn[order])
 
@@ -142,7 +131,7 @@ def run_curves(run_dirs: list[str | Path], out_dir: str | Path | None = None,
         (curves if c is not None else empty).append(c if c is not None else str(d))
     if not curves:
         raise ExplainError("explain curves: no evaluation rows in " + ", ".join(map(str, run_dirs))
-                           + " (metrics.csv phase=eval or eval.csv)")
+                           + " (eval.csv)")
     seen: dict[str, int] = {}
     for c in curves:  # two runs of the same preset and kind: tell them apart by folder
         seen[c.label] = seen.get(c.label, 0) + 1

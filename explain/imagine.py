@@ -67,7 +67,7 @@ def imagine_rollout(model: LucidModel, first_stack: np.ndarray, actions: np.ndar
             a = acts[k].expand(state.shape[0])
             state, r, _ = model.transition(state, a, None if noises is None else noises[k])
             lat.append(model.latent_of(state))
-            rew.append(r * model.value_scale)
+            rew.append(model.real_units(r))
         z = torch.stack(lat, 1)  # [B, H+1, L]
         dec = decode(model, z.reshape(-1, z.shape[-1]))
         r = torch.stack(rew, 1).numpy() if rew else np.zeros((state.shape[0], 0))

@@ -51,12 +51,11 @@ def cmd_train(args) -> int:
         print("lucidzero train: only --inline is available here; the distributed roles are "
               "started by launch/local.sh", file=sys.stderr)
         return 2
-    from launch.inline import InlineTrainer
+    from launch.inline import inline_loop
     run_dir = Path(args.run_dir) if args.run_dir else _default_run_dir(cfg)
-    print(f"[train] run directory: {run_dir} (config.json, metrics.csv, checkpoints/)", flush=True)
-    trainer = InlineTrainer(cfg, run_dir, log=lambda s: print(s, flush=True))
-    summary = trainer.train()
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"[train] run directory: {run_dir} (config.json, metrics.csv, eval.csv, checkpoints/)",
+          flush=True)
+    summary = inline_loop(cfg, run_dir, log=lambda s: print(s, flush=True)).run()
     print(json.dumps(summary), flush=True)
     return 0
 

@@ -7,6 +7,9 @@ l_g: negative log-likelihood of the next latent (the encoder's mean of the next 
      -log g(s_{t+1}, r_t | s_t, a_t); the reward's part is a Huber loss, the NLL of a Laplace-like
      density that stays robust to rare large rewards.
 l_v: Huber to the n-step bootstrapped target z_t.   l_p: cross-entropy to the search's visits.
+With model.value_head=twohot the reward and value parts are instead the cross-entropy between
+the head's softmax and the target's two-hot on the symlog support (shared/support.py), the NLL
+of a categorical, in real units: no value_scale.
 The unroll feeds the dynamics its own samples (not the encoder's latents), as the search does,
 and halves the gradient entering each recurrent step (MuZero Appendix G).
 """
@@ -20,6 +23,7 @@ import torch.nn.functional as F
 
 from shared.config import TrainConfig
 from shared.models import LucidModel
+from shared.support import twohot
 from shared.types import Batch
 
 
@@ -71,6 +75,14 @@ def scale_gradient(x: torch.Tensor, scale: float) -> torch.Tensor:
     return x * scale + x.detach() * (1 - scale)
 
 
+def head_loss(model: LucidModel, raw: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Per-entry loss of a value or reward head's raw output against real-unit targets [...]:
+    Huber in value_scale units (scalar head), or the cross-entropy to the two-hot of the
+    target (twohot head, raw = logits [..., bins])."""
+    if model.twohot:
+        probs = twohot(target, model.cfg.support_bins, model.cfg.support_limit)
+        return -(probs * F.log_softmax(raw, -1)).sum(-1)
+    return F.smooth_l1_loss(raw, target / model.value_scale, reduction="none")
 
 
 def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
@@ -78,7 +90,6 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
     """l for one batch. `pretrain` (the bootstrap phase) keeps l_h and l_g only."""
     B, K1 = b.obs.shape[:2]
     K = K1 - 1
-    scale = model.value_scale
     lucid = model.kind == "lucid"
     # Only step 0 is encoded with gradients: the latents of later steps are fixed targets
     # (World Models), so encoding them without a graph saves most of the encoder's backward.
@@ -116,7 +127,7 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
         if lucid:
             noise = torch.cat([torch.rand(B, 1), torch.randn(B, L)], -1).to(state)
         state, r, mix = model.transition(state, b.actions[:, k - 1], noise)
-        rl = F.smooth_l1_loss(r, b.reward_target[:, k - 1] / scale, reduction="none")
+        rl = head_loss(model, r, b.reward_target[:, k - 1])
         reward_loss.append(_masked_mean(rl, b.reward_mask[:, k - 1]))
         target_z = mu_rest[:, k - 1] if need_targets else None
         if lucid:
@@ -130,9 +141,8 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
         values.append(lv)
 
     logits_t = torch.stack(logits, 1)  # [B, K+1, A]
-    values_t = torch.stack(values, 1)  # [B, K+1]
-    v_loss = _masked_mean(F.smooth_l1_loss(values_t, b.value_target / scale, reduction="none"),
-                          b.value_mask)
+    values_t = torch.stack(values, 1)  # [B, K+1], or [B, K+1, bins] for the twohot head
+    v_loss = _masked_mean(head_loss(model, values_t, b.value_target), b.value_mask)
     ce = -(b.policy_target * F.log_softmax(logits_t, -1)).sum(-1)
     p_loss = _masked_mean(ce, b.policy_mask)
 

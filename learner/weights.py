@@ -127,6 +127,7 @@ class WeightsSnapshot:
     learner_step: int
     tensors: dict[str, np.ndarray]
     source: str = ""  # "shm", "tcp" or "" (local)
+    env_steps: float = float("nan")  # env steps of the run when published (NaN: not sent)
 
 
 def state_dict_to_numpy(state: Mapping[str, Any]) -> dict[str, np.ndarray]:
@@ -148,9 +149,10 @@ def load_snapshot(model: Any, snap: WeightsSnapshot) -> None:
 _MAGIC = 0x4C5A57534C4F5431  # "LZWSLOT1"
 _HEADER_INTS = 16
 # header layout (int64): magic, manifest digest, floats per buffer, active buffer (-1 none),
-# seq[0], seq[1], version[0], version[1], learner_step[0], learner_step[1], writes
+# seq[0], seq[1], version[0], version[1], learner_step[0], learner_step[1], writes,
+# env_steps[0], env_steps[1]
 _H_MAGIC, _H_DIGEST, _H_FLOATS, _H_ACTIVE = 0, 1, 2, 3
-_H_SEQ, _H_VERSION, _H_STEP, _H_WRITES = 4, 6, 8, 10
+_H_SEQ, _H_VERSION, _H_STEP, _H_WRITES, _H_ENV = 4, 6, 8, 10, 11
 _HEADER_BYTES = 8 * _HEADER_INTS
 
 
@@ -192,7 +194,8 @@ class ShmWeightsWriter:
         self._hdr[_H_FLOATS] = n
         self._hdr[_H_MAGIC] = _MAGIC  # last: a reader that sees the magic sees a valid header
 
-    def publish(self, version: int, state: Mapping[str, Any], learner_step: int = 0) -> None:
+    def publish(self, version: int, state: Mapping[str, Any], learner_step: int = 0,
+                env_steps: float = 0.0) -> None:
         """Write `state` as `version` into the inactive buffer, then point readers at it."""
         active = int(self._hdr[_H_ACTIVE])
         b = 0 if active < 0 else 1 - active
@@ -200,6 +203,7 @@ class ShmWeightsWriter:
         self.manifest.flatten_into(state, self._bufs[b])
         self._hdr[_H_VERSION + b] = version
         self._hdr[_H_STEP + b] = learner_step
+        self._hdr[_H_ENV + b] = int(env_steps)
         self.end_write(b)
 
     def begin_write(self, b: int) -> None:
@@ -312,11 +316,13 @@ class ShmWeightsReader:
             if version <= newer_than:
                 return None
             step = int(self._hdr[_H_STEP + b])
+            env = float(self._hdr[_H_ENV + b])
             flat = self._copy_out(b)
             if int(self._hdr[_H_SEQ + b]) != s1 or int(self._hdr[_H_VERSION + b]) != version:
                 self.retries += 1  # rewritten while we copied: that copy may be torn
                 continue
-            return WeightsSnapshot(version, step, self.manifest.unflatten(flat), source="shm")
+            return WeightsSnapshot(version, step, self.manifest.unflatten(flat), source="shm",
+                                   env_steps=env)
         return None
 
     def close(self) -> None:
@@ -396,10 +402,12 @@ class WeightsServer:
         with self._lock:
             return self._version
 
-    def publish(self, version: int, state: Mapping[str, Any], learner_step: int = 0) -> None:
+    def publish(self, version: int, state: Mapping[str, Any], learner_step: int = 0,
+                env_steps: float = 0.0) -> None:
         arrays = state_dict_to_numpy(state)
         frames = wire.encode(Kind.WEIGHTS, config_hash=self.config_hash, weights_version=version,
-                             meta={"learner_step": int(learner_step)}, arrays=arrays)
+                             meta={"learner_step": int(learner_step),
+                                   "env_steps": int(env_steps)}, arrays=arrays)
         wire.weights_from_message(wire.decode(frames))  # refuse here what a client would refuse
         with self._lock:
             self._frames, self._version, self._dirty = frames, version, True
@@ -595,8 +603,10 @@ class WeightsClient:
                 version, tensors = wire.weights_from_message(msg)
                 if version > max(self.have, got.version if got else -1):
                     step = int(msg.meta.get("learner_step", 0) or 0)
+                    env = msg.meta.get("env_steps")
                     got = WeightsSnapshot(version, step, {k: np.array(v) for k, v in tensors.items()},
-                                          source="tcp")
+                                          source="tcp", env_steps=float(env) if isinstance(
+                                              env, (int, float)) else float("nan"))
         if self._sub is not None:
             while True:
                 try:

@@ -15,6 +15,11 @@ Requests are all-or-nothing (a batch of B, a segment of R transitions), so the w
 one of each: `2 * error_buffer >= samples_per_insert * R + B`, or both sides could wait on each
 other forever. `window_fits` checks that.
 
+Pretraining (paper Sec. IV: VAE and dynamics fitted on the bootstrap samples before any search)
+draws `train.pretrain_steps` batches from the bootstrap data alone: `sample_credit` shifts the
+whole window down by that many samples, so the learner may draw them at once and the actors'
+inserts wait until it has (the same in one process and distributed).
+
 The limiter never blocks: the server asks `can_*`, holds what must wait, and tells the limiter
 which sides are waiting (`note_waiting`) so the time spent blocked is measured on both sides.
 """
@@ -28,7 +33,7 @@ class RateLimiter:
     """Bookkeeping and admission of inserts and samples; see the module docstring."""
 
     def __init__(self, samples_per_insert: float, min_size_to_sample: int,
-                 error_buffer: float, clock=time.monotonic) -> None:
+                 error_buffer: float, clock=time.monotonic, sample_credit: float = 0.0) -> None:
         if min_size_to_sample < 0:
             raise ValueError("min_size_to_sample must be >= 0")
         if samples_per_insert > 0 and error_buffer <= 0:
@@ -36,7 +41,7 @@ class RateLimiter:
         self.samples_per_insert = float(samples_per_insert)
         self.min_size_to_sample = int(min_size_to_sample)
         self.error_buffer = float(error_buffer)
-        offset = max(self.samples_per_insert, 0.0) * self.min_size_to_sample
+        offset = max(self.samples_per_insert, 0.0) * self.min_size_to_sample - max(sample_credit, 0)
         self.min_diff = offset - self.error_buffer
         self.max_diff = offset + self.error_buffer
         self.inserts = 0  # transitions inserted (restored ones included)
@@ -116,3 +121,21 @@ class RateLimiter:
         return {"inserts": self.inserts, "samples": self.samples, "deletes": self.deletes,
                 "insert_wait_s": self.insert_wait_s, "sample_wait_s": self.sample_wait_s,
                 "elapsed_s": self._last - self._t0}
+
+
+def limiter_for(cfg, capacity: int, samples_per_insert: float | None = None,
+                min_size_to_sample: int | None = None, error_buffer: float | None = None,
+                sample_credit: float | None = None) -> RateLimiter:
+    """The run's limiter (cfg: shared.config.RunConfig): `train.updates_per_env_step` x
+    `train.batch_size` samples per insert, sampling from `train.bootstrap_samples` transitions
+    on (at most the capacity), a window of one actor segment plus two batches, and a credit of
+    the pretraining batches. The arguments override the config (the replay's flags)."""
+    t = cfg.train
+    spi = t.updates_per_env_step * t.batch_size if samples_per_insert is None \
+        else samples_per_insert
+    min_size = t.bootstrap_samples if min_size_to_sample is None else min_size_to_sample
+    if error_buffer is None:
+        error_buffer = max(spi, 0.0) * cfg.actor.segment_length + 2 * t.batch_size
+    credit = (t.pretrain_steps * t.batch_size if spi > 0 else 0.0) if sample_credit is None \
+        else sample_credit
+    return RateLimiter(spi, min(min_size, capacity), error_buffer, sample_credit=credit)

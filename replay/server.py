@@ -57,7 +57,7 @@ import numpy as np
 import zmq
 
 from replay.buffer import ReplayBuffer
-from replay.limiter import RateLimiter
+from replay.limiter import limiter_for
 from replay.log import SegmentLog
 from shared import wire
 from shared.config import ConfigError, RunConfig, config_from_dict, load_config
@@ -241,7 +241,8 @@ class ReplayServer:
                  run_dir: str | Path = "runs/replay", *, fsync: str = "always",
                  log_file_bytes: int = 64 << 20, prioritized: bool = False,
                  samples_per_insert: float | None = None, min_size_to_sample: int | None = None,
-                 error_buffer: float | None = None, max_held_segments: int = 256,
+                 error_buffer: float | None = None, sample_credit: float | None = None,
+                 max_held_segments: int = 256,
                  max_held_bytes: int = 512 << 20, stats_every_s: float = 10.0, seed: int = 0,
                  context: zmq.Context | None = None,
                  log: Callable[[str], None] | None = None,
@@ -268,14 +269,9 @@ class ReplayServer:
             self.limits, config_hash=self.config_hash, expected_obs_shape=spec.frame_shape,
             expected_num_actions=spec.num_actions)
 
-        # Limiter defaults: inline training's replay ratio, the bootstrap size, and a window
-        # holding one actor segment plus two batches.
-        spi = t.updates_per_env_step * t.batch_size if samples_per_insert is None \
-            else samples_per_insert
-        min_size = t.bootstrap_samples if min_size_to_sample is None else min_size_to_sample
-        if error_buffer is None:
-            error_buffer = max(spi, 0.0) * cfg.actor.segment_length + 2 * t.batch_size
-        self.limiter = RateLimiter(spi, min(min_size, self.buffer.capacity), error_buffer)
+        self.limiter = limiter_for(cfg, self.buffer.capacity, samples_per_insert,
+                                   min_size_to_sample, error_buffer, sample_credit)
+        spi, error_buffer = self.limiter.samples_per_insert, self.limiter.error_buffer
         if not self.limiter.window_fits(cfg.actor.segment_length, t.batch_size):
             _log.warning("rate limiter window (error_buffer %.0f) is smaller than one segment "
                          "of %d transitions x %.2f plus a batch of %d; inserts will override it",

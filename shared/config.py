@@ -86,6 +86,16 @@ class ModelConfig:
     over its bins, the joint prior being their product (grid action sets only). 4^6 joint logits
     cost a 4096-wide output layer per search leaf; 6 x 4 factorized logits cost almost nothing
     and share what is learned about one actuator across all joint actions that use its value."""
+    value_head: Literal["scalar", "twohot"] = "scalar"
+    """How the value and reward heads predict: `scalar`, one output fitted by a Huber loss in units
+    of `train.value_scale`; `twohot`, `support_bins` logits over a symlog-spaced support fitted by
+    cross-entropy to the target's two-hot (MuZero App. F, DreamerV3), which needs no scale chosen
+    per task: locomotion returns run from single digits to thousands (shared/support.py)."""
+    support_bins: int = 101
+    """Bins of the `twohot` support (an odd count puts a bin centre on 0)."""
+    support_limit: float = 10.0
+    """The `twohot` support spans [-limit, limit] in symlog space: |x| up to e^limit - 1 (~22000
+    for 10); larger targets are clipped to the end bins."""
 
 
 @dataclass(frozen=True)
@@ -127,7 +137,13 @@ class TrainConfig:
     training_steps: int = 600_000
     """Learner updates in a full run (paper Sec. IV)."""
     updates_per_env_step: float = 0.25
-    """Replay ratio of inline training: learner updates per environment transition."""
+    """Replay ratio: learner updates per environment transition, held by the replay's
+    samples-per-insert limiter (train.batch_size x this many unrolls per transition), inline and
+    distributed alike."""
+    publish_every: int = 50
+    """Learner updates between two weights versions handed to the actors (inline and
+    distributed: inline the actors' model copy is refreshed, distributed the weights server and
+    the shared-memory slot)."""
     weight_decay: float = 0.0
     """L2 weight decay of Adam."""
     grad_clip: float = 5.0
@@ -155,7 +171,8 @@ class TrainConfig:
     latent_consistency_weight: float = 0.0
     """Optional MSE between imagined latents and encoder means (0 = the paper's loss only)."""
     value_scale: float = 1.0
-    """Values and rewards are divided by this before the Huber loss, to keep it in its quadratic part."""
+    """Values and rewards are divided by this before the Huber loss, to keep it in its quadratic part
+    (model.value_head=scalar; the twohot head ignores it)."""
     seed: int = 0
     """Seed of torch and numpy in the learner."""
 
@@ -189,9 +206,9 @@ class RunConfig:
     actor: ActorConfig = field(default_factory=ActorConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     max_env_steps: int = 0
-    """Stop inline training after this many environment transitions (0 = no limit)."""
+    """Stop training after this many environment transitions (0 = no limit)."""
     max_wall_seconds: float = 0.0
-    """Stop inline training after this much wall time (0 = no limit)."""
+    """Stop training after this much wall time of the learner (0 = no limit)."""
     checkpoint_every_updates: int = 2000
     """Write a checkpoint after this many learner updates."""
     keep_checkpoints: int = 3
@@ -305,7 +322,6 @@ def _preset_smoke() -> RunConfig:
                           training_steps=200, updates_per_env_step=0.5),
         actor=ActorConfig(num_envs=2, segment_length=20),
         eval=EvalConfig(episodes=1, every_updates=100),
-        max_env_steps=400,
         checkpoint_every_updates=100,
     )
 
@@ -478,12 +494,15 @@ def validate(cfg: RunConfig) -> RunConfig:
     need(len(m.channels) == 4 and all(c > 0 for c in m.channels),
          f"model.channels: {m.channels} must be 4 positive integers")
     need(m.latent_dim >= 1 and m.mixtures >= 1 and m.rnn_hidden >= 1, "model sizes must be positive")
+    need(m.support_bins >= 3, f"model.support_bins: {m.support_bins} must be at least 3")
+    need(m.support_limit > 0, f"model.support_limit: {m.support_limit} must be positive")
     need(s.simulations >= 1, f"search.simulations: {s.simulations} must be at least 1")
     need(s.max_depth >= 1, "search.max_depth must be at least 1")
     need(s.temperature >= 0, "search.temperature must be >= 0")
     need(0 <= s.exploration_fraction <= 1, "search.exploration_fraction must be in [0, 1]")
     need(t.lr > 0, "train.lr must be positive")
     need(t.batch_size >= 1, "train.batch_size must be at least 1")
+    need(t.publish_every >= 1, f"train.publish_every: {t.publish_every} must be at least 1")
     need(0 < t.discount <= 1, f"train.discount: {t.discount} must be in (0, 1]")
     need(t.unroll_steps >= 1, "train.unroll_steps must be at least 1")
     need(t.td_steps >= 1, "train.td_steps must be at least 1")

@@ -10,13 +10,13 @@ import csv
 import math
 import sys
 import time
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 CSV_COLUMNS = [
     "wall_s", "phase", "learner/step", "actor/env_steps", "actor/episodes",
-    "actor/episode_return", "eval/return_mean", "eval/return_max", "eval/return_min",
-    "eval/weights_version",
+    "actor/episode_return",
     "learner/loss/total", "learner/loss/latent_nll", "learner/loss/reward", "learner/loss/value",
     "learner/loss/policy", "learner/loss/recon", "learner/loss/kl", "learner/loss/consistency",
     "learner/grad_norm", "learner/policy_lag", "replay/transitions",
@@ -46,6 +46,77 @@ class MetricsWriter:
             else:
                 clean[k] = v
         self._w.writerow(clean)
+        self._f.flush()
+
+    def close(self) -> None:
+        self._f.close()
+
+
+EVAL_COLUMNS = ["weights_version", "learner_step", "env_steps", "return_mean", "return_max",
+                "return_min", "episodes", "wall_s", "eval_s", "time_unix"]
+
+
+@dataclass(frozen=True)
+class EvalRecord:
+    """One evaluation: greedy test episodes (no root noise, temperature 0) with one weights
+    version. Written by inline training and by the evaluator role alike, one row of
+    <run_dir>/eval.csv each (the paper's test reward against training step, Fig. 5)."""
+
+    weights_version: int
+    learner_step: int
+    env_steps: float  # env steps of the run when these weights were published
+    return_mean: float
+    return_max: float
+    return_min: float
+    episodes: int
+    wall_s: float  # run wall time (inline) or evaluator time since its start (distributed)
+    eval_s: float  # how long the episodes took
+    time_unix: float
+
+    @staticmethod
+    def of(returns: list[float], *, weights_version: int, learner_step: int, env_steps: float,
+           wall_s: float, eval_s: float) -> EvalRecord:
+        return EvalRecord(weights_version=int(weights_version), learner_step=int(learner_step),
+                          env_steps=float(env_steps), return_mean=float(sum(returns) / len(returns)),
+                          return_max=float(max(returns)), return_min=float(min(returns)),
+                          episodes=len(returns), wall_s=float(wall_s), eval_s=float(eval_s),
+                          time_unix=round(time.time(), 3))
+
+    @staticmethod
+    def from_row(row: dict[str, str]) -> EvalRecord:
+        """Back from an eval.csv row (KeyError / ValueError if incomplete). Rows written before
+        eval.csv had an env_steps column read it as NaN."""
+        ints = ("weights_version", "learner_step", "episodes")
+        return EvalRecord(**{k: int(float(row[k])) if k in ints else
+                             float(row.get(k) or "nan") if k == "env_steps" else float(row[k])
+                             for k in EVAL_COLUMNS})
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def tensorboard_row(self) -> dict[str, Any]:
+        """eval/* scalars at the record's learner step."""
+        return {"learner/step": self.learner_step,
+                **{f"eval/{k}": getattr(self, k) for k in ("return_mean", "return_max",
+                                                           "return_min", "weights_version")}}
+
+
+class EvalWriter:
+    """Appends EvalRecords to <run_dir>/eval.csv (header once; a resumed run appends)."""
+
+    def __init__(self, run_dir: str | Path) -> None:
+        self.path = Path(run_dir) / "eval.csv"
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        new = not self.path.exists() or self.path.stat().st_size == 0
+        self._f = open(self.path, "a", newline="")
+        self._w = csv.DictWriter(self._f, fieldnames=EVAL_COLUMNS)
+        if new:
+            self._w.writeheader()
+            self._f.flush()
+
+    def write(self, rec: EvalRecord) -> None:
+        self._w.writerow({k: (f"{v:.10g}" if isinstance(v, float) else v)
+                          for k, v in rec.as_dict().items()})
         self._f.flush()
 
     def close(self) -> None:

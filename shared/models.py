@@ -6,6 +6,9 @@
   g: an MDN-RNN. An LSTM over [z, action] whose output parametrises a mixture of diagonal
      Gaussians over the next latent, plus the reward (World Models' MDN-RNN, Ha & Schmidhuber).
   f: residual MLP heads over [z, LSTM hidden] for policy logits and value.
+The value and reward heads are one scalar each (model.value_head=scalar) or `support_bins` logits
+of a two-hot categorical over a symlog support (twohot, shared/support.py); either way they are
+the last column(s) of the output layer they share: f's, the MDN-RNN's, the baseline's reward MLP.
 `muzero` (the paper's baseline, Fig. 5): a deterministic encoder, a deterministic residual
 dynamics network over [s, action], the same heads, no decoder.
 
@@ -26,6 +29,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from shared.config import ModelConfig
+from shared.support import centres, decode_on
 
 
 @dataclass(frozen=True)
@@ -48,6 +52,26 @@ class ModelShapes:
     @property
     def act_dim(self) -> int:
         return int(self.action_table.shape[1])
+
+
+def value_width(cfg: ModelConfig) -> int:
+    """Output columns of a value or reward head: 1 (scalar) or one logit per support bin."""
+    return cfg.support_bins if cfg.value_head == "twohot" else 1
+
+
+def value_cols(cfg: ModelConfig) -> int | slice:
+    """Index of a value or reward head in the last columns of its output layer: column -1, a
+    scalar [B] (scalar), or the last support_bins columns, logits [B, bins] (twohot)."""
+    return slice(-cfg.support_bins, None) if cfg.value_head == "twohot" else -1
+
+
+def start_uniform(layer: nn.Linear, rows: int) -> None:
+    """Zero the weights and biases of a layer's last `rows` outputs. A two-hot head then starts
+    at the uniform distribution, whose value is 0 on the symmetric support, not at random
+    logits whose mean symexp magnifies (DreamerV3 starts its reward and critic outputs so)."""
+    with torch.no_grad():
+        layer.weight[-rows:].zero_()
+        layer.bias[-rows:].zero_()
 
 
 class ResidualBlock(nn.Module):
@@ -226,19 +250,25 @@ class MDNRNN(nn.Module):
         self.action_in = nn.Linear(shapes.act_dim, cfg.action_embed)
         self.cell = nn.LSTMCell(L + cfg.action_embed, H)
         # one output layer for the mixture and the reward (World Models' MDN-RNN predicts
-        # its extra signals from the same LSTM output); one matmul per search step
-        self.mdn = nn.Linear(H, K * (2 * L + 1) + 1)
+        # its extra signals from the same LSTM output); one matmul per search step.
+        # Columns: K mixture logits, K*L means, K*L log stds, then the reward head's.
+        W = value_width(cfg)
+        self.reward_cols = value_cols(cfg)
+        self.mdn = nn.Linear(H, K * (2 * L + 1) + W)
+        if cfg.value_head == "twohot":
+            start_uniform(self.mdn, W)
 
     def step(self, z: torch.Tensor, a: torch.Tensor, h: torch.Tensor, c: torch.Tensor
              ) -> tuple[MixtureOut, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """One transition; a is the normalised actuator vector [B, act_dim] in [-1, 1]."""
+        """One transition; a is the normalised actuator vector [B, act_dim] in [-1, 1]. The
+        reward is the head's raw output (LucidModel.real_units turns it into real units)."""
         h, c = self.cell(torch.cat([z, F.relu(self.action_in(a))], -1), (h, c))
         out = self.mdn(h)
         B, K, L = z.shape[0], self.K, self.L
         logit_pi = out[:, :K]
         mu = out[:, K:K + K * L].view(B, K, L)
-        log_std = out[:, K + K * L:-1].reshape(B, K, L).clamp(self.min_log_std, 2.0)
-        reward = out[:, -1]
+        log_std = out[:, K + K * L:K + 2 * K * L].reshape(B, K, L).clamp(self.min_log_std, 2.0)
+        reward = out[:, self.reward_cols]
         return MixtureOut(logit_pi, mu, log_std), reward, h, c
 
 
@@ -250,11 +280,16 @@ class ResidualDynamics(nn.Module):
         L = cfg.latent_dim
         self.action_in = nn.Linear(shapes.act_dim, cfg.action_embed)
         self.net = ResidualMLP(L + cfg.action_embed, cfg.head_hidden, L, cfg.res_blocks)
-        self.reward = ResidualMLP(L + cfg.action_embed, cfg.head_hidden, 1, 0)
+        W = value_width(cfg)
+        self.reward_cols = value_cols(cfg)
+        self.reward = ResidualMLP(L + cfg.action_embed, cfg.head_hidden, W, 0)
+        if cfg.value_head == "twohot":
+            start_uniform(self.reward.out, W)
 
     def step(self, s: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(next state, the reward head's raw output) for the normalised actuator vector a."""
         x = torch.cat([s, F.relu(self.action_in(a))], -1)
-        return normalize_hidden(s + self.net(x)), self.reward(x).squeeze(-1)
+        return normalize_hidden(s + self.net(x)), self.reward(x)[:, self.reward_cols]
 
 
 def normalize_hidden(s: torch.Tensor) -> torch.Tensor:
@@ -272,8 +307,10 @@ def normalize_hidden(s: torch.Tensor) -> torch.Tensor:
 class LucidModel(nn.Module):
     """h, g and f together, with the two inference calls the search uses.
 
-    Values and rewards are predicted in units of `value_scale` (the Huber loss is applied there);
-    the inference calls return them in real units.
+    The training-time calls (predict, transition) return the value and reward heads' raw output,
+    what the losses fit: scalars in units of `value_scale` (the Huber loss is applied there), or
+    two-hot logits [B, support_bins]. `real_units` turns either into real units [B], in which the
+    search-facing calls (initial/prediction/dynamics_inference) return them.
     """
 
     def __init__(self, shapes: ModelShapes, cfg: ModelConfig, value_scale: float = 1.0) -> None:
@@ -281,6 +318,11 @@ class LucidModel(nn.Module):
         self.cfg = cfg
         self.kind = cfg.kind
         self.value_scale = float(value_scale)
+        self.twohot = cfg.value_head == "twohot"
+        self.value_width, self.value_cols = value_width(cfg), value_cols(cfg)
+        if self.twohot:  # not persistent: the state dict holds learned tensors only
+            self.register_buffer("value_support", centres(cfg.support_bins, cfg.support_limit),
+                                 persistent=False)
         self.register_buffer("action_table", shapes.action_table.float().clone())
         mid = (shapes.action_high + shapes.action_low) / 2
         half = ((shapes.action_high - shapes.action_low) / 2).clamp_min(1e-6)
@@ -316,7 +358,11 @@ class LucidModel(nn.Module):
             n_policy = shapes.act_dim * shapes.bins
         else:
             n_policy = shapes.num_actions
-        self.prediction = ResidualMLP(feat, cfg.head_hidden, n_policy + 1, cfg.res_blocks)
+        # columns: the policy's, then the value head's
+        self.prediction = ResidualMLP(feat, cfg.head_hidden, n_policy + self.value_width,
+                                      cfg.res_blocks)
+        if self.twohot:
+            start_uniform(self.prediction.out, self.value_width)
 
     @property
     def num_actions(self) -> int:
@@ -341,10 +387,20 @@ class LucidModel(nn.Module):
             return state[:, : self.latent_dim + self.cfg.rnn_hidden]
         return state
 
+    def real_units(self, raw: torch.Tensor) -> torch.Tensor:
+        """The raw output of the value or reward head (predict(), transition()) in real units
+        [B]: the scalar times value_scale, or the two-hot logits decoded (shared.support)."""
+        if self.twohot:
+            return decode_on(raw, self.value_support)
+        if self.value_scale != 1.0:  # x * 1.0 is x: skip a dispatch in the common case
+            return raw * self.value_scale
+        return raw
+
     def predict(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """f: (policy logits [B, A], value [B] in scaled units)."""
+        """f: (policy logits [B, A], the value head's raw output: [B] in value_scale units, or
+        two-hot logits [B, support_bins]; see real_units)."""
         out = self.prediction(self.features(state))
-        logits, value = out[:, :-1], out[:, -1]
+        logits, value = out[:, :-self.value_width], out[:, self.value_cols]
         if self.factorized:
             # log p(a) = sum_i log p_i(a_i): already normalised over the joint actions.
             # The grid enumerates actions in product order (first actuator slowest), so the
@@ -359,8 +415,9 @@ class LucidModel(nn.Module):
 
     def transition(self, state: torch.Tensor, action: torch.Tensor, noise: torch.Tensor | None
                    ) -> tuple[torch.Tensor, torch.Tensor, MixtureOut | None]:
-        """g: (next state, reward in scaled units, mixture or None). noise [B, 1+L] samples the
-        next latent; None takes the mixture mean (deterministic, used by some pictures)."""
+        """g: (next state, the reward head's raw output as in predict(), mixture or None).
+        noise [B, 1+L] samples the next latent; None takes the mixture mean (deterministic, used
+        by some pictures)."""
         a = self.action_norm[action]
         if self.kind == "lucid":
             z, h, c = self.split_state(state)
@@ -394,7 +451,7 @@ class LucidModel(nn.Module):
                 return self.dynamics_inference(state, action, noise)
         if self.kind != "lucid":
             nxt, reward, _ = self.transition(state, action, None)
-            return nxt, reward * self.value_scale
+            return nxt, self.real_units(reward)
         # The same computation as transition() + MixtureOut.sample(), with fewer tensor ops:
         # this runs once per depth level of every simulation, the search's inner loop, where
         # each small op costs microseconds of dispatch whatever its size.
@@ -410,10 +467,7 @@ class LucidModel(nn.Module):
         # mu and log std of component k in one gather: columns K + k L + [0, L) and + K L
         mu, log_std = out.gather(1, torch.add(fp.mix_cols, k, alpha=fp.L)).chunk(2, 1)
         z = torch.addcmul(mu, log_std.clamp(fp.min_log_std, 2.0).exp(), eps)
-        reward = out[:, -1]
-        if self.value_scale != 1.0:  # x * 1.0 is x: skip a dispatch in the common case
-            reward = reward * self.value_scale
-        return torch.cat([z, h, c], 1), reward
+        return torch.cat([z, h, c], 1), self.real_units(out[:, fp.reward_cols])
 
     def _action_embedding(self) -> torch.Tensor:
         """relu(action_in(a)) for every discrete action, cached until the weights change."""
@@ -440,6 +494,7 @@ class LucidModel(nn.Module):
                 w_ih=d.cell.weight_ih, w_hh=d.cell.weight_hh, b_ih=d.cell.bias_ih,
                 b_hh=d.cell.bias_hh, w_out=d.mdn.weight, b_out=d.mdn.bias,
                 min_log_std=d.min_log_std, mix_cols=torch.cat([K + lat, K + K * L + lat]),
+                reward_cols=d.reward_cols,
                 emb_weight=d.action_in.weight, emb_bias=d.action_in.bias)
         return fp
 
@@ -457,7 +512,7 @@ class LucidModel(nn.Module):
         for ln, fc1, fc2 in blocks:
             x = x + F.linear(F.relu(F.linear(F.layer_norm(x, *ln), *fc1)), *fc2)
         out = F.linear(F.relu(F.layer_norm(x, *norm)), *head)
-        logits, value = out[:, :-1], out[:, -1]
+        logits, value = out[:, :-self.value_width], out[:, self.value_cols]
         if self.factorized:
             B = logits.shape[0]
             # [B, act_dim, 1, bins]: per[i] broadcasts against the table so far as a new last axis
@@ -466,9 +521,7 @@ class LucidModel(nn.Module):
             for p in per[1:]:
                 joint = (joint.unsqueeze(-1) + p).view(B, -1)
             logits = joint if self.product_order else joint[:, self.joint_order]
-        if self.value_scale != 1.0:
-            value = value * self.value_scale
-        return logits, value
+        return logits, self.real_units(value)
 
     def _trunk_params(self) -> tuple:
         """The prediction trunk's tensors as F.linear / F.layer_norm arguments (see
@@ -503,6 +556,7 @@ class _StepParams(NamedTuple):
     b_out: torch.Tensor
     min_log_std: float
     mix_cols: torch.Tensor  # [2L] output columns of component 0's mu, then its log std
+    reward_cols: int | slice  # the reward head's output columns, the last (MDNRNN.reward_cols)
     emb_weight: torch.Tensor
     emb_bias: torch.Tensor
 

@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from launch.cli import main as cli_main
-from launch.inline import InlineTrainer
+from launch.inline import inline_loop
 from learner.checkpoint import (
     learner_payload,
     list_checkpoints,
@@ -26,12 +26,16 @@ from learner.checkpoint import (
     save_checkpoint,
 )
 from learner.trainer import Learner
-from shared.config import config_from_dict, load_config, preset
+from shared.config import ConfigError, config_from_dict, load_config, preset
 from shared.envs import make_spec
-from shared.metrics import read_metrics
+from shared.metrics import EvalRecord, read_metrics
 from shared.types import Batch
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+class NoStop:
+    set = False
 
 
 @pytest.fixture(scope="module")
@@ -168,9 +172,9 @@ def test_inline_smoke_run_end_to_end(tmp_path):
     rows = read_metrics(run / "metrics.csv")
     steps = [int(r["learner/step"]) for r in rows if r["learner/step"]]
     assert max(steps) == cfg.train.training_steps == 200
-    evals = [r for r in rows if r["phase"] == "eval"]
-    assert len(evals) >= 2 and all(r["eval/return_mean"] != "" for r in evals)
-    assert int(evals[-1]["learner/step"]) == 200
+    evals = [EvalRecord.from_row(r) for r in read_metrics(run / "eval.csv")]
+    assert len(evals) >= 2 and all(np.isfinite(e.return_mean) for e in evals)
+    assert evals[-1].learner_step == 200 and evals[-1].env_steps > cfg.train.bootstrap_samples
     assert any(r["phase"] == "pretrain" for r in rows)
 
     ckpts = list_checkpoints(run)
@@ -184,9 +188,9 @@ def test_inline_smoke_run_end_to_end(tmp_path):
 
     summary = json.loads((run / "summary.json").read_text())
     assert summary["learner_step"] == 200
-    assert summary["env_steps"] <= cfg.max_env_steps
+    assert summary["env_steps"] == evals[-1].env_steps
     assert Path(summary["checkpoint"]) == ckpts[-1]
-    assert np.isfinite(summary["final_eval"]["eval/return_mean"])
+    assert np.isfinite(summary["final_eval"]["return_mean"])
 
 
 @pytest.mark.parametrize("args,needles", [
@@ -224,23 +228,28 @@ def _tiny_inline_cfg(training_steps: int):
 
 
 def test_inline_resume_from_checkpoint_continues_training(tmp_path):
-    first = InlineTrainer(_tiny_inline_cfg(20), tmp_path, log=lambda s: None).train()
+    first = inline_loop(_tiny_inline_cfg(20), tmp_path, log=lambda s: None, stop=NoStop()).run()
     assert first["learner_step"] == 20
     # a second run in the same directory resumes from the checkpoint at step 20; the replay is
     # not part of a checkpoint, so it starts empty and must refill before updates resume
     logs: list[str] = []
-    resumed = InlineTrainer(_tiny_inline_cfg(35), tmp_path, log=logs.append)
+    resumed = inline_loop(_tiny_inline_cfg(35), tmp_path, log=logs.append, stop=NoStop())
     assert resumed.learner.step == 20
     assert any("resumed" in line for line in logs)
-    summary = resumed.train()
+    summary = resumed.run()
     assert summary["learner_step"] == 35
     assert list_checkpoints(tmp_path)[-1].name == "ckpt-000000035.pt"
+    # a run with another learning config in that directory is refused, naming what differs
+    other = _tiny_inline_cfg(40)
+    other = replace(other, train=replace(other.train, lr=0.5))
+    with pytest.raises(ConfigError, match=r"train.lr: 0.001 -> 0.5"):
+        inline_loop(other, tmp_path, log=lambda s: None, stop=NoStop())
 
 
 def test_inline_policy_lag_is_never_negative(tmp_path):
     # learner/policy_lag: how many weight versions behind the learner the sampled rows were
     # played; rows cannot be played with weights newer than the learner's.
-    trainer = InlineTrainer(_tiny_inline_cfg(30), tmp_path, log=lambda s: None)
+    trainer = inline_loop(_tiny_inline_cfg(30), tmp_path, log=lambda s: None, stop=NoStop())
     update = trainer.learner.update
     seen: list[tuple[float, int]] = []
 
@@ -250,7 +259,7 @@ def test_inline_policy_lag_is_never_negative(tmp_path):
         return m
 
     trainer.learner.update = recording_update
-    trainer.train()
+    trainer.run()
     assert len(seen) == 30
     assert max(v for _, v in seen) > 0  # searched rows were sampled, not only random ones
     negative = [(lag, v) for lag, v in seen if lag < 0]

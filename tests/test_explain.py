@@ -29,7 +29,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def smoke_run(tmp_path_factory) -> Path:
-    """A pixel smoke run trained through the real CLI (checkpoint, metrics.csv with evals)."""
+    """A pixel smoke run trained through the real CLI (checkpoint, metrics.csv, eval.csv)."""
     run_dir = tmp_path_factory.mktemp("explain") / "smoke"
     env = {**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1", "LP_NUM_THREADS": "1"}
     out = subprocess.run(
@@ -197,10 +197,10 @@ def test_curves_one_run_and_overlay(smoke_run, capsys, tmp_path):
     assert_image(by_suffix(paths, "curves.png"))
     assert by_suffix(paths, "curves.svg").stat().st_size > 1000
     one = json.loads(by_suffix(paths, "curves.json").read_text())["runs"][0]
-    assert one["source"] == "metrics.csv" and one["label"] == "smoke / lucid (pixels)"
+    assert one["source"] == "eval.csv" and one["label"] == "smoke / lucid (pixels)"
     assert len(one["return_max"]) >= 1 and one["env_steps"] is not None
 
-    other = tmp_path / "baseline"  # a distributed-style run: eval.csv, muzero config
+    other = tmp_path / "baseline"  # an older run's eval.csv (no env_steps column), muzero config
     other.mkdir()
     cfg = json.loads((smoke_run / "config.json").read_text())
     cfg["config"]["model"]["kind"] = "muzero"

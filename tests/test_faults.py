@@ -24,9 +24,10 @@ import socket
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
-from learner.service import read_published_version
+from learner.loop import read_published_version
 from shared.config import preset
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -175,6 +176,7 @@ def test_sigkill_each_role_and_restart_keeps_every_acked_segment_once(tmp_path):
     t_start = time.monotonic()
     run_dir = tmp_path / "run"
     cfg = preset("smoke")
+    cfg = replace(cfg, train=replace(cfg.train, publish_every=10))
     spec = make_spec(cfg.env)
     cfg.write(run_dir)
     cj = str(run_dir / "config.json")
@@ -229,7 +231,7 @@ def test_sigkill_each_role_and_restart_keeps_every_acked_segment_once(tmp_path):
                     "--log-file-mb", "4096", "--stats-every", "5")
         procs.start("learner", "learner", "--config-json", cj, "--replay", replay, "--bind",
                     learner, "--weights-shm", shm, "--run-dir", str(run_dir),
-                    "--steps", "1000000", "--publish-every", "10", "--metrics-every-s", "3")
+                    "--steps", "1000000", "--metrics-every-s", "3")
         actor_args = ("--config-json", cj, "--replay", replay, "--run-dir", str(run_dir),
                       "--metrics-every-s", "1", "--ack-timeout-s", "3")
         procs.start("actor-0", "actor", *actor_args, "--id", "0", "--weights-shm", shm)
@@ -385,8 +387,8 @@ def test_shm_reader_reattaches_to_a_restarted_learners_slot():
     writers = [first]
     try:
         assert client.poll().version == 5
-        for replace in ("unlinked", "replaced"):
-            if replace == "unlinked":  # what the killed learner's resource tracker does
+        for how in ("unlinked", "replaced"):
+            if how == "unlinked":  # what the killed learner's resource tracker does
                 os.unlink(f"/dev/shm/{name}")
             new = ShmWeightsWriter(name, man)  # "replaced": takes over the stale name
             writers.append(new)
@@ -396,7 +398,7 @@ def test_shm_reader_reattaches_to_a_restarted_learners_slot():
             while snap is None and time.monotonic() < end:
                 snap = client.poll()
                 time.sleep(0.05)
-            assert snap is not None and snap.version == v, replace
+            assert snap is not None and snap.version == v, how
             assert float(snap.tensors["w"][0]) == v
     finally:
         client.close()
@@ -415,7 +417,8 @@ def test_learner_restart_over_a_torn_newest_checkpoint_resumes_from_the_previous
     import torch
 
     from learner.checkpoint import learner_payload, list_checkpoints, save_checkpoint
-    from learner.service import LearnerService, write_published_version
+    from learner.loop import write_published_version
+    from learner.service import learner_loop
     from learner.trainer import Learner
     from replay.server import ReplayServer
     from shared.envs import make_spec
@@ -443,15 +446,15 @@ def test_learner_restart_over_a_torn_newest_checkpoint_resumes_from_the_previous
     thread.start()
     lines: list[str] = []
     try:
-        service = LearnerService(cfg, run_dir, srv.address, bind=None, log=lines.append)
+        loop = learner_loop(cfg, run_dir, srv.address, bind=None, log=lines.append)
         try:
-            assert service.learner.step == 100 and service.env_steps.total == 200
-            for k, v in service.learner.model.state_dict().items():
+            assert loop.learner.step == 100 and loop.source.counter.total == 200
+            for k, v in loop.learner.model.state_dict().items():
                 assert torch.equal(v, want[k]), k
-            assert service.learner.opt.param_groups[0]["lr"] == 100 * 1e-6, "optimizer state"
-            assert service.publish() == 25, "a version number published before was reused"
+            assert loop.learner.opt.param_groups[0]["lr"] == 100 * 1e-6, "optimizer state"
+            assert loop.publish() == 25, "a version number published before was reused"
         finally:
-            service.close()
+            loop.close()
     finally:
         srv.stop()
         thread.join(10)

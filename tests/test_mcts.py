@@ -286,19 +286,27 @@ def test_batched_equals_reference_with_more_actions_than_simulations(A, simulati
                             seeds=[20 + t for t in range(T)], add_noise=add_noise, atol=1e-9)
 
 
-def _real_model(kind: str):
+def _real_model(kind: str, value_head: str):
     spec = make_spec(EnvConfig(env_id="InvertedPendulum-v5", obs_mode="state", bins=5))
     torch.manual_seed(0)
     mcfg = ModelConfig(kind=kind, latent_dim=6, state_hidden=16, rnn_hidden=12, mixtures=3,
-                       head_hidden=16, action_embed=4)
+                       head_hidden=16, action_embed=4, value_head=value_head, support_bins=21,
+                       support_limit=3.0)
     model = build_model(spec, mcfg, value_scale=2.0).eval()
+    if value_head == "twohot":  # the heads start uniform, every value 0: give them some shape
+        out = model.dynamics.mdn if kind == "lucid" else model.dynamics.reward.out
+        with torch.no_grad():
+            for layer in (model.prediction.out, out):
+                layer.weight[-mcfg.support_bins:].normal_()
+                layer.bias[-mcfg.support_bins:].normal_()
     return spec, model
 
 
+@pytest.mark.parametrize("value_head", ["scalar", "twohot"])
 @pytest.mark.parametrize("kind", ["lucid", "muzero"])
 @pytest.mark.parametrize("add_noise", [False, True])
-def test_batched_equals_reference_on_real_model(kind, add_noise):
-    spec, model = _real_model(kind)
+def test_batched_equals_reference_on_real_model(kind, add_noise, value_head):
+    spec, model = _real_model(kind, value_head)
     T = 4
     obs = torch.as_tensor(np.random.default_rng(5).standard_normal((T, *spec.stacked_shape)),
                           dtype=torch.float32)

@@ -258,10 +258,11 @@ def test_pretrain_excludes_value_and_policy(pixel_data, smoke_cfg):
     assert model.prediction.out.weight.grad.abs().sum() > 0
 
 
+@pytest.mark.parametrize("value_head", ["scalar", "twohot"])
 @pytest.mark.parametrize("kind", ["lucid", "muzero"])
-def test_learner_overfits_one_fixed_batch(kind, pixel_data, smoke_cfg):
+def test_learner_overfits_one_fixed_batch(kind, value_head, pixel_data, smoke_cfg):
     spec, buf, _ = pixel_data
-    cfg = replace(smoke_cfg, model=replace(smoke_cfg.model, kind=kind))
+    cfg = replace(smoke_cfg, model=replace(smoke_cfg.model, kind=kind, value_head=value_head))
     b = _rich_batch(buf, cfg)
     learner = Learner(cfg, spec)
     with torch.no_grad():
@@ -300,3 +301,85 @@ def test_unroll_starts_from_the_configured_root_latent(root_latent, pixel_data, 
     else:
         noise = (seen[0] - mu) / (0.5 * logvar).exp()  # the standard normal draw
         assert noise.abs().max() > 0.1 and abs(float(noise.std()) - 1.0) < 0.2
+
+
+# ----------------------------------------------------------------------------------------------
+# Value and reward heads: scalar (Huber) and two-hot (cross-entropy on the symlog support)
+# ----------------------------------------------------------------------------------------------
+
+
+def _head_loss_by_hand(raw: list[float], target: float, value_head: str, value_scale: float,
+                       bins: int, limit: float) -> float:
+    """One entry's loss, element by element in Python floats."""
+    if value_head == "scalar":
+        d = abs(raw[0] - target / value_scale)
+        return 0.5 * d * d if d < 1 else d - 0.5
+    y = min(max(math.copysign(math.log1p(abs(target)), target), -limit), limit)
+    step = 2 * limit / (bins - 1)
+    probs = [0.0] * bins
+    for i in range(bins - 1):  # the pair of neighbouring centres around y
+        lo, hi = -limit + i * step, -limit + (i + 1) * step
+        if lo <= y <= hi:
+            probs[i], probs[i + 1] = (hi - y) / step, (y - lo) / step
+            break
+    top = max(raw)
+    log_z = top + math.log(sum(math.exp(v - top) for v in raw))
+    return -sum(p * (v - log_z) for p, v in zip(probs, raw, strict=True))
+
+
+@pytest.mark.parametrize("kind,value_head,value_scale", [("lucid", "scalar", 10.0),
+                                                         ("lucid", "twohot", 1.0),
+                                                         ("muzero", "twohot", 1.0)])
+def test_value_and_reward_losses_equal_a_per_entry_loop(kind, value_head, value_scale,
+                                                        state_data, state_cfg):
+    spec, buf, _ = state_data
+    cfg = replace(state_cfg, model=replace(state_cfg.model, kind=kind, value_head=value_head,
+                                           support_bins=31, support_limit=5.0),
+                  train=replace(state_cfg.train, value_scale=value_scale))
+    b = _rich_batch(buf, cfg)
+    model = _model(cfg, spec)
+    if value_head == "twohot":  # the heads start uniform: give them some shape
+        with torch.no_grad():
+            for p in model.parameters():
+                p.add_(0.3 * torch.randn_like(p))
+    values, rewards = [], []
+    predict, transition = model.predict, model.transition
+
+    def seen_predict(state):
+        out = predict(state)
+        values.append(out[1].detach().clone())
+        return out
+
+    def seen_transition(state, action, noise):
+        out = transition(state, action, noise)
+        rewards.append(out[1].detach().clone())
+        return out
+
+    model.predict, model.transition = seen_predict, seen_transition
+    terms = _terms(model, b, cfg, pretrain=False)
+    K1 = b.value_target.shape[1]
+    assert len(values) == K1 and len(rewards) == K1 - 1
+    m = cfg.model
+
+    def masked_mean(raw_of, target, mask) -> float:
+        total = count = 0.0
+        for i in range(target.shape[0]):
+            if mask[i]:
+                raw = raw_of(i)
+                total += _head_loss_by_hand(raw, float(target[i]), value_head, value_scale,
+                                            m.support_bins, m.support_limit)
+                count += 1
+        return total / max(count, 1.0)
+
+    def raw_list(t: torch.Tensor, i: int) -> list[float]:
+        return [float(v) for v in t[i].reshape(-1)]
+
+    flat_v = torch.stack(values, 1).flatten(0, 1)  # [B * (K+1), ...] in the batch's row order
+    want_value = masked_mean(lambda i: raw_list(flat_v, i), b.value_target.reshape(-1),
+                             b.value_mask.reshape(-1))
+    want_reward = np.mean([masked_mean(lambda i, k=k: raw_list(rewards[k], i),
+                                       b.reward_target[:, k], b.reward_mask[:, k])
+                           for k in range(K1 - 1)])
+    assert b.value_mask.sum() > 0 and b.reward_mask.sum() > 0
+    assert float(terms.value.detach()) == pytest.approx(want_value, rel=1e-5, abs=1e-6)
+    assert float(terms.reward.detach()) == pytest.approx(want_reward, rel=1e-5, abs=1e-6)

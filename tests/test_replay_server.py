@@ -71,6 +71,7 @@ def make_segment(spec, run_id: str, seq: int, *, episode: int = 0, start: int | 
 def make_server(cfg, spec, run_dir, **kw) -> ReplayServer:
     kw.setdefault("samples_per_insert", 0)  # ratio off unless a test is about it
     kw.setdefault("min_size_to_sample", 1)
+    kw.setdefault("sample_credit", 0)  # no pretraining credit unless a test is about it
     kw.setdefault("stats_every_s", 3600)
     kw.setdefault("log", lambda s: None)
     return ReplayServer(cfg, spec, "tcp://127.0.0.1:*", run_dir, **kw)

@@ -13,6 +13,7 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -467,6 +468,7 @@ def _num(row: dict[str, str], key: str) -> float:
 def test_two_actors_replay_learner_evaluator_end_to_end(tmp_path):
     run_dir = tmp_path / "run"
     cfg = preset("smoke")
+    cfg = replace(cfg, train=replace(cfg.train, publish_every=10))
     cfg.write(run_dir)
     cj = str(run_dir / "config.json")
     replay_port, learner_port = _free_port(), _free_port_pair()
@@ -479,7 +481,7 @@ def test_two_actors_replay_learner_evaluator_end_to_end(tmp_path):
                     "--fsync", "none", "--stats-every", "5")
         procs.start("learner", "learner", "--config-json", cj, "--replay", replay, "--bind",
                     learner, "--weights-shm", shm, "--run-dir", str(run_dir),
-                    "--publish-every", "10", "--metrics-every-s", "3")
+                    "--metrics-every-s", "3")
         actor_args = ["--config-json", cj, "--replay", replay, "--run-dir", str(run_dir),
                       "--metrics-every-s", "2"]
         procs.start("actor-0", "actor", *actor_args, "--id", "0", "--weights-shm", shm)
@@ -531,7 +533,7 @@ def test_two_actors_replay_learner_evaluator_end_to_end(tmp_path):
         assert procs.stop(["replay-resumed"]) == {"replay-resumed": 0}
         log = procs.log("learner-resumed")
         assert "resumed from" in log and f"step {final_step}," in log
-        assert f"stopped at step {final_step + 10}," in log
+        assert f"stopped at learner step {final_step + 10}," in log
         assert (run_dir / "checkpoints" / f"ckpt-{final_step + 10:09d}.pt").exists()
         print(f"first run {first_run_s:.0f} s, total {time.monotonic() - t0:.0f} s")
     finally:

@@ -13,6 +13,10 @@ import numpy as np
 
 from shared.config import preset
 
+
+class NoStop:
+    set = False
+
 LOSS_TAGS = {"learner/loss/total", "learner/loss/value", "learner/loss/policy",
              "learner/loss/reward", "learner/loss/latent_nll", "learner/loss/recon"}
 
@@ -27,7 +31,7 @@ def _events(tb_dir: Path):
 
 
 def test_inline_run_writes_scalars_to_tensorboard(tmp_path):
-    from launch.inline import InlineTrainer
+    from launch.inline import inline_loop
 
     cfg = preset("smoke")
     cfg = replace(cfg, env=replace(cfg.env, obs_mode="state"),
@@ -35,18 +39,18 @@ def test_inline_run_writes_scalars_to_tensorboard(tmp_path):
                                 pretrain_steps=2),
                   eval=replace(cfg.eval, every_updates=1000), max_env_steps=200,
                   checkpoint_every_updates=1000)
-    InlineTrainer(cfg, tmp_path, log=lambda s: None).train()
+    inline_loop(cfg, tmp_path, log=lambda s: None, stop=NoStop()).run()
     tags = set(_events(tmp_path / "tb").Tags()["scalars"])
     assert LOSS_TAGS <= tags, sorted(tags)
     assert {"eval/return_mean", "learner/policy_lag", "replay/transitions"} <= tags, sorted(tags)
 
 
 def test_learner_service_writes_scalars_eval_returns_and_pictures(tmp_path):
-    from actor.evaluator import EvalWriter
     from actor.self_play import SelfPlay
-    from learner.service import LearnerService
+    from learner.service import learner_loop
     from replay.server import ReplayClient, ReplayServer
     from shared.envs import make_spec
+    from shared.metrics import EvalRecord, EvalWriter
 
     cfg = preset("smoke")  # pixels, the lucid model: pictures exist
     spec = make_spec(cfg.env)
@@ -71,13 +75,14 @@ def test_learner_service_writes_scalars_eval_returns_and_pictures(tmp_path):
             acked += len(actor.recv_acks(5000))
         actor.close()
         ev = EvalWriter(run_dir)  # what the evaluator process writes beside the learner
-        ev.write({"weights_version": 1, "learner_step": 5, "return_mean": 7.5, "return_max": 9.0,
-                  "return_min": 6.0, "episodes": 1, "wall_s": 1.0, "eval_s": 0.5,
-                  "time_unix": 0.0})
+        ev.write(EvalRecord(weights_version=1, learner_step=5, env_steps=100.0, return_mean=7.5,
+                            return_max=9.0, return_min=6.0, episodes=1, wall_s=1.0, eval_s=0.5,
+                            time_unix=0.0))
         ev.close()
-        service = LearnerService(cfg, run_dir, srv.address, bind=None, steps=12,
-                                 metrics_every_s=0.2, tb_images_every=10, log=lambda s: None)
-        assert service.run() == 0
+        loop = learner_loop(cfg, run_dir, srv.address, bind=None, steps=12,
+                            metrics_every_s=0.2, tb_images_every=10, log=lambda s: None,
+                            stop=NoStop())
+        assert loop.run()["learner_step"] == 12
     finally:
         srv.stop()
         thread.join(10)

@@ -78,7 +78,8 @@ class InlineReplaySource:
                 return None
             self._play_move()
         self.limiter.sample(t.batch_size)
-        return self.replay.sample(t.batch_size, t.unroll_steps, t.td_steps, t.discount, self.rng)
+        return self.replay.sample(t.batch_size, t.unroll_steps, t.td_steps, t.discount, self.rng,
+                                  bootstrap_obs=t.reanalyse_fraction > 0)
 
     def env_steps(self) -> float:
         return self.base_env_steps + self.played

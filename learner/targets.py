@@ -18,16 +18,21 @@ if TYPE_CHECKING:
     from replay.buffer import ReplayBuffer
 
 
-def nstep_value_targets(buf: ReplayBuffer, rows: np.ndarray, n: int, discount: float
-                        ) -> tuple[np.ndarray, np.ndarray]:
-    """Vectorised z for replay rows of any shape (-1 = no row). Returns (z, mask) as float64."""
+def nstep_value_parts(buf: ReplayBuffer, rows: np.ndarray, n: int, discount: float
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The pieces of z for replay rows of any shape (-1 = no row), vectorised:
+    (reward sum float64, bootstrap row int64 (-1: none), its discount gamma^m float64 (0 where the
+    sum ended by a termination), defined float64: 1 where z exists given a value for the
+    bootstrap row, i.e. the row exists and the sum ended by a termination or at a held row).
+    z = sum + discount * v(bootstrap row); with the stored root value as v this is
+    `nstep_value_targets`, with a fresh network value it is a reanalysed target."""
     shape = rows.shape
     cur = rows.reshape(-1).copy()
     acc = np.zeros(cur.shape, dtype=np.float64)
     disc = np.ones(cur.shape, dtype=np.float64)
     live = cur >= 0  # still summing rewards
     done = np.zeros(cur.shape, dtype=bool)  # ended by a termination: no bootstrap
-    boot = np.full(cur.shape, -1, dtype=np.int64)  # row whose root value bootstraps
+    boot = np.full(cur.shape, -1, dtype=np.int64)  # row whose value bootstraps
     for _ in range(n):
         safe = np.where(cur >= 0, cur, 0)
         act = buf.action[safe]
@@ -49,12 +54,22 @@ def nstep_value_targets(buf: ReplayBuffer, rows: np.ndarray, n: int, discount: f
     done |= term_end
     live &= ~term_end
     boot = np.where(live, cur, boot)
-    bsafe = np.where(boot >= 0, boot, 0)
-    bv = buf.root_value[bsafe].astype(np.float64)
+    boot = np.where(done, -1, boot)
+    defined = (rows.reshape(-1) >= 0) & (done | (boot >= 0))
+    return (acc.reshape(shape), boot.reshape(shape),
+            np.where(done, 0.0, disc).reshape(shape), defined.reshape(shape).astype(np.float64))
+
+
+def nstep_value_targets(buf: ReplayBuffer, rows: np.ndarray, n: int, discount: float
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """Vectorised z for replay rows of any shape (-1 = no row), bootstrapping from the root
+    value stored with the row. Returns (z, mask) as float64."""
+    acc, boot, disc, defined = nstep_value_parts(buf, rows, n, discount)
+    bv = buf.root_value[np.where(boot >= 0, boot, 0)].astype(np.float64)
     has_boot = (boot >= 0) & np.isfinite(bv)
-    z = np.where(done, acc, acc + disc * np.where(has_boot, bv, 0.0))
-    mask = (rows.reshape(-1) >= 0) & (done | has_boot)
-    return z.reshape(shape), mask.reshape(shape).astype(np.float64)
+    z = acc + disc * np.where(has_boot, bv, 0.0)
+    mask = (defined > 0) & ((boot < 0) | has_boot)
+    return z, mask.astype(np.float64)
 
 
 def nstep_value_targets_loop(rewards: list[float], root_values: list[float], terminated: bool,

@@ -13,6 +13,33 @@ from shared.models import LucidModel, build_model
 from shared.types import Batch
 
 
+def reanalyse_values(target: LucidModel, tb: TorchBatch, batch: Batch, fraction: float) -> int:
+    """Fresh value targets for the first ceil(fraction B) samples of the batch (they are drawn
+    at random, so which ones does not matter): z = reward sum + gamma^m v_target(s_{t+n}), where
+    the target network's value of the bootstrap observation replaces the root value stored when
+    the row was played (MuZero Reanalyse's value part; EfficientZero). Rows of random bootstrap
+    play, which stored no root value, get a target too. Writes tb.value_target / value_mask in
+    place; returns how many samples were reanalysed."""
+    B = batch.size
+    n = min(B, int(np.ceil(fraction * B)))
+    if n == 0:
+        return 0
+    boot = torch.as_tensor(batch.bootstrap_obs[:n])  # [n, K+1, ...]
+    flat = boot.reshape(-1, *boot.shape[2:])
+    disc = torch.as_tensor(batch.bootstrap_discount[:n])
+    need = disc.reshape(-1) > 0
+    v = torch.zeros(flat.shape[0])
+    if bool(need.any()):
+        _, _, v_need = target.initial_inference(flat[need])
+        v[need] = v_need.float()
+    z = torch.as_tensor(batch.value_reward_sum[:n]) + disc * v.view(disc.shape)
+    tb.value_target = tb.value_target.clone()
+    tb.value_mask = tb.value_mask.clone()
+    tb.value_target[:n] = z
+    tb.value_mask[:n] = torch.as_tensor(batch.bootstrap_mask[:n])
+    return n
+
+
 class Learner:
     """Owns the model, the optimiser, the update counter and the weights version.
 
@@ -29,12 +56,28 @@ class Learner:
         self.step = 0  # learner updates done
         self.weights_version = 0
         self.update_seconds = 0.0
+        # the network reanalysed value targets come from, refreshed every target_update_every
+        self.target_model: LucidModel | None = None
+        self._target_step = -1  # learner step of its last refresh (-1: before the first)
+        if cfg.train.reanalyse_fraction > 0:
+            self.target_model = build_model(spec, cfg.model, cfg.train.value_scale)
+            self.target_model.load_state_dict(self.model.state_dict())
+            self.target_model.eval()
 
     def update(self, batch: Batch, pretrain: bool = False) -> dict[str, float]:
         """One update; returns named metrics (losses, gradient norm)."""
         t0 = time.perf_counter()
+        tb = TorchBatch.from_batch(batch)
+        reanalysed = 0
+        if self.target_model is not None and not pretrain and batch.bootstrap_obs.size:
+            if self.step - self._target_step >= self.cfg.train.target_update_every or \
+                    self._target_step < 0:
+                self.target_model.load_state_dict(self.model.state_dict())
+                self._target_step = self.step
+            reanalysed = reanalyse_values(self.target_model, tb, batch,
+                                          self.cfg.train.reanalyse_fraction)
         self.model.train()
-        terms = compute_losses(self.model, TorchBatch.from_batch(batch), self.cfg.train, pretrain)
+        terms = compute_losses(self.model, tb, self.cfg.train, pretrain)
         self.opt.zero_grad(set_to_none=True)
         terms.total.backward()
         gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.train.grad_clip)
@@ -43,6 +86,8 @@ class Learner:
         self.update_seconds += time.perf_counter() - t0
         out = terms.metrics()
         out["learner/grad_norm"] = float(gnorm)
+        if reanalysed:
+            out["learner/reanalysed_frac"] = reanalysed / batch.size
         out["learner/policy_lag"] = float(np.mean(self.weights_version - batch.weights_version))
         return out
 

@@ -16,7 +16,7 @@ import hashlib
 
 import numpy as np
 
-from learner.targets import nstep_value_targets
+from learner.targets import nstep_value_parts
 from shared.types import Batch, Segment
 
 
@@ -281,8 +281,10 @@ class ReplayBuffer:
         return np.flatnonzero(self.action >= 0)
 
     def sample(self, batch_size: int, unroll_steps: int, td_steps: int, discount: float,
-               rng: np.random.Generator, rows: np.ndarray | None = None) -> Batch:
-        """A batch of K-step unrolls starting at uniformly drawn decision rows (or `rows`)."""
+               rng: np.random.Generator, rows: np.ndarray | None = None,
+               bootstrap_obs: bool = False) -> Batch:
+        """A batch of K-step unrolls starting at uniformly drawn decision rows (or `rows`);
+        `bootstrap_obs`: also the observations the value targets bootstrap from (reanalysis)."""
         if rows is None:
             cand = self.decision_rows()
             if cand.size == 0:
@@ -320,9 +322,18 @@ class ReplayBuffer:
         # (exists[:, k+1] is true there because the final row is stored)
 
         # values
-        vt, vm = nstep_value_targets(self, r, td_steps, discount)
+        acc, boot, bdisc, defined = nstep_value_parts(self, r, td_steps, discount)
+        bv = self.root_value[np.where(boot >= 0, boot, 0)].astype(np.float64)
+        stored = (boot >= 0) & np.isfinite(bv)
+        vt = acc + bdisc * np.where(stored, bv, 0.0)
+        vm = (defined > 0) & ((boot < 0) | stored)
         value_target = np.where(absorbing, 0.0, vt).astype(np.float32)
         value_mask = np.where(absorbing, 1.0, vm).astype(np.float32)
+        reward_sum = np.where(absorbing, 0.0, acc).astype(np.float32)
+        boot_disc = np.where(absorbing | (boot < 0), 0.0, bdisc).astype(np.float32)
+        boot_mask = np.where(absorbing, 1.0, defined).astype(np.float32)
+        boot_obs = self.stacked_obs(np.where(absorbing, -1, boot)) if bootstrap_obs else \
+            np.zeros(0, dtype=obs.dtype)
 
         # policies
         pol_ok = exists & (act >= 0) & self.has_policy[safe]
@@ -338,4 +349,6 @@ class ReplayBuffer:
                      reward_target=reward_target, reward_mask=reward_mask,
                      value_target=value_target, value_mask=value_mask,
                      policy_target=policy, policy_mask=policy_mask,
-                     weights_version=self.version[rows].astype(np.int64), indices=rows)
+                     weights_version=self.version[rows].astype(np.int64), indices=rows,
+                     value_reward_sum=reward_sum, bootstrap_discount=boot_disc,
+                     bootstrap_mask=boot_mask, bootstrap_obs=boot_obs)

@@ -684,7 +684,7 @@ class ReplayServer:
             if cand.size and total > 0:
                 rows = cand[self.rng.choice(cand.size, size=batch_size, p=w / total)]
         return self.buffer.sample(batch_size, t.unroll_steps, t.td_steps, t.discount, self.rng,
-                                  rows=rows)
+                                  rows=rows, bootstrap_obs=t.reanalyse_fraction > 0)
 
     def _evict_files(self) -> None:
         """Delete log files whose rows the ring has all overwritten (never the current one)."""

@@ -113,7 +113,24 @@ class SearchConfig:
     exploration_fraction: float = 0.25
     """Weight of the root noise in the root prior."""
     temperature: float = 0.9
-    """Visit-count temperature when acting (paper Sec. IV); evaluation uses 0 (argmax)."""
+    """Visit-count temperature when acting (paper Sec. IV); evaluation uses 0 (argmax). pUCT root
+    only: a `gumbel` root plays its own action (see `root`) and ignores it."""
+    root: Literal["puct", "gumbel"] = "puct"
+    """Root action selection. `puct`: MuZero's pUCT with Dirichlet noise on the root prior; the
+    move is sampled from visits^(1/temperature) and the policy target is the visit distribution.
+    `gumbel`: Gumbel MuZero (Danihelka et al., ICLR 2022; mctx `gumbel_muzero_policy`): no
+    Dirichlet noise; in training m = `gumbel_considered` actions are drawn without replacement by
+    Gumbel-top-k over the root logits (evaluation: g = 0, the top-m logits), Sequential Halving
+    spreads the simulations over them, the move played is the best survivor by g + logits +
+    sigma(q) (no temperature) and the policy target is the improved policy
+    softmax(logits + sigma(completed Q)) over all actions. Below the root, pUCT either way."""
+    gumbel_considered: int = 16
+    """Gumbel root: m, the actions considered at the root (mctx `max_num_considered_actions`;
+    min(m, actions) are used)."""
+    gumbel_c_visit: float = 50.0
+    """Gumbel root: c_visit of sigma(q) = (c_visit + max_b N(b)) c_scale q (mctx `maxvisit_init`)."""
+    gumbel_c_scale: float = 0.1
+    """Gumbel root: c_scale of sigma(q), applied to min-max normalised Q (mctx `value_scale`)."""
 
 
 @dataclass(frozen=True)
@@ -168,6 +185,15 @@ class TrainConfig:
     """Which latent of o_t the unroll (heads and dynamics) starts from in training: a
     reparametrised `sample` of q(z|o) (the VAE's own, also what l_h decodes), or its `mean`,
     the latent the search starts from when acting. The reconstruction always decodes a sample."""
+    reanalyse_fraction: float = 0.0
+    """Share of each batch whose value targets are reanalysed (MuZero Reanalyse, EfficientZero):
+    z = the stored rewards' n-step sum + gamma^n v(s_{t+n}) with v from the target network
+    instead of the root value stored when the row was played (stale, and missing for random
+    bootstrap rows). 0: the paper's targets only. Costs one encoder + value-head pass over the
+    bootstrap observations per reanalysed sample."""
+    target_update_every: int = 200
+    """Learner updates between refreshes of the target network that reanalysed values come
+    from (EfficientZero V2 refreshes its reanalysis model every 200 steps)."""
     latent_consistency_weight: float = 0.0
     """Optional MSE between imagined latents and encoder means (0 = the paper's loss only)."""
     value_scale: float = 1.0
@@ -500,9 +526,17 @@ def validate(cfg: RunConfig) -> RunConfig:
     need(s.max_depth >= 1, "search.max_depth must be at least 1")
     need(s.temperature >= 0, "search.temperature must be >= 0")
     need(0 <= s.exploration_fraction <= 1, "search.exploration_fraction must be in [0, 1]")
+    need(s.root in ("puct", "gumbel"), f"search.root: {s.root!r} is not 'puct' or 'gumbel'")
+    need(s.gumbel_considered >= 1,
+         f"search.gumbel_considered: {s.gumbel_considered} must be at least 1")
+    need(s.gumbel_c_visit >= 0, f"search.gumbel_c_visit: {s.gumbel_c_visit} must be >= 0")
+    need(s.gumbel_c_scale >= 0, f"search.gumbel_c_scale: {s.gumbel_c_scale} must be >= 0")
     need(t.lr > 0, "train.lr must be positive")
     need(t.batch_size >= 1, "train.batch_size must be at least 1")
     need(t.publish_every >= 1, f"train.publish_every: {t.publish_every} must be at least 1")
+    need(0 <= t.reanalyse_fraction <= 1,
+         f"train.reanalyse_fraction: {t.reanalyse_fraction} must be in [0, 1]")
+    need(t.target_update_every >= 1, "train.target_update_every must be at least 1")
     need(0 < t.discount <= 1, f"train.discount: {t.discount} must be in (0, 1]")
     need(t.unroll_steps >= 1, "train.unroll_steps must be at least 1")
     need(t.td_steps >= 1, "train.td_steps must be at least 1")

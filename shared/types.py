@@ -6,7 +6,7 @@ R = rows in a segment, A = joint actions, H, W = frame size, D = state size.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -44,6 +44,10 @@ class Segment:
         return int(np.count_nonzero(self.actions >= 0))
 
 
+def _empty() -> np.ndarray:
+    return np.zeros(0, dtype=np.float32)
+
+
 @dataclass(frozen=True)
 class Batch:
     """Training samples built by the replay: K-step unrolls with their targets.
@@ -64,6 +68,13 @@ class Batch:
     policy_mask: np.ndarray  # float32 [B, K+1]
     weights_version: np.ndarray  # int64 [B]; weights the row was played with (policy lag)
     indices: np.ndarray  # int64 [B]; replay rows of step 0 (for priority updates)
+    # The parts of z, for value targets reanalysed with a recent network (MuZero Reanalyse):
+    # z = value_reward_sum + bootstrap_discount * v(bootstrap_obs), defined where bootstrap_mask.
+    # (empty [0] in a batch made without them, e.g. by hand in tests)
+    value_reward_sum: np.ndarray = field(default_factory=_empty)  # float32 [B, K+1]; reward sum
+    bootstrap_discount: np.ndarray = field(default_factory=_empty)  # float32 [B, K+1]; gamma^m
+    bootstrap_mask: np.ndarray = field(default_factory=_empty)  # float32 [B, K+1]; z defined
+    bootstrap_obs: np.ndarray = field(default_factory=_empty)  # like obs, at the bootstrap rows
 
     @property
     def size(self) -> int:

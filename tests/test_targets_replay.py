@@ -478,3 +478,57 @@ def test_sparse_policy_fast_paths_match_the_stable_sort_and_the_count_follows_th
         want = np.zeros(A, np.float32)
         want[top] = pol[top]
         np.testing.assert_array_equal(b.policy_target[i, 0], want)
+
+
+# ----------------------------------------------------------------------------------------------
+# Reanalysed value targets (learner.trainer.reanalyse_values)
+# ----------------------------------------------------------------------------------------------
+
+
+class _ValueOfObs:
+    """A target network whose value of an observation is a known function of it."""
+
+    @staticmethod
+    def value(obs: np.ndarray) -> np.ndarray:
+        return 0.5 * obs.sum(-1) + 1.0
+
+    def initial_inference(self, obs):
+        import torch
+
+        return None, None, torch.as_tensor(self.value(obs.numpy()))
+
+
+@pytest.mark.parametrize("n,K", [(1, 0), (3, 2), (5, 5)])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_reanalysed_value_targets_equal_plain_loop_with_fresh_values(n, K, seed):
+    # z = r_t + ... + gamma^(n-1) r_{t+n-1} + gamma^n v(o_{t+n}), v from the target network for
+    # every row (random bootstrap rows included), against the plain loop given those values
+    from learner.losses import TorchBatch
+    from learner.trainer import reanalyse_values
+
+    rng = np.random.default_rng(seed)
+    eps = _random_episodes(rng, 9)
+    buf = _buffer()
+    write_interleaved(buf, eps, rng)
+    for ep in eps:
+        fresh = _ValueOfObs.value(ep.obs).astype(np.float64)
+        T = ep.R - 1
+        want = np.array(nstep_value_targets_loop(list(ep.rewards[:T].astype(np.float64)),
+                                                 list(fresh[:T + 1]), ep.terminated, n, GAMMA))
+        starts = np.nonzero(ep.actions >= 0)[0]
+        if starts.size == 0:
+            continue
+        batch = buf.sample(starts.size, K, n, GAMMA, rng, rows=ep.rows[starts], bootstrap_obs=True)
+        tb = TorchBatch.from_batch(batch)
+        assert reanalyse_values(_ValueOfObs(), tb, batch, 1.0) == starts.size
+        z, m = tb.value_target.numpy(), tb.value_mask.numpy()
+        for b, t in enumerate(starts):
+            for k in range(K + 1):
+                s = t + k
+                if s > T:  # past the episode's end: absorbing (terminated) or no row
+                    assert m[b, k] == (1.0 if ep.terminated else 0.0)
+                    if ep.terminated:
+                        assert z[b, k] == 0.0
+                    continue
+                assert m[b, k] == 1.0, (ep.eid, t, k)
+                np.testing.assert_allclose(z[b, k], want[s], rtol=1e-5, atol=1e-5)

@@ -44,7 +44,11 @@ class EnvConfig:
     max_joint_actions: int = 4096
     """Refuse a grid whose joint action count passes this cap (Humanoid with 4 bins is 4^17)."""
     codebook_path: str = ""
-    """File of codebook centres (`.npy`, float32 [K, act_dim]) for `codebook` mode."""
+    """File of codebook centres (`.npy`, float32 [K, act_dim]) for `codebook` mode; empty: the
+    codebook is built when the env spec is made, as K-means over uniformly random actions (what
+    random bootstrap play does), seeded, so every process of a run builds the same one."""
+    codebook_size: int = 64
+    """K of the codebook built when `codebook_path` is empty."""
     max_episode_steps: int = 1000
     """Time limit of one episode (gymnasium's MuJoCo default is 1000)."""
     action_repeat: int = 1
@@ -291,7 +295,8 @@ def _preset_halfcheetah() -> RunConfig:
 
 def _preset_humanoid() -> RunConfig:
     # 4 bins over 17 actuators is 4^17 joint actions: no grid can be enumerated, so Humanoid
-    # uses a K-means codebook (paper Sec. V). Build one with `lucidzero codebook`.
+    # uses a K-means codebook (paper Sec. V): built from random actions when no file is given,
+    # or from recorded trajectories with `lucidzero codebook` and env.codebook_path.
     return RunConfig(
         preset="humanoid",
         env=EnvConfig(env_id="Humanoid-v5", obs_mode="pixels", action_mode="codebook", bins=4),
@@ -517,6 +522,7 @@ def validate(cfg: RunConfig) -> RunConfig:
     need(e.max_joint_actions >= 2, "env.max_joint_actions must be at least 2")
     need(e.max_episode_steps >= 1, "env.max_episode_steps must be positive")
     need(e.action_repeat >= 1, "env.action_repeat must be positive")
+    need(e.codebook_size >= 2, f"env.codebook_size: {e.codebook_size} must be at least 2")
     need(len(m.channels) == 4 and all(c > 0 for c in m.channels),
          f"model.channels: {m.channels} must be 4 positive integers")
     need(m.latent_dim >= 1 and m.mixtures >= 1 and m.rnn_hidden >= 1, "model sizes must be positive")

@@ -38,6 +38,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from shared.config import EnvConfig  # noqa: E402
+from shared.codebook import kmeans  # noqa: E402
 
 _log = logging.getLogger("mujoco")
 
@@ -180,12 +181,25 @@ def nearest_action_index(action_table: np.ndarray, actions: np.ndarray) -> np.nd
     return d2.argmin(axis=1)
 
 
+def random_play_codebook(low: np.ndarray, high: np.ndarray, k: int, samples: int = 4096,
+                         seed: int = 0) -> np.ndarray:
+    """float32 [k, act_dim]: K-means centres of `samples` uniformly random actions in
+    [low, high], the actions random bootstrap play takes (paper Sec. V's codebook, built from
+    random instead of expert data), rounded to 1e-3 so that every host builds the same table.
+    The first centre is the all-middle action (standing still is a policy too)."""
+    rng = np.random.default_rng(seed)
+    acts = rng.uniform(low, high, size=(samples, low.shape[0]))
+    centres = kmeans(acts, k - 1, seed=seed, iters=50)
+    table = np.concatenate([((low + high) / 2)[None], centres]).round(3)
+    return np.clip(table, low, high).astype(np.float32)
+
+
 def _load_codebook(cfg: EnvConfig, low: np.ndarray, high: np.ndarray) -> np.ndarray:
     """Read and check the codebook file of `codebook` mode: float32 [K, act_dim] inside the range."""
     act_dim = low.shape[0]
     hint = "build one with `lucidzero codebook --trajectories F --k 64 --out codebook.npy`"
     if not cfg.codebook_path:
-        raise EnvError(f"env.codebook_path is empty but env.action_mode='codebook'; {hint}")
+        return random_play_codebook(low, high, cfg.codebook_size)
     path = Path(cfg.codebook_path)
     if not path.is_file():
         raise EnvError(f"env.codebook_path: {str(path)!r} does not exist; {hint}")

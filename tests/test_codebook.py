@@ -158,9 +158,23 @@ def test_codebook_mode_refuses_bad_files(tmp_path, table, text):
         make_spec(_codebook_cfg(tmp_path / "cb.npy"))
 
 
-def test_codebook_mode_refuses_missing_empty_and_pickled_paths(tmp_path):
-    with pytest.raises(EnvError, match="codebook_path is empty.*lucidzero codebook"):
-        make_spec(_codebook_cfg(""))
+def test_codebook_mode_without_a_file_builds_one_from_random_actions():
+    # `--preset humanoid` starts with no file: K-means over uniformly random actions, the
+    # middle action first, inside the control range, the same table every time it is built
+    from shared.config import preset
+
+    cfg = preset("humanoid").env
+    a, b = make_spec(cfg), make_spec(cfg)
+    assert a.num_actions == cfg.codebook_size == 64 and a.act_dim == 17
+    np.testing.assert_array_equal(a.action_table, b.action_table)
+    assert np.all(a.action_table[0] == (a.action_low + a.action_high) / 2)
+    assert np.all(a.action_table >= a.action_low) and np.all(a.action_table <= a.action_high)
+    assert len({tuple(r) for r in a.action_table.tolist()}) == 64  # distinct actions
+    spread = a.action_table[1:].std(0) / (a.action_high - a.action_low)
+    assert np.all(spread > 0.05), spread  # spread over the box, not collapsed at the middle
+
+
+def test_codebook_mode_refuses_missing_and_pickled_paths(tmp_path):
     with pytest.raises(EnvError, match="does not exist"):
         make_spec(_codebook_cfg(tmp_path / "missing.npy"))
     np.save(tmp_path / "obj.npy", np.array([[0.0], None], dtype=object), allow_pickle=True)

@@ -6,7 +6,9 @@ re-samples the latents by running the stochastic dynamics from the root along th
 sequence, so a node's Q is an average over the model's uncertainty, not one sample of it.
 
 Selection is pUCT with MuZero's constants and min-max normalised Q (MuZero Appendix B); the root
-prior gets Dirichlet noise. Many trees (one per environment of an actor) are searched together:
+prior gets Dirichlet noise. With `SearchConfig.root = "gumbel"` the root instead follows Gumbel
+MuZero (Danihelka et al., ICLR 2022; mctx `gumbel_muzero_policy`): see `BatchedMCTS` and
+`considered_visits`. Many trees (one per environment of an actor) are searched together:
 each simulation descends every tree, then runs the dynamics level by level with one network call
 per depth level across all trees, then backs up every tree.
 
@@ -79,6 +81,32 @@ def _mix_noise(p: np.ndarray, rngs: list[np.random.Generator], cfg: SearchConfig
     return p
 
 
+def considered_visits(m: int, n: int) -> tuple[int, ...]:
+    """Sequential Halving's schedule at a Gumbel root (mctx `get_sequence_of_considered_visits`):
+    entry k is the visit count that simulation k's root child must have among the m considered
+    actions. Phases of max(1, floor(n / (ceil(log2 m) * m'))) rounds give each of the m' actions
+    still considered one visit per round, then m' halves (never below 2)."""
+    if m <= 1:
+        return tuple(range(n))
+    log2max = math.ceil(math.log2(m))
+    seq: list[int] = []
+    visits = [0] * m
+    num = m
+    while len(seq) < n:
+        for _ in range(max(1, int(n / (log2max * num)))):
+            seq.extend(visits[:num])
+            for i in range(num):
+                visits[i] += 1
+        num = max(2, num // 2)
+    return tuple(seq[:n])
+
+
+def draw_gumbel(rng: np.random.Generator, num_actions: int, add_noise: bool) -> np.ndarray:
+    """The Gumbel(0) draw g [A] float64 of one Gumbel root; zeros when not exploring (evaluation).
+    Drawn before any simulation, where a pUCT root draws its Dirichlet noise."""
+    return rng.gumbel(size=num_actions) if add_noise else np.zeros(num_actions)
+
+
 def select_action(visits: np.ndarray, temperature: float, rng: np.random.Generator) -> int:
     """Visit-count action selection: argmax at temperature 0 (first on ties), else sampled from
     visits^(1/T). The root's action choice and the policy target sit behind this seam."""
@@ -108,9 +136,16 @@ class SearchResult:
     node_reward_sum: np.ndarray  # float64 [T, N] sum of sampled incoming rewards
     node_prior: np.ndarray  # float64 [T, N] prior of the node's incoming edge
     num_nodes: np.ndarray  # int32 [T]
+    # gumbel root only (None with pUCT):
+    improved_policy: np.ndarray | None = None  # float64 [T, A] softmax(logits + sigma(compl. Q))
+    action: np.ndarray | None = None  # int64 [T] the action to play
+    considered: np.ndarray | None = None  # int64 [T, m] considered root actions, ascending
 
     def policy(self) -> np.ndarray:
-        """Visit distribution [T, A]: the policy target pi_t (paper l_p)."""
+        """The policy target pi_t (paper l_p) [T, A]: the visit distribution with a pUCT root, the
+        improved policy pi' with a Gumbel root."""
+        if self.improved_policy is not None:
+            return self.improved_policy
         return self.visits / np.maximum(self.visits.sum(-1, keepdims=True), 1)
 
 
@@ -182,6 +217,24 @@ class BatchedMCTS:
     on, the sum of sampled incoming rewards, and the network value at expansion. Every step
     (selection, evaluation, expansion, backup) works on all trees with numpy array operations,
     one depth level at a time; only the per-tree random draws loop over the trees.
+
+    Gumbel root (`cfg.root == "gumbel"`). The root's m = min(gumbel_considered, A) considered
+    actions (top-m of g + logits, g ~ Gumbel(0) from the tree's generator in training, g = 0 in
+    evaluation) get m slots of their own, in a region appended to the flat slot arrays after the
+    T (N + 1) C node slots (the root's row there is unused), so non-root nodes keep their top-C
+    candidates and every other step (descent, expansion, backup) reads slots as before. The
+    root child of simulation k is, among the considered actions whose visit count equals
+    `considered_visits(m, n)[k]` (Sequential Halving, mctx), the argmax of
+    g + logits + sigma(q_hat), sigma(q) = (c_visit + max_b N(b)) c_scale q, with q_hat normalised
+    by the tree's min-max as pUCT does (unvisited actions are only ever compared with each other
+    there, so their shared q, the root value, does not matter). Below the root it is pUCT, on the
+    existing code path: mctx's deterministic interior rule would need the improved policy of
+    every node (a softmax over its candidates per level per simulation) for no gain that the
+    tests or the paper ask for. The root prior has no Dirichlet noise (g is the exploration). At
+    the end: completed Q (q(a) where visited, mctx's v_mix elsewhere), the improved policy
+    pi' = softmax(logits + sigma(q_hat(completed Q))) over all A actions (q_hat's min-max also
+    takes in v_mix, so all of them lie in [0, 1]), which `policy()` returns, and the action to
+    play, the argmax of g + logits + sigma(q_hat) among the most visited considered actions.
     """
 
     def __init__(self, cfg: SearchConfig, num_actions: int, discount: float) -> None:
@@ -189,6 +242,9 @@ class BatchedMCTS:
         self.A = num_actions
         self.discount = discount
         self.C = min(num_actions, cfg.simulations + 1)
+        self.gumbel = cfg.root == "gumbel"
+        self.m = min(cfg.gumbel_considered, num_actions) if self.gumbel else 0
+        self.schedule = considered_visits(self.m, cfg.simulations) if self.gumbel else ()
         # pUCT's exploration factor depends only on the parent's visit count (<= simulations),
         # so it is a table lookup. A node's count includes the evaluation that expanded it, so
         # the root's first choice follows the prior instead of a tie at zero: count 0 -> 1.
@@ -210,10 +266,14 @@ class BatchedMCTS:
         trees = np.arange(T)
         base = trees * (N + 1)  # flat id of each root
         dummy = base + N
+        m = self.m  # a Gumbel root's slots follow the M C node slots in the flat arrays
+        cand_f = np.zeros(M * C + T * m, dtype=np.int64)
+        prior_f = np.zeros(M * C + T * m, dtype=np.float64)
+        child_f = np.concatenate([np.repeat(dummy, (N + 1) * C), np.repeat(dummy, m)])
         tr = _Trees(
-            cand=np.zeros((M, C), dtype=np.int64),
-            cand_prior=np.zeros((M, C), dtype=np.float64),
-            cand_child=np.repeat(dummy, (N + 1) * C).reshape(M, C),
+            cand=cand_f[: M * C].reshape(M, C),
+            cand_prior=prior_f[: M * C].reshape(M, C),
+            cand_child=child_f[: M * C].reshape(M, C),
             visits=np.zeros(M, dtype=np.int64),
             value_sum=np.zeros(M, dtype=np.float64),
             reward_sum=np.zeros(M, dtype=np.float64),
@@ -224,11 +284,21 @@ class BatchedMCTS:
             edge_prior=np.zeros((T, N), dtype=np.float64),
             num_nodes=np.ones(T, dtype=np.int32),
             qmin=np.full(T, np.inf), qmax=np.full(T, -np.inf))
-        cand_f, prior_f, child_f = (a.reshape(-1) for a in (tr.cand, tr.cand_prior, tr.cand_child))
         tr.v[base] = root_value
-        full_root_prior = _mix_noise(softmax(root_logits), rngs, cfg, add_noise)
-        tr.cand[base] = top_candidates(full_root_prior, C)
-        tr.cand_prior[base] = _row_take(full_root_prior, tr.cand[base])
+        if self.gumbel:
+            full_root_prior = softmax(root_logits)  # no Dirichlet noise: g is the exploration
+            logits64 = np.asarray(root_logits, dtype=np.float64)
+            gl_full = np.stack([draw_gumbel(r, self.A, add_noise) for r in rngs]) + logits64
+            rcand = cand_f[M * C:].reshape(T, m)
+            rchild = child_f[M * C:].reshape(T, m)
+            rcand[:] = top_candidates(gl_full, m)
+            prior_f[M * C:] = _row_take(full_root_prior, rcand).ravel()
+            gl = _row_take(gl_full, rcand)  # g + logits of the considered actions [T, m]
+            root_slot0 = M * C + trees * m
+        else:
+            full_root_prior = _mix_noise(softmax(root_logits), rngs, cfg, add_noise)
+            tr.cand[base] = top_candidates(full_root_prior, C)
+            tr.cand_prior[base] = _row_take(full_root_prior, tr.cand[base])
 
         # Per simulation, level-major ([depth, tree]) so that a level's rows are one slice.
         cap = max(cfg.max_depth, 1)  # a path takes at least one action
@@ -243,13 +313,17 @@ class BatchedMCTS:
         rewards = np.zeros((P, T))
         levels = np.arange(P)[:, None]
 
-        for _ in range(cfg.simulations):
+        for sim in range(cfg.simulations):
             # 1. selection: descend all trees together, one vectorised pUCT step per level,
             #    until each reaches an edge without a child (or the depth cap)
             leaf_parent.fill(-1)
             ids, nd, dm, level = trees, base, dummy, 0
             while ids.size:
-                slot = nd * C + self._select(tr, ids, nd, dm)
+                if level == 0 and self.gumbel:  # every tree is at its root
+                    slot = root_slot0 + self._root_select(tr, rchild, gl, base, dummy,
+                                                          self.schedule[sim])
+                else:
+                    slot = nd * C + self._select(tr, ids, nd, dm)
                 ch = child_f.take(slot)
                 path_acts[level, ids] = cand_f.take(slot)
                 depth[ids] = level + 1
@@ -339,7 +413,60 @@ class BatchedMCTS:
             tr.visits.put(roots, vn)
             tr.v.put(roots, vs / vn)
 
-        return self._result(tr, full_root_prior)
+        if self.gumbel:
+            return self._result(tr, full_root_prior, rcand, rchild,
+                                self._gumbel_final(tr, rcand, rchild, gl, logits64,
+                                                   full_root_prior, root_value, base))
+        return self._result(tr, full_root_prior, tr.cand[:: N + 1], tr.cand_child[:: N + 1])
+
+    def _root_select(self, tr: _Trees, rchild: np.ndarray, gl: np.ndarray, base: np.ndarray,
+                     dummy: np.ndarray, target: int) -> np.ndarray:
+        """Gumbel root step of every tree: the considered slot [T] with `target` visits (the
+        Sequential Halving schedule) of highest g + logits + sigma(q_hat); the first such slot,
+        i.e. the lowest action, on ties."""
+        cv = tr.visits.take(rchild)  # [T, m]
+        parent_v = tr.v.take(base)
+        tr.q.put(dummy, parent_v)  # unvisited children: the root's value, as pUCT scores them
+        q = tr.q.take(rchild)
+        lo = np.minimum(tr.qmin, parent_v)
+        hi = np.maximum(tr.qmax, parent_v)
+        span = hi - lo
+        qn = (q - lo[:, None]) / (span + (span == 0))[:, None]
+        sig = (self.cfg.gumbel_c_visit + cv.max(1)) * self.cfg.gumbel_c_scale
+        score = gl + sig[:, None] * qn
+        return np.where(cv == target, score, -np.inf).argmax(axis=1)
+
+    def _gumbel_final(self, tr: _Trees, rcand: np.ndarray, rchild: np.ndarray, gl: np.ndarray,
+                      logits64: np.ndarray, prior: np.ndarray, net_value: np.ndarray,
+                      base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(improved policy [T, A], action [T]) of the Gumbel roots after the search."""
+        T, m, cfg = rcand.shape[0], rcand.shape[1], self.cfg
+        cv = tr.visits.take(rchild).astype(np.float64)  # [T, m]
+        vis = cv > 0
+        q = np.where(vis, tr.q.take(rchild), 0.0)
+        # mctx _compute_mixed_value; sums accumulate in slot (= action) order, as the reference
+        pc = np.maximum(_row_take(prior, rcand), np.finfo(np.float64).tiny)
+        sum_p = np.zeros(T)
+        for k in range(m):
+            sum_p += np.where(vis[:, k], pc[:, k], 0.0)
+        wq = np.zeros(T)
+        for k in range(m):
+            wq += np.where(vis[:, k], pc[:, k] * q[:, k] / np.where(sum_p > 0, sum_p, 1.0), 0.0)
+        sum_n = cv.sum(1)
+        v_mix = (np.asarray(net_value, dtype=np.float64) + sum_n * wq) / (sum_n + 1)
+        root_v = tr.v.take(base)
+        lo = np.minimum(np.minimum(tr.qmin, root_v), v_mix)
+        hi = np.maximum(np.maximum(tr.qmax, root_v), v_mix)
+        span = hi - lo
+        den = (span + (span == 0))[:, None]
+        completed = np.repeat(v_mix[:, None], self.A, axis=1)
+        r, k = np.nonzero(vis)
+        completed[r, rcand[r, k]] = q[r, k]
+        sig = ((cfg.gumbel_c_visit + cv.max(1)) * cfg.gumbel_c_scale)[:, None]
+        improved = softmax(logits64 + sig * ((completed - lo[:, None]) / den))
+        qc = (np.where(vis, q, v_mix[:, None]) - lo[:, None]) / den
+        score = np.where(cv == cv.max(1, keepdims=True), gl + sig * qc, -np.inf)
+        return improved, rcand[np.arange(T), score.argmax(axis=1)]
 
     def _select(self, tr: _Trees, ids: np.ndarray, nd: np.ndarray, dm: np.ndarray
                 ) -> np.ndarray:
@@ -370,12 +497,13 @@ class BatchedMCTS:
         return (qn + tr.cand_prior.take(nd, 0) * self.pb_div[tr.visits.take(nd)[:, None], cv]
                 ).argmax(axis=1)
 
-    def _result(self, tr: _Trees, full_root_prior: np.ndarray) -> SearchResult:
+    def _result(self, tr: _Trees, full_root_prior: np.ndarray, root_cand: np.ndarray,
+                rc: np.ndarray, gumbel: tuple[np.ndarray, np.ndarray] | None = None
+                ) -> SearchResult:
+        """rc [T, c]: the flat child ids of the root's slots root_cand (the dummy if none)."""
         T, N, A, gamma = tr.parent.shape[0], tr.parent.shape[1], self.A, self.discount
         visits, value_sum, reward_sum = (a.reshape(T, N + 1) for a in
                                          (tr.visits, tr.value_sum, tr.reward_sum))
-        root_cand = tr.cand[:: N + 1]
-        rc = tr.cand_child[:: N + 1]  # flat ids; the dummy has 0 visits
         cv = tr.visits[rc].astype(np.float64)
         cq = np.where(cv > 0, (tr.reward_sum[rc] + gamma * tr.value_sum[rc]) / np.maximum(cv, 1),
                       np.nan)
@@ -390,7 +518,10 @@ class BatchedMCTS:
                             node_visits=np.ascontiguousarray(visits[:, :N]),
                             node_value_sum=np.ascontiguousarray(value_sum[:, :N]),
                             node_reward_sum=np.ascontiguousarray(reward_sum[:, :N]),
-                            node_prior=tr.edge_prior, num_nodes=tr.num_nodes)
+                            node_prior=tr.edge_prior, num_nodes=tr.num_nodes,
+                            improved_policy=None if gumbel is None else gumbel[0],
+                            action=None if gumbel is None else gumbel[1],
+                            considered=None if gumbel is None else root_cand.copy())
 
 
 def mean_q(reward_sum: float, value_sum: float, visits: int, gamma: float) -> float:

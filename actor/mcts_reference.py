@@ -2,7 +2,8 @@
 
 Same algorithm and the same order of random draws as `actor.mcts.BatchedMCTS`, but with node
 objects, one network call per dynamics step and batch size one. Slow on purpose: it is the
-readable statement of what the fast version must compute.
+readable statement of what the fast version must compute. With `cfg.root == "gumbel"` the root
+follows Gumbel MuZero (see `actor.mcts.BatchedMCTS`), scoring its considered actions one by one.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import math
 import numpy as np
 import torch
 
-from actor.mcts import SearchModel, draw_noise, root_prior, softmax
+from actor.mcts import SearchModel, considered_visits, draw_gumbel, draw_noise, root_prior, softmax
 from shared.config import SearchConfig
 
 
@@ -28,6 +29,10 @@ class Node:
         self.reward_sum = 0.0  # sampled rewards of the edge into this node
         self.children: dict[int, Node] = {}
         self.child_priors: np.ndarray | None = None
+        # a Gumbel root's outputs (None otherwise): pi' [A], the action to play, the considered
+        self.improved_policy: np.ndarray | None = None
+        self.action: int | None = None
+        self.considered: list[int] | None = None
 
     def q(self, gamma: float) -> float:
         return (self.reward_sum + gamma * self.value_sum) / max(self.visits, 1)
@@ -36,16 +41,40 @@ class Node:
 def search_one(model: SearchModel, root_state: torch.Tensor, root_logits: np.ndarray,
                root_value: float, cfg: SearchConfig, discount: float, rng: np.random.Generator, add_noise: bool
                ) -> tuple[np.ndarray, float, Node]:
-    """Search one tree. root_state [1, S]. Returns (child visits [A], root value, root node)."""
+    """Search one tree. root_state [1, S]. Returns (child visits [A], root value, root node);
+    a Gumbel root also leaves its improved policy, action and considered set on the root node."""
     A = root_logits.shape[-1]
     root = Node(1.0, 0, float(root_value))
-    root.child_priors = root_prior(root_logits, rng, cfg, add_noise)
+    gumbel = cfg.root == "gumbel"
+    if gumbel:
+        root.child_priors = softmax(root_logits)  # no Dirichlet noise
+        logits64 = np.asarray(root_logits, dtype=np.float64)
+        gl = draw_gumbel(rng, A, add_noise) + logits64  # g + logits
+        m = min(cfg.gumbel_considered, A)
+        # top-m of g + logits, ties to the lower action; kept in ascending action order
+        considered = sorted(sorted(range(A), key=lambda a: (-gl[a], a))[:m])
+        schedule = considered_visits(m, cfg.simulations)
+    else:
+        root.child_priors = root_prior(root_logits, rng, cfg, add_noise)
     qmin, qmax = math.inf, -math.inf
 
-    for _ in range(cfg.simulations):
+    for sim in range(cfg.simulations):
         node, path, actions = root, [root], []
         leaf_parent: Node | None = None
         while True:
+            if gumbel and node is root:
+                best_a = _gumbel_root_step(root, considered, gl, schedule[sim], qmin, qmax,
+                                           cfg, discount)
+                actions.append(best_a)
+                child = root.children.get(best_a)
+                if child is None:
+                    leaf_parent = root
+                    break
+                path.append(child)
+                node = child
+                if child.depth >= cfg.max_depth:
+                    break
+                continue
             pv = float(max(node.visits, 1))
             pb = (math.log((pv + cfg.pb_c_base + 1) / cfg.pb_c_base) + cfg.pb_c_init) * math.sqrt(pv)
             parent_v = node.value_sum / node.visits if node.visits > 0 else node.net_value
@@ -101,4 +130,71 @@ def search_one(model: SearchModel, root_state: torch.Tensor, root_logits: np.nda
 
     visits = np.array([root.children[a].visits if a in root.children else 0 for a in range(A)],
                       dtype=np.float64)
+    if gumbel:
+        _gumbel_final(root, considered, gl, logits64, float(root_value), qmin, qmax, cfg, discount)
     return visits, root.value_sum / max(root.visits, 1), root
+
+
+def _sigma_scale(root: Node, cfg: SearchConfig) -> float:
+    """(c_visit + max_b N(b)) c_scale: sigma(q) = this times the normalised q."""
+    max_n = max((c.visits for c in root.children.values()), default=0)
+    return (cfg.gumbel_c_visit + max_n) * cfg.gumbel_c_scale
+
+
+def _gumbel_root_step(root: Node, considered: list[int], gl: np.ndarray, target: int,
+                      qmin: float, qmax: float, cfg: SearchConfig, discount: float) -> int:
+    """Sequential Halving at the root: among the considered actions with `target` visits, the
+    highest g + logits + sigma(q_hat) (the lowest action on ties)."""
+    parent_v = root.value_sum / root.visits if root.visits > 0 else root.net_value
+    lo, hi = min(qmin, parent_v), max(qmax, parent_v)
+    sig = _sigma_scale(root, cfg)
+    best, best_a = -math.inf, considered[0]
+    for a in considered:
+        child = root.children.get(a)
+        cv = child.visits if child else 0
+        if cv != target:
+            continue
+        q = child.q(discount) if child is not None and cv > 0 else parent_v
+        qn = (q - lo) / (hi - lo) if hi > lo else 0.0
+        score = gl[a] + sig * qn
+        if score > best:
+            best, best_a = score, a
+    return best_a
+
+
+def _gumbel_final(root: Node, considered: list[int], gl: np.ndarray, logits: np.ndarray,
+                  net_value: float, qmin: float, qmax: float, cfg: SearchConfig,
+                  discount: float) -> None:
+    """Completed Q, the improved policy and the action of a Gumbel root, left on the root."""
+    A = len(logits)
+    prior = root.child_priors
+    visited = [a for a in considered if a in root.children and root.children[a].visits > 0]
+    # mctx _compute_mixed_value, with priors floored at the smallest normal float
+    tiny = np.finfo(np.float64).tiny
+    sum_p = 0.0
+    for a in visited:
+        sum_p += max(float(prior[a]), tiny)
+    wq = 0.0
+    for a in visited:
+        wq += max(float(prior[a]), tiny) * root.children[a].q(discount) / sum_p
+    sum_n = float(sum(root.children[a].visits for a in visited))
+    v_mix = (net_value + sum_n * wq) / (sum_n + 1)
+    root_v = root.value_sum / root.visits if root.visits > 0 else root.net_value
+    lo, hi = min(qmin, root_v, v_mix), max(qmax, root_v, v_mix)
+    sig = _sigma_scale(root, cfg)
+
+    def q_hat(a: int) -> float:
+        q = root.children[a].q(discount) if a in visited else v_mix
+        return (q - lo) / (hi - lo) if hi > lo else 0.0
+
+    root.improved_policy = softmax(np.array([logits[a] + sig * q_hat(a) for a in range(A)]))
+    most = max(root.children[a].visits if a in root.children else 0 for a in considered)
+    best, best_a = -math.inf, considered[0]
+    for a in considered:
+        if (root.children[a].visits if a in root.children else 0) != most:
+            continue
+        score = gl[a] + sig * q_hat(a)
+        if score > best:
+            best, best_a = score, a
+    root.action = best_a
+    root.considered = considered

@@ -1,10 +1,12 @@
 """Self-play: one actor steps several environments and searches all their trees together.
 
 `SelfPlay.play_move()` is the acting loop's unit: stack frames, encode all environments in one
-call, run the batched open-loop search, pick actions by visit count, step the simulators and
-record rows. Finished pieces of episodes come out as `Segment`s (shared.types), the unit the replay
-ingests. Modes: `train` (root noise, temperature), `eval` (no noise, temperature 0: the paper's
-test episodes) and `random` (uniform actions: the bootstrap phase, no model needed).
+call, run the batched open-loop search, pick actions (by visit count with a pUCT root; a Gumbel
+root, `search.root = "gumbel"`, picks its own and its policy target is the improved policy), step
+the simulators and record rows. Finished pieces of episodes come out as `Segment`s
+(shared.types), the unit the replay ingests. Modes: `train` (root noise, temperature), `eval` (no
+noise, temperature 0: the paper's test episodes) and `random` (uniform actions: the bootstrap
+phase, no model needed). With a Gumbel root, `train` draws the Gumbel noise and `eval` does not.
 """
 
 from __future__ import annotations
@@ -104,8 +106,12 @@ class SelfPlay:
         else:
             train = self.mode == "train"
             res, _ = self.search(add_noise=train)
-            temp = self.cfg.search.temperature if train else 0.0
-            actions = [select_action(res.visits[i], temp, self.rngs[i]) for i in range(self.num_envs)]
+            if self.cfg.search.root == "gumbel":  # the root's own choice, no temperature
+                actions = [int(a) for a in res.action]
+            else:
+                temp = self.cfg.search.temperature if train else 0.0
+                actions = [select_action(res.visits[i], temp, self.rngs[i])
+                           for i in range(self.num_envs)]
             policies = res.policy().astype(np.float32)
             root_values = res.root_value.astype(np.float32)
         t1 = time.perf_counter()

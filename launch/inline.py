@@ -26,7 +26,7 @@ import torch
 
 from actor.self_play import SelfPlay, evaluate
 from learner.loop import Stop, TrainingLoop
-from replay.buffer import ReplayBuffer
+from replay.buffer import ReplayBuffer, policy_entries_for
 from replay.limiter import limiter_for
 from shared.config import RunConfig
 from shared.envs import EnvSpec, make_spec
@@ -37,7 +37,8 @@ from shared.types import Batch, Segment
 
 def make_replay(cfg: RunConfig, spec: EnvSpec) -> ReplayBuffer:
     return ReplayBuffer(cfg.train.replay_capacity, spec.frame_shape, spec.frame_dtype,
-                        spec.num_actions, policy_entries=cfg.search.simulations,
+                        spec.num_actions,
+                        policy_entries=policy_entries_for(cfg, spec.num_actions),
                         frame_stack=spec.frame_stack)
 
 

@@ -143,7 +143,10 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
     logits_t = torch.stack(logits, 1)  # [B, K+1, A]
     values_t = torch.stack(values, 1)  # [B, K+1], or [B, K+1, bins] for the twohot head
     v_loss = _masked_mean(head_loss(model, values_t, b.value_target), b.value_mask)
-    ce = -(b.policy_target * F.log_softmax(logits_t, -1)).sum(-1)
+    # a target the replay truncated to its largest entries (a Gumbel root's dense improved
+    # policy) is renormalised over what it kept; a full visit distribution sums to 1 already
+    target = b.policy_target / b.policy_target.sum(-1, keepdim=True).clamp_min(1e-12)
+    ce = -(target * F.log_softmax(logits_t, -1)).sum(-1)
     p_loss = _masked_mean(ce, b.policy_mask)
 
     mean_or_zero = lambda xs: torch.stack(xs).mean() if xs else zero  # noqa: E731

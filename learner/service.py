@@ -98,13 +98,24 @@ class BatchPrefetcher:
         self.error: BaseException | None = None
         self.requests = 0
         self.empty_replies = 0
+        self.stats_every_s = 2.0
+        self.stats: dict[str, Any] | None = None  # the newest replay STATS this thread got
         self._thread = threading.Thread(target=self._run, name="batch-prefetch", daemon=True)
         self._thread.start()
 
     def _run(self) -> None:
         client = self._make_client()
+        last_stats = -1e9
         try:
             while not self._stop.is_set():
+                if time.monotonic() - last_stats >= self.stats_every_s:
+                    # the replay's counters (env steps, size) for the loop's rows, fetched here
+                    # so that a slow or restarting replay never blocks the train step
+                    last_stats = time.monotonic()
+                    try:
+                        self.stats = dict(client.stats(self.request_timeout_ms))
+                    except TimeoutError:
+                        pass
                 batch = client.sample(self.batch_size, self.request_timeout_ms)
                 self.requests += 1
                 if batch is None:
@@ -150,6 +161,14 @@ class ReplayBatchSource:
         self._stats_t = -1e9
 
     def refresh_stats(self, force: bool = False) -> dict[str, Any]:
+        """The replay's newest counters: from the prefetch thread once it runs (never a wait
+        in the train loop), before that (the bootstrap) asked for here."""
+        if self.prefetcher is not None:
+            got = self.prefetcher.stats
+            if got is not None and got is not self.stats:
+                self.stats = got
+                self.counter.update(got)
+            return self.stats
         now = time.monotonic()
         if force or now - self._stats_t >= self.stats_every_s:
             self._stats_t = now

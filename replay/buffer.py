@@ -20,6 +20,17 @@ from learner.targets import nstep_value_parts
 from shared.types import Batch, Segment
 
 
+def policy_entries_for(cfg, num_actions: int) -> int:
+    """Entries kept of each row's policy target (cfg: shared.config.RunConfig). A pUCT search's
+    visit distribution has at most `search.simulations` non-zero entries, so those are all of
+    it; a Gumbel root's improved policy is dense over every action, so its largest
+    max(64, simulations) entries are kept (all of them for up to 64 actions) and the loss
+    renormalises what is kept."""
+    s = cfg.search
+    keep = s.simulations if s.root == "puct" else max(64, s.simulations)
+    return max(1, min(int(keep), int(num_actions)))
+
+
 def episode_key(actor_run_id: str, episode_id: int) -> int:
     """A 63-bit key naming one episode of one actor run."""
     h = hashlib.blake2b(f"{actor_run_id}/{episode_id}".encode(), digest_size=8).digest()

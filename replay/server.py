@@ -56,7 +56,7 @@ import msgpack
 import numpy as np
 import zmq
 
-from replay.buffer import ReplayBuffer
+from replay.buffer import ReplayBuffer, policy_entries_for
 from replay.limiter import limiter_for
 from replay.log import SegmentLog
 from shared import wire
@@ -258,7 +258,8 @@ class ReplayServer:
         self.rng = np.random.default_rng(seed)
         t = cfg.train
         self.buffer = ReplayBuffer(t.replay_capacity, spec.frame_shape, spec.frame_dtype,
-                                   spec.num_actions, policy_entries=cfg.search.simulations,
+                                   spec.num_actions,
+                                   policy_entries=policy_entries_for(cfg, spec.num_actions),
                                    frame_stack=spec.frame_stack)
         self.priority = np.zeros(self.buffer.capacity, dtype=np.float64)
         self._max_priority = 1.0

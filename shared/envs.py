@@ -37,8 +37,8 @@ import gymnasium  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from shared.config import EnvConfig  # noqa: E402
 from shared.codebook import kmeans  # noqa: E402
+from shared.config import EnvConfig  # noqa: E402
 
 _log = logging.getLogger("mujoco")
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from actor.mcts import BatchedMCTS, SearchResult, select_action
+from actor.mcts import BatchedMCTS, SearchResult, considered_visits, select_action
 from actor.mcts_reference import search_one
 from shared.config import EnvConfig, ModelConfig, SearchConfig
 from shared.envs import make_spec
@@ -378,3 +378,218 @@ def test_select_action_never_picks_unvisited(temperature):
         assert set(np.unique(picks)) == {1, 3}  # both visited actions do get picked
     if temperature == 1.0:  # proportional to visits: 3/4 and 1/4
         assert abs(np.mean(picks == 1) - 0.75) < 0.04
+
+
+# ----------------------------------------------------------------------------------------------
+# Gumbel root (search.root = "gumbel"; Danihelka et al. 2022, mctx gumbel_muzero_policy)
+# ----------------------------------------------------------------------------------------------
+
+
+def _gcfg(simulations: int, m: int = 16, max_depth: int = 50, **kw) -> SearchConfig:
+    return _cfg(simulations, max_depth=max_depth, root="gumbel", gumbel_considered=m, **kw)
+
+
+# mctx get_sequence_of_considered_visits, worked by hand: phases of
+# max(1, floor(n / (ceil(log2 m) * m'))) rounds over the m' actions left, m' halving (>= 2).
+CONSIDERED_VISITS = {
+    # n=16, m=4: log2 = 2; 2 rounds of 4, then 4 rounds of 2
+    (16, 4): (0, 0, 0, 0, 1, 1, 1, 1, 2, 2, 3, 3, 4, 4, 5, 5),
+    # n=20, m=16: log2 = 4; 1 round of 16, then 1 of 8, cut at 20
+    (20, 16): (0,) * 16 + (1,) * 4,
+    # n=32, m=16: 1 round of 16, 1 of 8, 2 of 4
+    (32, 16): (0,) * 16 + (1,) * 8 + (2,) * 4 + (3,) * 4,
+    # n=4, m=16: the first 4 considered actions, once each
+    (4, 16): (0, 0, 0, 0),
+    # n=10, m=3: log2 = 2; 1 round of 3, then rounds of 2 (2 per phase), cut at 10
+    (10, 3): (0, 0, 0, 1, 1, 2, 2, 3, 3, 4),
+    # n=5, m=2: log2 = 1; 2 rounds of 2 per phase
+    (5, 2): (0, 0, 1, 1, 2),
+    # n=20, m=4: 2 rounds of 4, then 5 rounds of 2, then 1 more cut at 20
+    (20, 4): (0, 0, 0, 0, 1, 1, 1, 1, 2, 2, 3, 3, 4, 4, 5, 5, 6, 6, 7, 7),
+    # m=1: the one action, every simulation
+    (3, 1): (0, 1, 2),
+}
+
+
+@pytest.mark.parametrize("n,m", sorted(CONSIDERED_VISITS))
+def test_sequential_halving_schedule_is_mctx_table(n, m):
+    assert considered_visits(m, n) == CONSIDERED_VISITS[(n, m)]
+
+
+@pytest.mark.parametrize("A,n,m", [(30, 16, 4), (30, 20, 16), (30, 32, 16), (12, 32, 16),
+                                   (8, 4, 16), (30, 20, 4)])
+def test_gumbel_root_visits_follow_the_schedule(A, n, m):
+    # how many actions reach each count c is fixed by the schedule, whichever actions they are
+    model = RandomNetToy(A, S=3, seed=4)
+    T = 3
+    rs = torch.randn(T, 3, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    logits, value = model.prediction_inference(rs)
+    res = BatchedMCTS(_gcfg(n, m), A, GAMMA).run(model, rs, logits.numpy(), value.numpy(),
+                                                 _rngs(range(T)), add_noise=True)
+    me = min(m, A)
+    seq = considered_visits(me, n)
+    # entry k takes one action from count seq[k] to seq[k] + 1: as many actions reach count c
+    # as there are entries c - 1
+    want = [seq.count(c - 1) for c in range(1, n + 1)]
+    for t in range(T):
+        v = res.visits[t]
+        assert v.sum() == n
+        assert np.count_nonzero(v) <= me
+        assert set(np.flatnonzero(v)) <= set(res.considered[t].tolist())
+        assert [int(np.sum(v >= c)) for c in range(1, n + 1)] == want
+
+
+def _compare_gumbel_with_reference(model, root_state, root_logits, root_value, cfg, seeds,
+                                   add_noise, atol):
+    A = root_logits.shape[-1]
+    res = BatchedMCTS(cfg, A, GAMMA).run(model, root_state, root_logits, root_value,
+                                         _rngs(seeds), add_noise)
+    m = min(cfg.gumbel_considered, A)
+    assert res.considered.shape == (len(seeds), m)
+    for t, s in enumerate(seeds):
+        visits, value, root = search_one(model, root_state[t:t + 1], root_logits[t],
+                                         float(root_value[t]), cfg, GAMMA,
+                                         np.random.default_rng(s), add_noise)
+        np.testing.assert_array_equal(res.visits[t], visits, err_msg=f"tree {t}")
+        np.testing.assert_array_equal(res.considered[t], root.considered)
+        assert int(res.action[t]) == root.action, f"tree {t}"
+        if atol == 0:
+            assert res.root_value[t] == value
+            np.testing.assert_array_equal(res.improved_policy[t], root.improved_policy)
+        else:
+            np.testing.assert_allclose(res.root_value[t], value, rtol=0, atol=atol)
+            np.testing.assert_allclose(res.improved_policy[t], root.improved_policy, rtol=0,
+                                       atol=atol)
+        np.testing.assert_allclose(res.root_prior[t], root.child_priors, rtol=0, atol=1e-12)
+        for a, child in root.children.items():
+            np.testing.assert_allclose(res.q[t, a], child.q(GAMMA), rtol=0, atol=atol or 1e-12)
+        assert int(res.num_nodes[t]) == _count_nodes(root)
+    return res
+
+
+@pytest.mark.parametrize("add_noise", [False, True])
+@pytest.mark.parametrize("T,simulations", [(1, 4), (3, 16), (6, 20), (4, 32)])
+@pytest.mark.parametrize("A,m,uniform", [(30, 16, False), (12, 16, False), (30, 4, True),
+                                         (5, 5, False)])
+def test_gumbel_batched_equals_reference(T, simulations, A, m, uniform, add_noise):
+    # m < A and m >= A; uniform logits without noise make the considered set a tie of all A
+    model = RandomNetToy(A, S=3, seed=2)
+    rs = torch.randn(T, 3, generator=torch.Generator().manual_seed(T), dtype=torch.float64)
+    logits, value = model.prediction_inference(rs)
+    logits = np.zeros((T, A)) if uniform else logits.numpy()
+    res = _compare_gumbel_with_reference(model, rs, logits, value.numpy(), _gcfg(simulations, m),
+                                         seeds=[30 + t for t in range(T)], add_noise=add_noise,
+                                         atol=0)
+    np.testing.assert_allclose(res.policy().sum(-1), 1.0, atol=1e-6)
+    assert res.policy() is res.improved_policy
+
+
+@pytest.mark.parametrize("max_depth", [1, 3])
+def test_gumbel_batched_equals_reference_depth_capped(max_depth):
+    A, T = 7, 4
+    model = RandomNetToy(A, S=4, seed=1)
+    rs = torch.randn(T, 4, generator=torch.Generator().manual_seed(8), dtype=torch.float64)
+    logits, value = model.prediction_inference(rs)
+    _compare_gumbel_with_reference(model, rs, logits.numpy(), value.numpy(),
+                                   _gcfg(20, 4, max_depth=max_depth),
+                                   seeds=[50 + t for t in range(T)], add_noise=True, atol=0)
+
+
+@pytest.mark.parametrize("kind", ["lucid", "muzero"])
+@pytest.mark.parametrize("add_noise", [False, True])
+def test_gumbel_batched_equals_reference_on_real_model(kind, add_noise):
+    spec, model = _real_model(kind, "scalar")
+    T = 4
+    obs = torch.as_tensor(np.random.default_rng(6).standard_normal((T, *spec.stacked_shape)),
+                          dtype=torch.float32)
+    state, logits, value = model.initial_inference(obs)
+    _compare_gumbel_with_reference(model, state, logits.numpy(), value.numpy(),
+                                   _gcfg(16, 4, max_depth=6),
+                                   seeds=[3 * t + 2 for t in range(T)], add_noise=add_noise,
+                                   atol=1e-5)
+
+
+@pytest.mark.parametrize("add_noise", [False, True])
+@pytest.mark.parametrize("A,best", [(4, 2), (4, 0), (3, 1)])
+def test_gumbel_finds_one_step_best_with_four_simulations(A, best, add_noise):
+    T = 4
+    res = BatchedMCTS(_gcfg(4), A, GAMMA).run(OneStepBest(A, best), *_roots(T, A),
+                                              _rngs([60 + t for t in range(T)]), add_noise)
+    assert (res.action == best).all(), res.action
+    pi = res.policy()
+    assert (pi.argmax(-1) == best).all(), pi
+    assert (pi[:, best] > 0.9).all(), pi
+    # no Dirichlet noise on the root prior, even when exploring
+    np.testing.assert_allclose(res.root_prior, 1.0 / A)
+
+
+def test_gumbel_eval_considers_the_top_logits_and_plays_the_best():
+    # 9 actions, m = 4, 4 simulations, no noise: the considered set is the 4 highest logits; the
+    # best action must be among them to be found, and then it is
+    A, best, T = 9, 6, 2
+    logits = np.tile(np.array([0.0, 1.0, 0.0, 0.5, 0.0, 0.9, 0.8, 0.0, 0.0]), (T, 1))
+    res = BatchedMCTS(_gcfg(4, 4), A, GAMMA).run(OneStepBest(A, best), _roots(T, A)[0], logits,
+                                                 np.zeros(T), _rngs([0, 1]), add_noise=False)
+    np.testing.assert_array_equal(res.considered, [[1, 3, 5, 6]] * T)
+    assert (res.action == best).all()
+    assert (res.policy().argmax(-1) == best).all()
+    np.testing.assert_array_equal(res.visits[:, [1, 3, 5, 6]], 1.0)
+    # unvisited actions keep some mass: their completed Q is v_mix, not the worst
+    assert (res.policy()[:, [0, 2, 4, 7, 8]] > 0).all()
+
+
+def test_gumbel_finds_the_two_step_best_with_few_simulations():
+    # pUCT needs 150 simulations for this (test_two_step_best_action_needs_lookahead); Sequential
+    # Halving's second round already goes one step deeper under every considered action
+    A, trap, best = 4, 0, 3
+    model = TwoStepBest(A, trap, best)
+    for add_noise in (False, True):
+        res = BatchedMCTS(_gcfg(16, 4), A, GAMMA).run(model, *_roots(3, A, S=2), _rngs([0, 1, 2]),
+                                                      add_noise=add_noise)
+        # pi' ranks by Q, whatever the Gumbel draw made of the visits
+        assert (res.policy().argmax(-1) == best).all(), res.policy()
+        assert np.all(res.q[:, best] > 0.3)
+        if not add_noise:  # a large enough g can drop `best` at the first halving, as it should
+            assert (res.action == best).all(), (res.action, res.visits)
+
+
+def test_puct_result_has_no_gumbel_outputs():
+    A = 4
+    res = BatchedMCTS(_cfg(10), A, GAMMA).run(RandomNetToy(A, 1),
+                                              torch.zeros(2, 1, dtype=torch.float64),
+                                              np.zeros((2, A)), np.zeros(2), _rngs([0, 1]), True)
+    assert res.improved_policy is None and res.action is None and res.considered is None
+
+
+@pytest.mark.parametrize("mode", ["train", "eval"])
+def test_self_play_plays_the_gumbel_action_and_stores_pi_prime(mode):
+    from actor.self_play import SelfPlay
+    from shared.config import load_config
+
+    cfg = load_config("smoke", None, ["env.obs_mode=state", "search.root=gumbel",
+                                      "search.gumbel_considered=2"])
+    spec = make_spec(cfg.env)
+    torch.manual_seed(0)
+    model = build_model(spec, cfg.model).eval()
+    sp = SelfPlay(cfg, spec, model, num_envs=2, seed=0, mode=mode)
+    try:
+        for _ in range(2):
+            stats, segments = sp.play_move()
+            assert not segments  # the rows of both moves are still pending
+            res = stats.search
+            for i in range(sp.num_envs):
+                assert sp.rows[i].actions[-1] == int(res.action[i])
+                np.testing.assert_array_equal(sp.rows[i].policies[-1],
+                                              res.improved_policy[i].astype(np.float32))
+    finally:
+        sp.close()
+
+
+def test_gumbel_config_validation():
+    from shared.config import ConfigError, load_config
+
+    assert load_config("smoke", None, ["search.root=gumbel"]).search.root == "gumbel"
+    for bad in ("search.root=ucb", "search.gumbel_considered=0", "search.gumbel_c_visit=-1",
+                "search.gumbel_c_scale=-0.1"):
+        with pytest.raises(ConfigError):
+            load_config("smoke", None, [bad])

@@ -38,7 +38,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from shared.config import RunConfig, config_from_dict, load_config
+from shared.config import PRESETS, RunConfig, config_from_dict, load_config
 from shared.security import SecurityConfig, add_security_arguments
 from shared.types import Segment
 
@@ -53,7 +53,7 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config-json", help="resolved config.json of the run (written by the "
                                          "launcher or `RunConfig.write`); overrides --preset")
     p.add_argument("--preset", default="inverted-pendulum",
-                   help="hopper, halfcheetah, humanoid, inverted-pendulum, smoke")
+                   help=", ".join(PRESETS))
     p.add_argument("--config", help="TOML file of overrides")
     p.add_argument("--set", dest="sets", action="append", default=[],
                    metavar="SECTION.FIELD=VALUE", help="override one field (repeatable)")

@@ -17,6 +17,8 @@ import sys
 import time
 from pathlib import Path
 
+from shared.config import PRESETS
+
 
 def _thread_caps(threads: int) -> None:
     # Several processes share 2 cores: cap torch's and llvmpipe's threads per process.
@@ -27,7 +29,7 @@ def _thread_caps(threads: int) -> None:
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="inverted-pendulum",
-                   help="hopper, halfcheetah, humanoid, inverted-pendulum, inverted-pendulum-pixels, smoke")
+                   help=", ".join(PRESETS))
     p.add_argument("--config", help="TOML file of overrides ([train] lr = 3e-4 ...)")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                    help="override one field, e.g. --set env.obs_mode=pixels (repeatable)")

@@ -304,6 +304,41 @@ def _preset_humanoid() -> RunConfig:
     )
 
 
+def _state_locomotion(name: str, env: EnvConfig) -> RunConfig:
+    # State observations on a 2-core CPU, 100k env steps in under 2 hours. What the runs in the
+    # README ("Does it learn?") showed: a two-hot value/reward head in symlog space (run hs-b
+    # reached 977 on Hopper at 12k env steps where the same config with a scalar value head,
+    # run hs-a, stayed at ~188), discount 0.99 (the healthy reward then is worth ~100), 5-step
+    # value targets, lr 1e-3, the light model, and a factorized per-actuator policy head.
+    return RunConfig(
+        preset=name,
+        env=replace(env, obs_mode="state"),
+        model=ModelConfig(latent_dim=32, rnn_hidden=128, head_hidden=128, mixtures=3,
+                          state_hidden=128, action_embed=16, policy_head="factorized",
+                          value_head="twohot"),
+        search=SearchConfig(simulations=20),
+        train=TrainConfig(lr=1e-3, discount=0.99, td_steps=5, kl_weight=0.1,
+                          pretrain_steps=300, updates_per_env_step=0.25),
+        eval=EvalConfig(episodes=4, every_updates=1000),
+        max_env_steps=100_000,
+        max_wall_seconds=7200.0,
+    )
+
+
+def _preset_hopper_state() -> RunConfig:
+    return _state_locomotion("hopper-state", _preset_hopper().env)
+
+
+def _preset_halfcheetah_state() -> RunConfig:
+    return _state_locomotion("halfcheetah-state", _preset_halfcheetah().env)
+
+
+def _preset_humanoid_state() -> RunConfig:
+    cfg = _state_locomotion("humanoid-state", _preset_humanoid().env)
+    # the codebook is no grid: one logit per codebook action
+    return replace(cfg, model=replace(cfg.model, policy_head="joint"))
+
+
 def _preset_inverted_pendulum() -> RunConfig:
     # The learning check: a random policy scores 5.5, the maximum is 1000. State observations;
     # `inverted-pendulum-pixels` is the pixel check.
@@ -361,6 +396,9 @@ PRESETS: dict[str, typing.Callable[[], RunConfig]] = {
     "hopper": _preset_hopper,
     "halfcheetah": _preset_halfcheetah,
     "humanoid": _preset_humanoid,
+    "hopper-state": _preset_hopper_state,
+    "halfcheetah-state": _preset_halfcheetah_state,
+    "humanoid-state": _preset_humanoid_state,
     "inverted-pendulum": _preset_inverted_pendulum,
     "inverted-pendulum-pixels": _preset_inverted_pendulum_pixels,
     "smoke": _preset_smoke,

@@ -12,7 +12,7 @@ version >= 1 arrive (the learner publishes them after bootstrap and pretraining)
 uniformly random actions: the paper's bootstrap samples (Sec. IV). Newer weights are picked up
 between moves, from the learner's shared-memory slot when on its host, else over TCP.
 
-Delivery (DESIGN.md Sec. 2): every segment carries this process's random run id and a sequence
+Delivery (docs/DESIGN.md Sec. 2): every segment carries this process's random run id and a sequence
 number; the actor keeps it in a bounded window (count and bytes) until the replay acks it, resends
 it when no ack came within `--ack-timeout-s` (which also covers a reconnect: messages queued to a
 vanished peer are gone), and stops stepping while the window is full. It waits; it never drops.

@@ -1,5 +1,5 @@
 """Benchmark: environment steps per second with a rendered frame each, gymnasium's rgb_array
-path against LucidEnv's fast renderer (DESIGN.md Sec. 6). Prints JSON.
+path against LucidEnv's fast renderer (docs/DESIGN.md Sec. 6). Prints JSON.
 
     LP_NUM_THREADS=1 python -m bench.render --env HalfCheetah-v5 --size 64 --steps 300
 """
@@ -9,7 +9,7 @@ from __future__ import annotations
 import os
 
 # Both must be set before mujoco is imported: EGL for headless GL; one llvmpipe thread, since the
-# processes of a run share the cores (DESIGN.md Sec. 6). A caller's own values win.
+# processes of a run share the cores (docs/DESIGN.md Sec. 6). A caller's own values win.
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("LP_NUM_THREADS", "1")
 

@@ -1,6 +1,6 @@
 """Weight broadcast: the learner serves its weights by version; actors follow the newest.
 
-Three parts (DESIGN.md Sec. 2):
+Three parts (docs/DESIGN.md Sec. 2):
 
 - `WeightsManifest`: the fixed layout of a model's weights as one float32 vector, derived from the
   state_dict's keys and shapes (same config -> same manifest). It is what the shared-memory slot
@@ -343,7 +343,7 @@ _MAX_WEIGHTS_MSG = 256 * 1024 * 1024
 
 def configure_socket(sock: zmq.Socket, *, max_msg: int = _MAX_WEIGHTS_MSG, hwm: int = 100,
                      linger_ms: int = 500) -> None:
-    """The hygiene every LucidZero socket gets (DESIGN.md Sec. 2)."""
+    """The hygiene every LucidZero socket gets (docs/DESIGN.md Sec. 2)."""
     sock.setsockopt(zmq.MAXMSGSIZE, max_msg)
     sock.setsockopt(zmq.SNDHWM, hwm)
     sock.setsockopt(zmq.RCVHWM, hwm)

@@ -1,4 +1,4 @@
-"""The replay's durable log: append-only record files of encoded segments (DESIGN.md Sec. 4).
+"""The replay's durable log: append-only record files of encoded segments (docs/DESIGN.md Sec. 4).
 
 The replay server acks a segment only after it is in this log, so an acked segment survives a
 kill -9 (and, with fsync "always", a power cut); on restart the ring is rebuilt from it.

@@ -6,7 +6,7 @@
 
 A non-loopback --bind needs CURVE keys (`--keys`, shared/security.py) or an explicit --insecure.
 
-One ROUTER socket (DESIGN.md Sec. 2). Every client first says HELLO with its role and config
+One ROUTER socket (docs/DESIGN.md Sec. 2). Every client first says HELLO with its role and config
 hash; the conversation, each message built and checked by `shared.wire`:
 
     actor:   HELLO(role=actor)   -> HELLO_OK | ERROR config_mismatch (naming both hashes)
@@ -90,7 +90,7 @@ CLIENT_KINDS = frozenset({Kind.HELLO_OK, Kind.ACK, Kind.BATCH, Kind.STATS, Kind.
 MAX_BATCH_SIZE = 65536
 BATCH_FIELDS = tuple(f.name for f in fields(Batch))
 
-# Socket settings (DESIGN.md Sec. 2): explicit HWMs, finite linger, ZMTP heartbeats.
+# Socket settings (docs/DESIGN.md Sec. 2): explicit HWMs, finite linger, ZMTP heartbeats.
 HWM = 256
 LINGER_MS = 1000
 HEARTBEAT_IVL_MS = 2000

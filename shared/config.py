@@ -64,7 +64,7 @@ class ModelConfig:
     """Size of the latent z."""
     channels: tuple[int, ...] = (16, 32, 64, 128)
     """Conv encoder channels per stride-2 layer (the decoder mirrors them). World Models uses
-    (32, 64, 128, 256); the light CPU default halves them (DESIGN.md Sec. 5)."""
+    (32, 64, 128, 256); the light CPU default halves them (docs/DESIGN.md Sec. 5)."""
     state_hidden: int = 128
     """Width of the MLP encoder/decoder for `state` observations."""
     rnn_hidden: int = 128

@@ -11,7 +11,7 @@ Discrete actions (MuZero searches over a finite set):
 - `codebook` (paper Sec. V): K-means centres of recorded actions, read from a `.npy` file
   (see `shared.codebook`).
 
-Rendering (DESIGN.md Sec. 6): gymnasium's `render_mode="rgb_array"` path gives ~18 frames/s at
+Rendering (docs/DESIGN.md Sec. 6): gymnasium's `render_mode="rgb_array"` path gives ~18 frames/s at
 64x64 on llvmpipe; a `mujoco.Renderer` with an offscreen buffer of the frame's own size, no MSAA,
 no shadows, reflections or skybox gives ~30x that. Process launchers should also set
 `LP_NUM_THREADS=1` before MuJoCo is imported: llvmpipe otherwise starts one render thread per core
@@ -358,7 +358,7 @@ def _make_camera(model: Any, view: CameraView) -> mujoco.MjvCamera:
 
 
 class _FastRenderer:
-    """mujoco.Renderer set up for speed (DESIGN.md Sec. 6): offscreen buffer of the frame's own
+    """mujoco.Renderer set up for speed (docs/DESIGN.md Sec. 6): offscreen buffer of the frame's own
     size, no MSAA, no shadows/reflections/skybox; renders from a per-task camera."""
 
     def __init__(self, model: Any, size: int, view: CameraView) -> None:

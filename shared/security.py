@@ -1,4 +1,4 @@
-"""CURVE for the sockets that cross hosts (DESIGN.md Sec. 2), the one place that decides it.
+"""CURVE for the sockets that cross hosts (docs/DESIGN.md Sec. 2), the one place that decides it.
 
 Rule, the same in every process so both ends of a connection agree:
 

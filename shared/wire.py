@@ -1,4 +1,4 @@
-"""The wire protocol between LucidZero processes: versioned multipart messages (DESIGN.md Sec. 3).
+"""The wire protocol between LucidZero processes: versioned multipart messages (docs/DESIGN.md Sec. 3).
 
 A message is a list of frames. Frame 0 is a msgpack map, the header:
 

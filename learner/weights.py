@@ -383,6 +383,7 @@ class WeightsServer:
         self.rejects = wire.RejectCounter("weights server", logger=_log)
         self.requests = 0
         self.sent = 0
+        self.handler_errors = 0  # requests whose handling raised (the server went on)
         self._lock = threading.Lock()
         self._frames: list[Any] | None = None
         self._version = 0
@@ -435,7 +436,15 @@ class WeightsServer:
         try:
             while not self._stop.is_set():
                 if poller.poll(20):
-                    self._handle(router, announce_port)
+                    try:
+                        self._handle(router, announce_port)
+                    except Exception as e:  # noqa: BLE001 - one bad request must not end serving
+                        # a bug or an unforeseen input in one request: counted and logged, and
+                        # the loop serves the next one (its client asks again on its timeout)
+                        self.handler_errors += 1
+                        if self.handler_errors == 1 or self.handler_errors % 100 == 0:
+                            _log.error("weights server: request handler failed (%d so far): "
+                                       "%s: %s", self.handler_errors, type(e).__name__, e)
                 with self._lock:
                     dirty, version = self._dirty, self._version
                     self._dirty = False

@@ -235,6 +235,36 @@ def test_tcp_weights_fetch_announce_and_config_refusal():
         srv.close()
 
 
+def test_weights_server_survives_an_exception_in_its_handler():
+    # whatever goes wrong while requests are handled (here: the handler raising something no
+    # one expected, three times), the serving thread goes on and the client gets its weights
+    man = WeightsManifest.from_state_dict(_state(0))
+    addr = f"tcp://127.0.0.1:{_free_port_pair()}"
+    srv = WeightsServer(addr, "cfg-a")
+    real_handle = srv._handle
+    calls = {"n": 0}
+
+    def flaky_handle(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] <= 3:
+            raise RuntimeError("an unforeseen failure in the handler")
+        return real_handle(*args, **kwargs)
+
+    srv._handle = flaky_handle  # the serving thread looks it up on each request
+    client = WeightsClient(addr, "cfg-a", "run1", man, poll_s=0.3, log=lambda s: None)
+    try:
+        srv.publish(3, _state(3), learner_step=11)
+        end, snap = time.monotonic() + 20, None
+        while snap is None and time.monotonic() < end:
+            snap = client.poll()
+            time.sleep(0.01)
+        assert snap is not None and snap.version == 3 and _uniform_version(snap) == 3
+        assert srv.handler_errors >= 1 and srv._thread.is_alive()
+    finally:
+        client.close()
+        srv.close()
+
+
 # ----------------------------------------------------------------------------------------------
 # Actor: the unacked window and backpressure
 # ----------------------------------------------------------------------------------------------

@@ -276,32 +276,46 @@ class RunConfig:
 _PAPER_TRAIN = TrainConfig()  # the defaults above are the paper's values
 
 
-def _preset_hopper() -> RunConfig:
+def _preset_hopper_paper() -> RunConfig:
+    # The paper's own setting (Sec. IV), kept to reproduce its flat curve: 4 bins per actuator
+    # (4^3 = 64 joint actions), Adam 1e-4, discount 0.999, the scalar value head.
     return RunConfig(
-        preset="hopper",
-        env=EnvConfig(env_id="Hopper-v5", obs_mode="pixels", bins=4),  # 4^3 = 64 joint actions
+        preset="hopper-paper",
+        env=EnvConfig(env_id="Hopper-v5", obs_mode="pixels", bins=4),
         train=_PAPER_TRAIN,
     )
+
+
+def _pixel_locomotion(name: str, state: RunConfig) -> RunConfig:
+    # The paper's pixel task with what the state runs and the InvertedPendulum pixel runs showed:
+    # the state preset's learning settings, 64x64 frames two per stack with the decoder
+    # rebuilding both (the latent must hold velocities), 2000 pretraining updates of the VAE and
+    # dynamics on the bootstrap data, the unroll starting from the encoder mean.
+    return replace(
+        state, preset=name,
+        env=replace(state.env, obs_mode="pixels", image_size=64, frame_stack=2),
+        model=replace(state.model, decode_stack=True),
+        train=replace(state.train, pretrain_steps=2000, root_latent="mean"))
+
+
+def _preset_hopper() -> RunConfig:
+    return _pixel_locomotion("hopper", _preset_hopper_state())
 
 
 def _preset_halfcheetah() -> RunConfig:
-    return RunConfig(
-        preset="halfcheetah",
-        env=EnvConfig(env_id="HalfCheetah-v5", obs_mode="pixels", bins=4),  # 4^6 = 4096
-        model=ModelConfig(policy_head="factorized"),
-        train=_PAPER_TRAIN,
-    )
+    return _pixel_locomotion("halfcheetah", _preset_halfcheetah_state())
 
 
 def _preset_humanoid() -> RunConfig:
-    # 4 bins over 17 actuators is 4^17 joint actions: no grid can be enumerated, so Humanoid
-    # uses a K-means codebook (paper Sec. V): built from random actions when no file is given,
-    # or from recorded trajectories with `lucidzero codebook` and env.codebook_path.
-    return RunConfig(
-        preset="humanoid",
-        env=EnvConfig(env_id="Humanoid-v5", obs_mode="pixels", action_mode="codebook", bins=4),
-        train=_PAPER_TRAIN,
-    )
+    return _pixel_locomotion("humanoid", _preset_humanoid_state())
+
+
+_HOPPER = EnvConfig(env_id="Hopper-v5", bins=4)  # 4^3 = 64 joint actions
+_HALFCHEETAH = EnvConfig(env_id="HalfCheetah-v5", bins=4)  # 4^6 = 4096, factorized policy head
+# 4 bins over 17 actuators is 4^17 joint actions: no grid can be enumerated, so Humanoid uses a
+# K-means codebook (paper Sec. V): built from random actions when no file is given, or from
+# recorded trajectories with `lucidzero codebook` and env.codebook_path.
+_HUMANOID = EnvConfig(env_id="Humanoid-v5", action_mode="codebook", bins=4)
 
 
 def _state_locomotion(name: str, env: EnvConfig) -> RunConfig:
@@ -326,15 +340,15 @@ def _state_locomotion(name: str, env: EnvConfig) -> RunConfig:
 
 
 def _preset_hopper_state() -> RunConfig:
-    return _state_locomotion("hopper-state", _preset_hopper().env)
+    return _state_locomotion("hopper-state", _HOPPER)
 
 
 def _preset_halfcheetah_state() -> RunConfig:
-    return _state_locomotion("halfcheetah-state", _preset_halfcheetah().env)
+    return _state_locomotion("halfcheetah-state", _HALFCHEETAH)
 
 
 def _preset_humanoid_state() -> RunConfig:
-    cfg = _state_locomotion("humanoid-state", _preset_humanoid().env)
+    cfg = _state_locomotion("humanoid-state", _HUMANOID)
     # the codebook is no grid: one logit per codebook action
     return replace(cfg, model=replace(cfg.model, policy_head="joint"))
 
@@ -396,6 +410,7 @@ PRESETS: dict[str, typing.Callable[[], RunConfig]] = {
     "hopper": _preset_hopper,
     "halfcheetah": _preset_halfcheetah,
     "humanoid": _preset_humanoid,
+    "hopper-paper": _preset_hopper_paper,
     "hopper-state": _preset_hopper_state,
     "halfcheetah-state": _preset_halfcheetah_state,
     "humanoid-state": _preset_humanoid_state,

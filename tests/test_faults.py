@@ -1,11 +1,13 @@
-"""Fault tolerance with real processes: the 2-actor smoke run (replay, learner, 2 actors through
-the real CLI, as tests/test_runtime.py starts them), then SIGKILL of an actor, of the replay and
-of the learner at different moments, each started again with the same command.
+"""Fault tolerance with real processes: the 2-actor smoke run (replay, learner, 2 actors and the
+evaluator through the real CLI, as tests/test_runtime.py starts them), then SIGKILL of an actor,
+of the replay, of the learner and of the evaluator at different moments, each started again with
+the same command.
 
 Afterwards, against the replay's durable log (read with `SegmentLog` + `wire.decode_segment`):
 every (run id, seq) any actor run recorded as acked is in the log exactly once (no loss, no
 duplicate); the learner resumed from its latest checkpoint (step and weights version), its step
-count never went below that and moved on; actors reconnected by themselves. The figures go to
+count never went below that and moved on; actors reconnected by themselves; each evaluator
+incarnation appended whole rows to the one eval.csv. The figures go to
 a table printed here (pytest -s) and to faults.json in the test's tmp dir.
 
 Actors write summary.json (acked seqs as ranges) every --metrics-every-s while running, so a
@@ -29,6 +31,7 @@ from pathlib import Path
 
 from learner.loop import read_published_version
 from shared.config import preset
+from shared.metrics import EvalRecord
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -100,6 +103,15 @@ class Procs:
             if p.poll() is None:
                 p.kill()
                 p.wait(10)
+
+
+def _eval_rows(run_dir: Path) -> int:
+    """Complete rows of <run_dir>/eval.csv (the header and a row being written not counted)."""
+    path = run_dir / "eval.csv"
+    if not path.exists():
+        return 0
+    text = path.read_text()
+    return max(0, text.count("\n") - 1)
 
 
 def _wait_for(cond, timeout_s: float, what: str, procs: Procs) -> None:
@@ -236,6 +248,9 @@ def test_sigkill_each_role_and_restart_keeps_every_acked_segment_once(tmp_path):
                       "--metrics-every-s", "1", "--ack-timeout-s", "3")
         procs.start("actor-0", "actor", *actor_args, "--id", "0", "--weights-shm", shm)
         procs.start("actor-1", "actor", *actor_args, "--id", "1", "--learner", learner)
+        procs.start("evaluator", "evaluator", "--config-json", cj, "--weights-shm", shm,
+                    "--run-dir", str(run_dir), "--every-updates", "20")
+        eval_rows_at_kill: list[int] = []
 
         for rnd, k in ((1, 1), (2, 0)):
             # an actor (tcp weights in round 1, shm in round 2) once it has acked segments
@@ -297,7 +312,15 @@ def test_sigkill_each_role_and_restart_keeps_every_acked_segment_once(tmp_path):
                                               if v >= info["first_served_after"])
                                          for k2 in (0, 1)]
 
-        codes = procs.stop(["actor-0", "actor-1"])
+            # the evaluator, once it has evaluated: restarted, it evaluates on (from the shm
+            # slot of the restarted learner) and appends to the same eval.csv
+            _wait_for(lambda: _eval_rows(run_dir) >= 1, 90, "an evaluation", procs)
+            eval_rows_at_kill.append(_eval_rows(run_dir))
+            kill_and_restart("evaluator", f"round {rnd}, {eval_rows_at_kill[-1]} evaluations")
+            _wait_for(lambda n=eval_rows_at_kill[-1]: _eval_rows(run_dir) > n, 120,
+                      "the restarted evaluator to evaluate", procs)
+
+        codes = procs.stop(["actor-0", "actor-1", "evaluator"])
         codes.update(procs.stop(["learner"]))
         codes.update(procs.stop(["replay"]))
         assert codes == dict.fromkeys(codes, 0), codes
@@ -368,6 +391,10 @@ def test_sigkill_each_role_and_restart_keeps_every_acked_segment_once(tmp_path):
         got = versions(k)
         assert got == sorted(set(got)), f"actor-{k} took a version number twice or went back: {got}"
     assert all(inc == sorted(inc) for inc in incarnations), "a step count went backwards"
+    # the evaluator: killed twice, each incarnation wrote whole EvalRecord rows to one eval.csv
+    evals = [EvalRecord.from_row(r) for r in read_metrics(run_dir / "eval.csv")]
+    assert len(eval_rows_at_kill) == 2 and len(evals) > eval_rows_at_kill[-1]
+    assert all(e.weights_version >= 1 and e.env_steps > 0 for e in evals)
     assert final["learner_step"] > learner_kills[-1]["checkpoint"][0]
 
 

@@ -63,6 +63,8 @@ class InlineReplaySource:
     def resume(self, env_steps: float, resumed: bool) -> None:
         self.base_env_steps = env_steps
         self.seed_offset = int(env_steps)  # a resumed run plays new episodes, not the same ones
+        if resumed:  # no pretraining again: the refilled replay gets no credit for it
+            self.limiter = limiter_for(self.cfg, self.replay.capacity, sample_credit=0)
 
     def bootstrap(self, n: int, stop: Stop, log: Callable[[str], None]) -> bool:
         prog = Progress(n, "bootstrap: random play")

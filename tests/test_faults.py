@@ -22,12 +22,13 @@ import json
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import time
 from dataclasses import replace
 from pathlib import Path
+
+from ports import free_port, free_port_pair
 
 from learner.loop import read_published_version
 from shared.config import preset
@@ -36,20 +37,6 @@ from shared.metrics import EvalRecord
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _free_port(pair: bool = False) -> int:
-    for _ in range(100):
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
-        if not pair:
-            return port
-        try:
-            with socket.socket() as s:
-                s.bind(("127.0.0.1", port + 1))
-            return port
-        except OSError:
-            continue
-    raise RuntimeError("no free port")
 
 
 class Procs:
@@ -192,7 +179,7 @@ def test_sigkill_each_role_and_restart_keeps_every_acked_segment_once(tmp_path):
     spec = make_spec(cfg.env)
     cfg.write(run_dir)
     cj = str(run_dir / "config.json")
-    replay, learner = f"tcp://127.0.0.1:{_free_port()}", f"tcp://127.0.0.1:{_free_port(True)}"
+    replay, learner = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port_pair()}"
     shm = f"lz-faults-{os.getpid()}"
     procs = Procs(run_dir)
     book = AckBook(run_dir)

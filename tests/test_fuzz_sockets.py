@@ -19,6 +19,7 @@ import threading
 import msgpack
 import numpy as np
 import zmq
+from ports import free_port_pair
 
 from shared import wire
 from shared.config import apply_overrides, load_config
@@ -172,7 +173,7 @@ def test_weights_router_survives_malformed_messages():
     from learner.weights import WeightsServer
 
     h = "fuzz-config"
-    port = _free_port_pair()
+    port = free_port_pair()
     addr = f"tcp://127.0.0.1:{port}"
     srv = WeightsServer(addr, h)
     state = {"w": np.arange(6, dtype=np.float32).reshape(2, 3)}
@@ -199,17 +200,3 @@ def test_weights_router_survives_malformed_messages():
         srv.close()
 
 
-def _free_port_pair() -> int:
-    import socket
-
-    for _ in range(50):
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            p = s.getsockname()[1]
-        try:
-            with socket.socket() as s:
-                s.bind(("127.0.0.1", p + 1))
-            return p
-        except OSError:
-            continue
-    raise RuntimeError("no free port pair")

@@ -8,7 +8,6 @@ import json
 import multiprocessing as mp
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -19,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zmq
+from ports import free_port, free_port_pair
 
 from actor.service import ActorOptions, ActorService, SegmentWindow, StopFlag
 from learner.weights import (
@@ -180,28 +180,11 @@ def test_shm_no_torn_reads_under_a_racing_writer_process():
     assert proc.exitcode == 0
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _free_port_pair() -> int:
-    """A port p with p and p+1 free (the weights server's ROUTER and PUB)."""
-    for _ in range(50):
-        p = _free_port()
-        try:
-            with socket.socket() as s:
-                s.bind(("127.0.0.1", p + 1))
-            return p
-        except OSError:
-            continue
-    raise RuntimeError("no free port pair")
 
 
 def test_tcp_weights_fetch_announce_and_config_refusal():
     man = WeightsManifest.from_state_dict(_state(0))
-    port = _free_port_pair()
+    port = free_port_pair()
     addr = f"tcp://127.0.0.1:{port}"
     srv = WeightsServer(addr, "cfg-a")
     client = WeightsClient(addr, "cfg-a", "run1", man, poll_s=0.5, log=lambda s: None)
@@ -239,7 +222,7 @@ def test_weights_server_survives_an_exception_in_its_handler():
     # whatever goes wrong while requests are handled (here: the handler raising something no
     # one expected, three times), the serving thread goes on and the client gets its weights
     man = WeightsManifest.from_state_dict(_state(0))
-    addr = f"tcp://127.0.0.1:{_free_port_pair()}"
+    addr = f"tcp://127.0.0.1:{free_port_pair()}"
     srv = WeightsServer(addr, "cfg-a")
     real_handle = srv._handle
     calls = {"n": 0}
@@ -386,7 +369,7 @@ def _small_segments_config():
 
 def test_actor_backpressure_stops_stepping_and_sends_everything_once_acked():
     cfg = _small_segments_config()
-    port = _free_port()
+    port = free_port()
     fake = FakeReplay(port, cfg.config_hash())
     actor, stop, thread = _actor_against(port, cfg, window_segments=4, ack_timeout_s=0.3)
     try:
@@ -411,7 +394,7 @@ def test_actor_backpressure_stops_stepping_and_sends_everything_once_acked():
 
 def test_actor_resends_unacked_segments_after_the_replay_restarts():
     cfg = _small_segments_config()
-    port = _free_port()
+    port = free_port()
     fake = FakeReplay(port, cfg.config_hash())
     actor, stop, thread = _actor_against(port, cfg, window_segments=4, ack_timeout_s=600)
     try:
@@ -501,7 +484,7 @@ def test_two_actors_replay_learner_evaluator_end_to_end(tmp_path):
     cfg = replace(cfg, train=replace(cfg.train, publish_every=10))
     cfg.write(run_dir)
     cj = str(run_dir / "config.json")
-    replay_port, learner_port = _free_port(), _free_port_pair()
+    replay_port, learner_port = free_port(), free_port_pair()
     replay, learner = f"tcp://127.0.0.1:{replay_port}", f"tcp://127.0.0.1:{learner_port}"
     shm = f"lz-it-{os.getpid()}"
     procs = Procs(run_dir)

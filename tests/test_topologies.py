@@ -6,13 +6,13 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from ports import free_port_pair
 
 from learner.checkpoint import list_checkpoints, load_checkpoint
 from shared.config import load_config
@@ -23,19 +23,6 @@ STEPS = 300
 SETS = [f"train.training_steps={STEPS}", "eval.every_updates=50"]
 
 
-def _free_port_pair() -> int:
-    """A port p with p + 1 free too (the learner's announce PUB binds the next port)."""
-    for _ in range(50):
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            p = s.getsockname()[1]
-        try:
-            with socket.socket() as s2:
-                s2.bind(("127.0.0.1", p + 1))
-            return p
-        except OSError:
-            continue
-    raise RuntimeError("no free port pair")
 
 
 def _run(topology: str, run_dir: Path) -> subprocess.CompletedProcess:
@@ -46,8 +33,8 @@ def _run(topology: str, run_dir: Path) -> subprocess.CompletedProcess:
         cmd = [sys.executable, "-m", "launch.cli", "train", "--inline", "--preset", "smoke",
                "--run-dir", str(run_dir), *sets]
     else:
-        env["LUCIDZERO_REPLAY_PORT"] = str(_free_port_pair())
-        env["LUCIDZERO_LEARNER_PORT"] = str(_free_port_pair())
+        env["LUCIDZERO_REPLAY_PORT"] = str(free_port_pair())
+        env["LUCIDZERO_LEARNER_PORT"] = str(free_port_pair())
         cmd = ["bash", str(REPO / "launch" / "local.sh"), "--preset", "smoke", "--run-dir",
                str(run_dir), "--steps", str(STEPS), *sets]
     return subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=400)

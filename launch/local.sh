@@ -196,7 +196,7 @@ except (OSError, ValueError, KeyError):
     pass
 print(f"[local] {s.get('phase', 'starting')}: learner step {s.get('learner_step', 0)}, "
       f"weights v{s.get('weights_version', 0)}, env steps {s.get('env_steps', 0):.0f}, "
-      f"replay {s.get('replay_transitions', 0):.0f} transitions, "
+      f"replay {s.get('replay/transitions', 0):.0f} transitions, "
       f"{s.get('perf/updates_per_s', 0):.1f} upd/s, latest eval return {ev}")
 EOF
 }

@@ -16,9 +16,11 @@ one of each: `2 * error_buffer >= samples_per_insert * R + B`, or both sides cou
 other forever. `window_fits` checks that.
 
 Pretraining (paper Sec. IV: VAE and dynamics fitted on the bootstrap samples before any search)
-draws `train.pretrain_steps` batches from the bootstrap data alone: `sample_credit` shifts the
-whole window down by that many samples, so the learner may draw them at once and the actors'
-inserts wait until it has (the same in one process and distributed).
+draws `train.pretrain_steps` batches from the bootstrap data: `sample_credit` lowers the sampling
+bound by that many samples, so the learner may draw them at once. The insert bound stays where it
+was, so actors still playing random moves while the learner pretrains may add up to
+(credit + error_buffer) / samples_per_insert more transitions (in one process none are played:
+the credit lets every pretraining batch be drawn at once).
 
 The limiter never blocks: the server asks `can_*`, holds what must wait, and tells the limiter
 which sides are waiting (`note_waiting`) so the time spent blocked is measured on both sides.
@@ -41,8 +43,11 @@ class RateLimiter:
         self.samples_per_insert = float(samples_per_insert)
         self.min_size_to_sample = int(min_size_to_sample)
         self.error_buffer = float(error_buffer)
-        offset = max(self.samples_per_insert, 0.0) * self.min_size_to_sample - max(sample_credit, 0)
-        self.min_diff = offset - self.error_buffer
+        offset = max(self.samples_per_insert, 0.0) * self.min_size_to_sample
+        # the credit widens the sampling side only: lowering the insert bound too would refuse
+        # the inserts that bring the replay to its minimum size, while the learner waits for
+        # that size before it draws anything (a deadlock)
+        self.min_diff = offset - self.error_buffer - max(sample_credit, 0.0)
         self.max_diff = offset + self.error_buffer
         self.inserts = 0  # transitions inserted (restored ones included)
         self.samples = 0  # unrolls served

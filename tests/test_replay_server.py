@@ -22,11 +22,11 @@ import numpy as np
 import pytest
 import zmq
 
-from replay.limiter import RateLimiter
+from replay.limiter import RateLimiter, limiter_for
 from replay.log import SegmentLog
 from replay.server import ReplayClient, ReplayError, ReplayServer, SeqDedupe
 from shared import wire
-from shared.config import apply_overrides, load_config
+from shared.config import apply_overrides, load_config, preset
 from shared.envs import make_spec
 from shared.types import Segment
 
@@ -169,6 +169,34 @@ def test_limiter_ratio_min_size_and_waits():
     assert off.can_insert(10**6) and not off.can_sample(1)
     off.insert(5)
     assert off.can_sample(10**6)
+
+
+@pytest.mark.parametrize("preset_name", ["inverted-pendulum", "hopper-state", "smoke"])
+def test_limiter_of_a_preset_fills_the_bootstrap_then_pays_the_pretraining(preset_name):
+    # Actors insert whole segments with the learner drawing nothing until the replay holds the
+    # bootstrap; the learner then draws every pretraining batch without new inserts; from then
+    # on the ratio holds, and neither side waits on the other forever.
+    cfg = preset(preset_name)
+    t, seg = cfg.train, cfg.actor.segment_length
+    lim = limiter_for(cfg, t.replay_capacity)
+    rng = np.random.default_rng(0)
+    while lim.size < t.bootstrap_samples:  # segments end early where episodes end
+        n = int(rng.integers(1, seg + 1))
+        assert not lim.can_sample(t.batch_size)
+        assert lim.can_insert(n), f"bootstrap inserts refused at {lim.size} transitions"
+        lim.insert(n)
+    for i in range(t.pretrain_steps):
+        assert lim.can_sample(t.batch_size), f"pretraining batch {i} refused"
+        lim.sample(t.batch_size)
+    spi = t.updates_per_env_step * t.batch_size
+    for _ in range(200):  # acting and learning alternate as each side is let through
+        if lim.can_sample(t.batch_size):
+            lim.sample(t.batch_size)
+        else:
+            assert lim.can_insert(seg), "both sides refused: deadlock"
+            lim.insert(seg)
+        assert lim.samples <= (lim.inserts - t.bootstrap_samples) * spi \
+            + t.pretrain_steps * t.batch_size + lim.error_buffer
 
 
 def test_dedupe_bounded_and_snapshot():

@@ -341,7 +341,7 @@ def bench_running_system(cfg, seconds: float = 45.0, actors: int = 2) -> dict[st
     return {"learner_updates_per_s": mean("perf/updates_per_s"),
             "learner_starvation_frac": mean("learner/starvation_frac"),
             "learner_policy_lag": mean("learner/policy_lag"),
-            "system_env_steps_per_s": mean("perf/actor_env_steps_per_s"),
+            "system_env_steps_per_s": mean("perf/env_steps_per_s"),
             "system_actors": actors, "system_window_s": 5.0 * len(rows)}
 
 

@@ -65,29 +65,21 @@ def search_one(model: SearchModel, root_state: torch.Tensor, root_logits: np.nda
             if gumbel and node is root:
                 best_a = _gumbel_root_step(root, considered, gl, schedule[sim], qmin, qmax,
                                            cfg, discount)
-                actions.append(best_a)
-                child = root.children.get(best_a)
-                if child is None:
-                    leaf_parent = root
-                    break
-                path.append(child)
-                node = child
-                if child.depth >= cfg.max_depth:
-                    break
-                continue
-            pv = float(max(node.visits, 1))
-            pb = (math.log((pv + cfg.pb_c_base + 1) / cfg.pb_c_base) + cfg.pb_c_init) * math.sqrt(pv)
-            parent_v = node.value_sum / node.visits if node.visits > 0 else node.net_value
-            lo, hi = min(qmin, parent_v), max(qmax, parent_v)
-            best, best_a = -math.inf, 0
-            for a in range(A):
-                child = node.children.get(a)
-                cv = child.visits if child else 0
-                q = child.q(discount) if child is not None and cv > 0 else parent_v
-                qn = (q - lo) / (hi - lo) if hi > lo else 0.0
-                score = qn + node.child_priors[a] * (pb / (cv + 1))
-                if score > best:
-                    best, best_a = score, a
+            else:
+                pv = float(max(node.visits, 1))
+                pb = (math.log((pv + cfg.pb_c_base + 1) / cfg.pb_c_base) + cfg.pb_c_init) \
+                    * math.sqrt(pv)
+                parent_v = node.value_sum / node.visits if node.visits > 0 else node.net_value
+                lo, hi = min(qmin, parent_v), max(qmax, parent_v)
+                best, best_a = -math.inf, 0
+                for a in range(A):
+                    child = node.children.get(a)
+                    cv = child.visits if child else 0
+                    q = child.q(discount) if child is not None and cv > 0 else parent_v
+                    qn = (q - lo) / (hi - lo) if hi > lo else 0.0
+                    score = qn + node.child_priors[a] * (pb / (cv + 1))
+                    if score > best:
+                        best, best_a = score, a
             actions.append(best_a)
             child = node.children.get(best_a)
             if child is None:

@@ -175,7 +175,8 @@ def test_sigkill_each_role_and_restart_keeps_every_acked_segment_once(tmp_path):
     t_start = time.monotonic()
     run_dir = tmp_path / "run"
     cfg = preset("smoke")
-    cfg = replace(cfg, train=replace(cfg.train, publish_every=10))
+    # a budget it cannot finish first: the learner must still be training when it is stopped
+    cfg = replace(cfg, train=replace(cfg.train, publish_every=10, training_steps=1_000_000))
     spec = make_spec(cfg.env)
     cfg.write(run_dir)
     cj = str(run_dir / "config.json")

@@ -481,7 +481,10 @@ def _num(row: dict[str, str], key: str) -> float:
 def test_two_actors_replay_learner_evaluator_end_to_end(tmp_path):
     run_dir = tmp_path / "run"
     cfg = preset("smoke")
-    cfg = replace(cfg, train=replace(cfg.train, publish_every=10))
+    # A budget the learner cannot finish before the test stops it: what is tested is the stop
+    # on SIGTERM. With smoke's 200 steps a fast learner was done (and exiting, its handlers
+    # reset by the interpreter's shutdown) when the signal came, and died of it.
+    cfg = replace(cfg, train=replace(cfg.train, publish_every=10, training_steps=1_000_000))
     cfg.write(run_dir)
     cj = str(run_dir / "config.json")
     replay_port, learner_port = free_port(), free_port_pair()

@@ -136,6 +136,11 @@ class SearchResult:
     node_reward_sum: np.ndarray  # float64 [T, N] sum of sampled incoming rewards
     node_prior: np.ndarray  # float64 [T, N] prior of the node's incoming edge
     num_nodes: np.ndarray  # int32 [T]
+    # the root's candidate slots, sparse: what a pUCT root could pick, a Gumbel root's considered
+    # actions; the same numbers as `visits` / `q` at those actions (-1 / 0 / NaN in unused slots)
+    root_actions: np.ndarray | None = None  # int64 [T, C] action index of each slot
+    root_visits: np.ndarray | None = None  # float64 [T, C]
+    root_q: np.ndarray | None = None  # float64 [T, C] (NaN where unvisited)
     # gumbel root only (None with pUCT):
     improved_policy: np.ndarray | None = None  # float64 [T, A] softmax(logits + sigma(compl. Q))
     action: np.ndarray | None = None  # int64 [T] the action to play
@@ -513,6 +518,8 @@ class BatchedMCTS:
         np.put_along_axis(full_q, root_cand, cq, 1)
         root_value = value_sum[:, 0] / np.maximum(visits[:, 0], 1)
         return SearchResult(visits=full_v, root_value=root_value, q=full_q,
+                            root_actions=np.asarray(root_cand, dtype=np.int64).copy(),
+                            root_visits=cv, root_q=cq,
                             root_prior=full_root_prior, node_parent=tr.parent,
                             node_action=tr.action_in,
                             node_visits=np.ascontiguousarray(visits[:, :N]),

@@ -99,6 +99,10 @@ class EnvSpec:
         """A: the number of discrete actions (rows of the action table)."""
         return int(self.action_table.shape[0])
 
+    def action_values(self, index) -> np.ndarray:
+        """float32 [..., act_dim]: the actuator values of discrete action index (int or array)."""
+        return self.action_table[np.asarray(index, dtype=np.int64)]
+
     @property
     def stacked_shape(self) -> tuple[int, ...]:
         """Shape of one network input: channels-first (frame_stack*3, H, W) for pixels, (D,) for

@@ -8,7 +8,11 @@ sequence, so a node's Q is an average over the model's uncertainty, not one samp
 Selection is pUCT with MuZero's constants and min-max normalised Q (MuZero Appendix B); the root
 prior gets Dirichlet noise. With `SearchConfig.root = "gumbel"` the root instead follows Gumbel
 MuZero (Danihelka et al., ICLR 2022; mctx `gumbel_muzero_policy`): see `BatchedMCTS` and
-`considered_visits`. Many trees (one per environment of an actor) are searched together:
+`considered_visits`. With a sampled grid (`env.action_mode = "sampled"`, Sampled MuZero, Hubert et
+al. 2021) no node enumerates the joint actions: each expanded node draws K =
+`search.sampled_actions` joint actions from the factorized policy (`sample_candidates`),
+duplicates merged, and pUCT runs over those with the prior beta-hat / beta * pi = beta-hat, each
+candidate's share of the K draws. Many trees (one per environment of an actor) are searched together:
 each simulation descends every tree, then runs the dynamics level by level with one network call
 per depth level across all trees, then backs up every tree.
 
@@ -81,6 +85,43 @@ def _mix_noise(p: np.ndarray, rngs: list[np.random.Generator], cfg: SearchConfig
     return p
 
 
+def sample_candidates(logp: np.ndarray, u: np.ndarray, bins: int) -> tuple[np.ndarray, np.ndarray]:
+    """Sampled MuZero's candidate actions of n nodes from their factorized policies.
+
+    logp [n, act_dim * bins]: per-actuator log-probabilities (the model's output for a sampled
+    grid); u [n, K, act_dim]: uniforms, one per draw and actuator. Draw k of node i takes bin
+    b = #{c : cdf_i,j(c) < u} of actuator j (inverse cdf, float64), and the joint index
+    sum_j b_j bins^(act_dim - 1 - j) (first actuator slowest, as the grid's enumeration).
+    Returns (cand [n, K] int64: the distinct draws ascending, then -1; prior [n, K] float64:
+    each distinct draw's share of the K draws, beta-hat, -inf in the unused slots, so pUCT
+    never picks them). Both search implementations call this one function."""
+    n, K, D = u.shape
+    p = np.exp(np.asarray(logp, dtype=np.float64).reshape(n, D, bins))
+    cdf = np.cumsum(p, -1)[:, :, :-1]  # [n, D, bins - 1]
+    b = (cdf[:, None, :, :] < u[..., None]).sum(-1)  # [n, K, D]
+    radix = bins ** np.arange(D - 1, -1, -1, dtype=np.int64)
+    srt = np.sort(b.astype(np.int64) @ radix, axis=1)  # [n, K]
+    first = np.ones((n, K), dtype=bool)
+    first[:, 1:] = srt[:, 1:] != srt[:, :-1]
+    rank = np.cumsum(first, 1) - 1  # slot of each draw's distinct value
+    rows = np.repeat(np.arange(n), K)
+    cand = np.full((n, K), -1, dtype=np.int64)
+    cand[rows, rank.ravel()] = srt.ravel()
+    counts = np.zeros((n, K))
+    np.add.at(counts, (rows, rank.ravel()), 1.0)
+    return cand, np.where(counts > 0, counts / K, -np.inf)
+
+
+def noise_sampled_root(prior: np.ndarray, cand: np.ndarray, rng: np.random.Generator,
+                       cfg: SearchConfig) -> np.ndarray:
+    """One sampled root's slot priors [K] mixed with Dirichlet noise over its distinct
+    candidates (cand >= 0), in place and returned."""
+    ok = cand >= 0
+    noise = rng.dirichlet(np.full(int(ok.sum()), cfg.dirichlet_alpha))
+    prior[ok] = (1 - cfg.exploration_fraction) * prior[ok] + cfg.exploration_fraction * noise
+    return prior
+
+
 def considered_visits(m: int, n: int) -> tuple[int, ...]:
     """Sequential Halving's schedule at a Gumbel root (mctx `get_sequence_of_considered_visits`):
     entry k is the visit count that simulation k's root child must have among the m considered
@@ -124,10 +165,11 @@ def select_action(visits: np.ndarray, temperature: float, rng: np.random.Generat
 class SearchResult:
     """The outcome of searching T trees. Node arrays keep the whole trees for the pictures."""
 
-    visits: np.ndarray  # float64 [T, A] visit counts of the root's children
+    # dense over the A actions; None for a sampled grid (A too large: see root_actions)
+    visits: np.ndarray | None  # float64 [T, A] visit counts of the root's children
     root_value: np.ndarray  # float64 [T] mean backed-up value at the root
-    q: np.ndarray  # float64 [T, A] mean Q of the root's children (NaN where unvisited)
-    root_prior: np.ndarray  # float64 [T, A] the (noised) prior the search used
+    q: np.ndarray | None  # float64 [T, A] mean Q of the root's children (NaN where unvisited)
+    root_prior: np.ndarray | None  # float64 [T, A] the (noised) prior the search used
     # full trees: node 0 is the root; parent -1 for the root
     node_parent: np.ndarray  # int32 [T, N]
     node_action: np.ndarray  # int32 [T, N] action from parent (-1 root)
@@ -152,6 +194,28 @@ class SearchResult:
         if self.improved_policy is not None:
             return self.improved_policy
         return self.visits / np.maximum(self.visits.sum(-1, keepdims=True), 1)
+
+    def marginal_policy(self, act_dim: int, bins: int) -> np.ndarray:
+        """The policy target of a sampled grid [T, act_dim * bins]: the per-actuator marginals
+        of the root's visit distribution, each actuator's `bins` columns summing to 1 / act_dim
+        (so a row sums to 1 like any policy row; the loss renormalises per actuator)."""
+        return grid_marginals(self.root_actions, self.root_visits, act_dim, bins)
+
+
+def grid_marginals(actions: np.ndarray, visits: np.ndarray, act_dim: int, bins: int
+                   ) -> np.ndarray:
+    """Per-actuator marginals [T, act_dim * bins] of the visit distributions visits [T, C] over
+    the grid actions [T, C] (-1: unused slot, no visits), scaled to sum to 1 per row."""
+    T = actions.shape[0]
+    radix = bins ** np.arange(act_dim - 1, -1, -1, dtype=np.int64)
+    b = (np.maximum(actions, 0)[..., None] // radix) % bins  # [T, C, act_dim]
+    w = np.where(actions >= 0, visits, 0.0)
+    w = w / np.maximum(w.sum(1, keepdims=True), 1e-12) / act_dim
+    out = np.zeros((T, act_dim, bins))
+    ti = np.broadcast_to(np.arange(T)[:, None, None], b.shape)
+    ji = np.broadcast_to(np.arange(act_dim)[None, None, :], b.shape)
+    np.add.at(out, (ti, ji, b), np.broadcast_to(w[..., None], b.shape))
+    return out.reshape(T, act_dim * bins)
 
 
 def top_candidates(p: np.ndarray | torch.Tensor, c: int) -> np.ndarray:
@@ -242,11 +306,17 @@ class BatchedMCTS:
     play, the argmax of g + logits + sigma(q_hat) among the most visited considered actions.
     """
 
-    def __init__(self, cfg: SearchConfig, num_actions: int, discount: float) -> None:
+    def __init__(self, cfg: SearchConfig, num_actions: int, discount: float,
+                 grid: tuple[int, int] | None = None) -> None:
+        """grid = (act_dim, bins): a sampled grid (see the module docstring); the model's
+        policy output is then per-actuator log-probabilities [act_dim * bins]."""
         self.cfg = cfg
         self.A = num_actions
         self.discount = discount
-        self.C = min(num_actions, cfg.simulations + 1)
+        self.grid = grid
+        self.C = cfg.sampled_actions if grid else min(num_actions, cfg.simulations + 1)
+        if grid and cfg.root != "puct":
+            raise ValueError("a sampled grid is searched with a pUCT root (search.root=puct)")
         self.gumbel = cfg.root == "gumbel"
         self.m = min(cfg.gumbel_considered, num_actions) if self.gumbel else 0
         self.schedule = considered_visits(self.m, cfg.simulations) if self.gumbel else ()
@@ -300,6 +370,14 @@ class BatchedMCTS:
             prior_f[M * C:] = _row_take(full_root_prior, rcand).ravel()
             gl = _row_take(gl_full, rcand)  # g + logits of the considered actions [T, m]
             root_slot0 = M * C + trees * m
+        elif self.grid:
+            full_root_prior = None
+            act_dim, bins = self.grid
+            u = np.stack([r.random((C, act_dim)) for r in rngs])
+            tr.cand[base], tr.cand_prior[base] = sample_candidates(root_logits, u, bins)
+            if add_noise and cfg.exploration_fraction > 0:
+                for t in range(T):
+                    noise_sampled_root(tr.cand_prior[base[t]], tr.cand[base[t]], rngs[t], cfg)
         else:
             full_root_prior = _mix_noise(softmax(root_logits), rngs, cfg, add_noise)
             tr.cand[base] = top_candidates(full_root_prior, C)
@@ -377,8 +455,13 @@ class BatchedMCTS:
             new_t = np.nonzero(leaf_parent >= 0)[0]
             if new_t.size:
                 logits = leaf_logits if new_t.size == T else leaf_logits[torch.from_numpy(new_t)]
-                lp = torch.softmax(logits.float().contiguous(), -1)  # = softmax(), in float32
-                lc = top_candidates(lp, C)
+                if self.grid:
+                    u = np.stack([rngs[t].random((C, self.grid[0])) for t in new_t])
+                    lc, lprior = sample_candidates(logits.numpy(), u, self.grid[1])
+                else:
+                    lp = torch.softmax(logits.float().contiguous(), -1)  # = softmax(), float32
+                    lc = top_candidates(lp, C)
+                    lprior = _row_take(lp.numpy(), lc)
                 slot = leaf_slot[new_t]
                 local = tr.num_nodes[new_t]
                 tr.num_nodes[new_t] += 1
@@ -388,7 +471,7 @@ class BatchedMCTS:
                 tr.action_in[new_t, local] = cand_f.take(slot)
                 tr.edge_prior[new_t, local] = prior_f.take(slot)
                 tr.cand[leaf] = lc
-                tr.cand_prior[leaf] = _row_take(lp.numpy(), lc)
+                tr.cand_prior[leaf] = lprior
                 tr.v[leaf] = leaf_value[new_t]
                 path_nodes[depth[new_t], new_t] = leaf
 
@@ -512,10 +595,13 @@ class BatchedMCTS:
         cv = tr.visits[rc].astype(np.float64)
         cq = np.where(cv > 0, (tr.reward_sum[rc] + gamma * tr.value_sum[rc]) / np.maximum(cv, 1),
                       np.nan)
-        full_v = np.zeros((T, A))
-        full_q = np.full((T, A), np.nan)
-        np.put_along_axis(full_v, root_cand, cv, 1)
-        np.put_along_axis(full_q, root_cand, cq, 1)
+        if self.grid:  # no dense arrays over 4^17 actions: the root's slots say it all
+            full_v = full_q = None
+        else:
+            full_v = np.zeros((T, A))
+            full_q = np.full((T, A), np.nan)
+            np.put_along_axis(full_v, root_cand, cv, 1)
+            np.put_along_axis(full_q, root_cand, cq, 1)
         root_value = value_sum[:, 0] / np.maximum(visits[:, 0], 1)
         return SearchResult(visits=full_v, root_value=root_value, q=full_q,
                             root_actions=np.asarray(root_cand, dtype=np.int64).copy(),

@@ -13,7 +13,16 @@ import math
 import numpy as np
 import torch
 
-from actor.mcts import SearchModel, considered_visits, draw_gumbel, draw_noise, root_prior, softmax
+from actor.mcts import (
+    SearchModel,
+    considered_visits,
+    draw_gumbel,
+    draw_noise,
+    noise_sampled_root,
+    root_prior,
+    sample_candidates,
+    softmax,
+)
 from shared.config import SearchConfig
 
 
@@ -29,6 +38,10 @@ class Node:
         self.reward_sum = 0.0  # sampled rewards of the edge into this node
         self.children: dict[int, Node] = {}
         self.child_priors: np.ndarray | None = None
+        # a sampled grid: the node's distinct sampled actions and their priors (beta-hat);
+        # otherwise every action 0..A-1 with child_priors
+        self.cands: list[int] | None = None
+        self.cand_priors: list[float] | None = None
         # a Gumbel root's outputs (None otherwise): pi' [A], the action to play, the considered
         self.improved_policy: np.ndarray | None = None
         self.action: int | None = None
@@ -38,15 +51,33 @@ class Node:
         return (self.reward_sum + gamma * self.value_sum) / max(self.visits, 1)
 
 
+def _sample(node: Node, logits: np.ndarray, rng: np.random.Generator, cfg: SearchConfig,
+            grid: tuple[int, int]) -> None:
+    """A sampled grid's node: K draws from its factorized policy, the distinct ones kept."""
+    cand, prior = sample_candidates(logits[None], rng.random((1, cfg.sampled_actions, grid[0])),
+                                    grid[1])
+    node.cands = [int(a) for a in cand[0] if a >= 0]
+    node.cand_priors = [float(p) for a, p in zip(cand[0], prior[0], strict=True) if a >= 0]
+
+
 def search_one(model: SearchModel, root_state: torch.Tensor, root_logits: np.ndarray,
-               root_value: float, cfg: SearchConfig, discount: float, rng: np.random.Generator, add_noise: bool
-               ) -> tuple[np.ndarray, float, Node]:
+               root_value: float, cfg: SearchConfig, discount: float, rng: np.random.Generator, add_noise: bool,
+               grid: tuple[int, int] | None = None) -> tuple[np.ndarray, float, Node]:
     """Search one tree. root_state [1, S]. Returns (child visits [A], root value, root node);
-    a Gumbel root also leaves its improved policy, action and considered set on the root node."""
+    a Gumbel root also leaves its improved policy, action and considered set on the root node.
+    grid = (act_dim, bins): a sampled grid; the visits returned are then those of the root's
+    candidates, in `root.cands` order."""
     A = root_logits.shape[-1]
     root = Node(1.0, 0, float(root_value))
     gumbel = cfg.root == "gumbel"
-    if gumbel:
+    if grid:
+        _sample(root, root_logits, rng, cfg, grid)
+        if add_noise and cfg.exploration_fraction > 0:
+            pr = np.full(cfg.sampled_actions, -np.inf)
+            cd = np.full(cfg.sampled_actions, -1)
+            pr[:len(root.cands)], cd[:len(root.cands)] = root.cand_priors, root.cands
+            root.cand_priors = noise_sampled_root(pr, cd, rng, cfg)[:len(root.cands)].tolist()
+    elif gumbel:
         root.child_priors = softmax(root_logits)  # no Dirichlet noise
         logits64 = np.asarray(root_logits, dtype=np.float64)
         gl = draw_gumbel(rng, A, add_noise) + logits64  # g + logits
@@ -72,12 +103,16 @@ def search_one(model: SearchModel, root_state: torch.Tensor, root_logits: np.nda
                 parent_v = node.value_sum / node.visits if node.visits > 0 else node.net_value
                 lo, hi = min(qmin, parent_v), max(qmax, parent_v)
                 best, best_a = -math.inf, 0
-                for a in range(A):
+                if grid:
+                    options = list(zip(node.cands, node.cand_priors, strict=True))
+                else:
+                    options = [(a, node.child_priors[a]) for a in range(A)]
+                for a, prior in options:
                     child = node.children.get(a)
                     cv = child.visits if child else 0
                     q = child.q(discount) if child is not None and cv > 0 else parent_v
                     qn = (q - lo) / (hi - lo) if hi > lo else 0.0
-                    score = qn + node.child_priors[a] * (pb / (cv + 1))
+                    score = qn + prior * (pb / (cv + 1))
                     if score > best:
                         best, best_a = score, a
             actions.append(best_a)
@@ -101,9 +136,15 @@ def search_one(model: SearchModel, root_state: torch.Tensor, root_logits: np.nda
         leaf_logits, leaf_value = logits.numpy()[0], float(v.numpy()[0])
 
         if leaf_parent is not None:
-            leaf = Node(float(leaf_parent.child_priors[actions[-1]]), leaf_parent.depth + 1,
-                        leaf_value)
-            leaf.child_priors = softmax(leaf_logits)
+            if grid:
+                edge = leaf_parent.cand_priors[leaf_parent.cands.index(actions[-1])]
+            else:
+                edge = float(leaf_parent.child_priors[actions[-1]])
+            leaf = Node(edge, leaf_parent.depth + 1, leaf_value)
+            if grid:
+                _sample(leaf, leaf_logits, rng, cfg, grid)
+            else:
+                leaf.child_priors = softmax(leaf_logits)
             leaf_parent.children[actions[-1]] = leaf
             path.append(leaf)
 
@@ -120,8 +161,8 @@ def search_one(model: SearchModel, root_state: torch.Tensor, root_logits: np.nda
         root.value_sum += g
         root.visits += 1
 
-    visits = np.array([root.children[a].visits if a in root.children else 0 for a in range(A)],
-                      dtype=np.float64)
+    visits = np.array([root.children[a].visits if a in root.children else 0
+                       for a in (root.cands if grid else range(A))], dtype=np.float64)
     if gumbel:
         _gumbel_final(root, considered, gl, logits64, float(root_value), qmin, qmax, cfg, discount)
     return visits, root.value_sum / max(root.visits, 1), root

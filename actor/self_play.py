@@ -60,7 +60,8 @@ class SelfPlay:
         self.envs = [LucidEnv(cfg.env, spec, seed=seed + i) for i in range(num_envs)]
         self.stackers = [FrameStacker(spec.frame_stack) for _ in range(num_envs)]
         self.rngs = [np.random.default_rng([seed, i]) for i in range(num_envs)]
-        self.mcts = BatchedMCTS(cfg.search, spec.num_actions, cfg.train.discount)
+        self.mcts = BatchedMCTS(cfg.search, spec.num_actions, cfg.train.discount,
+                                grid=search_grid(spec))
         self.weights_version = -1
         self.seq = 0
         self.next_episode_id = 0
@@ -96,23 +97,31 @@ class SelfPlay:
 
     def play_move(self) -> tuple[MoveStats, list[Segment]]:
         """One decision in every environment; returns stats and the segments completed."""
-        A = self.spec.num_actions
+        A, W = self.spec.num_actions, self.spec.policy_width
         t0 = time.perf_counter()
         res = None
         if self.mode == "random":
             actions = [int(r.integers(0, A)) for r in self.rngs]
-            policies = np.full((self.num_envs, A), 1.0 / A, dtype=np.float32)
+            policies = np.full((self.num_envs, W), 1.0 / W, dtype=np.float32)
             root_values = np.full(self.num_envs, np.nan, dtype=np.float32)
         else:
             train = self.mode == "train"
             res, _ = self.search(add_noise=train)
+            temp = self.cfg.search.temperature if train else 0.0
             if self.cfg.search.root == "gumbel":  # the root's own choice, no temperature
                 actions = [int(a) for a in res.action]
+            elif self.spec.sampled:  # the root's candidate slots: no dense visits to read
+                actions = [int(res.root_actions[i, select_action(res.root_visits[i], temp,
+                                                                 self.rngs[i])])
+                           for i in range(self.num_envs)]
             else:
-                temp = self.cfg.search.temperature if train else 0.0
                 actions = [select_action(res.visits[i], temp, self.rngs[i])
                            for i in range(self.num_envs)]
-            policies = res.policy().astype(np.float32)
+            if self.spec.sampled:
+                policies = res.marginal_policy(self.spec.act_dim, self.spec.bins)
+            else:
+                policies = res.policy()
+            policies = policies.astype(np.float32)
             root_values = res.root_value.astype(np.float32)
         t1 = time.perf_counter()
         segments: list[Segment] = []
@@ -148,8 +157,8 @@ class SelfPlay:
         current = rows.frames[n]
         actions = rows.actions + ([-1] if ends else [])
         rewards = rows.rewards + ([0.0] if ends else [])
-        A = self.spec.num_actions
-        pol = rows.policies + ([np.zeros(A, dtype=np.float32)] if ends else [])
+        pol = rows.policies + ([np.zeros(self.spec.policy_width, dtype=np.float32)] if ends
+                               else [])
         rv = rows.root_values + ([float("nan")] if ends else [])
         seg = Segment(
             actor_run_id=self.actor_run_id, seq=self.seq, episode_id=self.episode_ids[i],
@@ -169,6 +178,11 @@ class SelfPlay:
     def close(self) -> None:
         for env in self.envs:
             env.close()
+
+
+def search_grid(spec: EnvSpec) -> tuple[int, int] | None:
+    """BatchedMCTS's `grid` argument: (act_dim, bins) for a sampled grid, else None."""
+    return (spec.act_dim, spec.bins) if spec.sampled else None
 
 
 def evaluate(cfg: RunConfig, spec: EnvSpec, model: torch.nn.Module, episodes: int, seed: int,

@@ -535,6 +535,7 @@ def run(args: argparse.Namespace) -> int:
     if sink is None:
         weights.close()
         return 0
+    sink.num_actions = spec.num_actions
     opts = ActorOptions(actor_id=args.actor_id, window_segments=args.window_segments,
                         window_bytes=int(args.window_mb * 2**20), ack_timeout_s=args.ack_timeout_s,
                         metrics_every_s=args.metrics_every_s, max_env_steps=args.max_env_steps)

@@ -141,11 +141,14 @@ def search_action(loaded: Loaded, stack: np.ndarray, simulations: int | None = N
 
     cfg = loaded.cfg
     scfg = cfg.search if simulations is None else replace(cfg.search, simulations=int(simulations))
-    mcts = BatchedMCTS(scfg, loaded.spec.num_actions, cfg.train.discount)
+    from actor.self_play import search_grid
+
+    mcts = BatchedMCTS(scfg, loaded.spec.num_actions, cfg.train.discount,
+                       grid=search_grid(loaded.spec))
     state, logits, value = loaded.model.initial_inference(torch.as_tensor(stack[None]))
     rng = rng if rng is not None else np.random.default_rng(0)
     res = mcts.run(loaded.model, state, logits.numpy(), value.numpy(), [rng], add_noise=False)
-    return select_action(res.visits[0], 0.0, rng), res
+    return int(res.root_actions[0, select_action(res.root_visits[0], 0.0, rng)]), res
 
 
 def play_episodes(loaded: Loaded, steps: int, policy: str = "search", seed: int = 0,
@@ -245,8 +248,10 @@ def newest_frames(stacks: np.ndarray) -> np.ndarray:
 
 def action_text(spec_or_table: Any, a: int, digits: int = 2, max_values: int = 6) -> str:
     """Actuator values of discrete action a, e.g. `[+0.33 -1.00 +1.00]` (long ones shortened)."""
-    table = getattr(spec_or_table, "action_table", spec_or_table)
-    vals = np.asarray(table[int(a)], np.float64)
+    if hasattr(spec_or_table, "action_values"):  # an EnvSpec (also a sampled grid's)
+        vals = np.asarray(spec_or_table.action_values(int(a)), np.float64)
+    else:
+        vals = np.asarray(spec_or_table[int(a)], np.float64)
     parts = [f"{v:+.{digits}f}" for v in vals[:max_values]]
     if len(vals) > max_values:
         parts.append(f"...({len(vals)})")

@@ -250,7 +250,7 @@ def run_imagine(loaded: Loaded, horizon: int = 10, dyn_samples: int = 3, steps: 
         "env_id": loaded.spec.env_id, "obs_mode": loaded.spec.obs_mode, "policy": policy,
         "episode": e, "t0": t0, "horizon": h, "dyn_samples": dyn_samples,
         "actions": [int(a) for a in actions],
-        "actuator_values": [loaded.spec.action_table[int(a)].tolist() for a in actions],
+        "actuator_values": [loaded.spec.action_values(int(a)).tolist() for a in actions],
         "psnr_peak": 1.0 if pixels else peak,
         "steps": [{"t": t0 + k, "mse": nums["mse"][k], "psnr": nums["psnr"][k],
                    "spread": nums["spread"][k],

@@ -47,7 +47,7 @@ def tree_nodes(res, spec, tree: int = 0) -> list[dict]:
         a = int(res.node_action[tree, i])
         nodes.append({
             "id": i, "parent": int(res.node_parent[tree, i]), "action": a,
-            "actuators": spec.action_table[a].tolist() if a >= 0 else None,
+            "actuators": spec.action_values(a).tolist() if a >= 0 else None,
             "visits": v,
             "mean_value": float(res.node_value_sum[tree, i]) / v if v else None,
             "mean_reward": float(res.node_reward_sum[tree, i]) / v if v and i else None,
@@ -317,7 +317,7 @@ def run_tree(loaded: Loaded, step: int = 0, simulations: int | None = None, top_
                f"Pictures above the red path: decoded mixture-mean latent of each of its nodes."
                + why)
     title = f"Search tree (paper Fig. 3) -- {loaded.describe()}"
-    chosen = int(np.argmax(res.visits[0]))
+    chosen = int(res.root_actions[0, np.argmax(res.root_visits[0])])
     fig = tree_figure(nodes, shown, hidden, drawn_path, best_g, loaded.spec, title, caption, thumbs,
                       real_frame, t, chosen)
     out = explain_dir(loaded.run_dir)

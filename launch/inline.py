@@ -37,8 +37,8 @@ from shared.types import Batch, Segment
 
 def make_replay(cfg: RunConfig, spec: EnvSpec) -> ReplayBuffer:
     return ReplayBuffer(cfg.train.replay_capacity, spec.frame_shape, spec.frame_dtype,
-                        spec.num_actions,
-                        policy_entries=policy_entries_for(cfg, spec.num_actions),
+                        spec.policy_width,
+                        policy_entries=policy_entries_for(cfg, spec.policy_width),
                         frame_stack=spec.frame_stack)
 
 
@@ -174,8 +174,9 @@ def inline_loop(cfg: RunConfig, run_dir: str | Path, *, log: Callable[[str], Non
     (run_dir / "env_spec.json").write_text(json.dumps({
         "env_id": spec.env_id, "obs_mode": spec.obs_mode,
         "frame_shape": list(spec.frame_shape), "frame_stack": spec.frame_stack,
-        "act_dim": spec.act_dim, "num_actions": spec.num_actions,
-        "action_table": spec.action_table.tolist()}, indent=1))
+        "act_dim": spec.act_dim, "num_actions": spec.num_actions, "bins": spec.bins,
+        "action_table": None if spec.action_table is None else spec.action_table.tolist()},
+        indent=1))
     actor_model = build_model(spec, cfg.model, cfg.train.value_scale)
     source = InlineReplaySource(cfg, spec, actor_model)
 

@@ -145,8 +145,17 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
     v_loss = _masked_mean(head_loss(model, values_t, b.value_target), b.value_mask)
     # a target the replay truncated to its largest entries (a Gumbel root's dense improved
     # policy) is renormalised over what it kept; a full visit distribution sums to 1 already
-    target = b.policy_target / b.policy_target.sum(-1, keepdim=True).clamp_min(1e-12)
-    ce = -(target * F.log_softmax(logits_t, -1)).sum(-1)
+    if model.sampled:
+        # per-actuator marginals (shared.envs.EnvSpec.policy_width) against the per-actuator
+        # log-probabilities: sum_a pi(a) log p(a) = sum_i sum_b pi_i(b) log p_i(b) for a
+        # factorized p, so this is the cross-entropy with the joint visit distribution itself
+        Bn, K1, W = logits_t.shape
+        per = b.policy_target.view(Bn, K1, -1, model.bins)
+        target = per / per.sum(-1, keepdim=True).clamp_min(1e-12)
+        ce = -(target * logits_t.view(Bn, K1, -1, model.bins)).sum((-1, -2))
+    else:
+        target = b.policy_target / b.policy_target.sum(-1, keepdim=True).clamp_min(1e-12)
+        ce = -(target * F.log_softmax(logits_t, -1)).sum(-1)
     p_loss = _masked_mean(ce, b.policy_mask)
 
     mean_or_zero = lambda xs: torch.stack(xs).mean() if xs else zero  # noqa: E731

@@ -25,8 +25,11 @@ def policy_entries_for(cfg, num_actions: int) -> int:
     visit distribution has at most `search.simulations` non-zero entries, so those are all of
     it; a Gumbel root's improved policy is dense over every action, so its largest
     max(64, simulations) entries are kept (all of them for up to 64 actions) and the loss
-    renormalises what is kept."""
+    renormalises what is kept. With `env.action_mode=sampled` num_actions is the policy width
+    (EnvSpec.policy_width) and the per-actuator marginals are kept whole."""
     s = cfg.search
+    if cfg.env.action_mode == "sampled":  # per-actuator marginals: every column counts
+        return max(1, int(num_actions))
     keep = s.simulations if s.root == "puct" else max(64, s.simulations)
     return max(1, min(int(keep), int(num_actions)))
 

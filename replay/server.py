@@ -108,7 +108,7 @@ def segment_limits(cfg: RunConfig, spec: EnvSpec) -> tuple[wire.Limits, int]:
     """
     rows = max(cfg.actor.segment_length, cfg.env.max_episode_steps) + 1
     frame_bytes = math.prod(spec.frame_shape) * np.dtype(spec.frame_dtype).itemsize
-    policy_bytes = spec.num_actions * 4
+    policy_bytes = spec.policy_width * 4
     largest = rows * max(frame_bytes, policy_bytes)
     total = rows * (frame_bytes + policy_bytes + 12)
     limits = wire.Limits(max_frames=16, max_header_bytes=64 * 1024,
@@ -258,8 +258,8 @@ class ReplayServer:
         self.rng = np.random.default_rng(seed)
         t = cfg.train
         self.buffer = ReplayBuffer(t.replay_capacity, spec.frame_shape, spec.frame_dtype,
-                                   spec.num_actions,
-                                   policy_entries=policy_entries_for(cfg, spec.num_actions),
+                                   spec.policy_width,
+                                   policy_entries=policy_entries_for(cfg, spec.policy_width),
                                    frame_stack=spec.frame_stack)
         self.priority = np.zeros(self.buffer.capacity, dtype=np.float64)
         self._max_priority = 1.0
@@ -268,7 +268,7 @@ class ReplayServer:
         # whatever it is not sure of goes through the full decode (and its precise errors).
         self._segment_decoder = wire.SegmentDecoder(
             self.limits, config_hash=self.config_hash, expected_obs_shape=spec.frame_shape,
-            expected_num_actions=spec.num_actions)
+            expected_num_actions=spec.num_actions, expected_policy_width=spec.policy_width)
 
         self.limiter = limiter_for(cfg, self.buffer.capacity, samples_per_insert,
                                    min_size_to_sample, error_buffer, sample_credit)
@@ -332,7 +332,8 @@ class ReplayServer:
             try:
                 seg = wire.decode_segment(rec.frames, restore_limits,
                                           expected_obs_shape=self.spec.frame_shape,
-                                          expected_num_actions=self.spec.num_actions)
+                                          expected_num_actions=self.spec.num_actions,
+                                          expected_policy_width=self.spec.policy_width)
                 if seg.num_rows > self.buffer.capacity:
                     raise WireError("bad_segment", "segment longer than the replay capacity")
             except WireError as e:
@@ -519,7 +520,8 @@ class ReplayServer:
     def _on_segment(self, ident: bytes, msg: wire.Message, frames: Sequence[Any]) -> None:
         wire.check_config_hash(self.config_hash, msg.config_hash)
         self.counters["segments_received"] += 1
-        seg = wire.segment_from_message(msg, self.spec.frame_shape, self.spec.num_actions)
+        seg = wire.segment_from_message(msg, self.spec.frame_shape, self.spec.num_actions,
+                                        self.spec.policy_width)
         self._take_segment(ident, seg, frames, sum(memoryview(f).nbytes for f in frames),
                            seg.num_transitions)
 
@@ -862,6 +864,9 @@ class ReplayClient:
                  context: zmq.Context | None = None,
                  security: SecurityConfig | None = None) -> None:
         self.addr, self.role, self.config_hash = addr, role, config_hash
+        # the env's action count where it differs from the policy width (a sampled grid): the
+        # segments sent are checked against it (the actor sets it)
+        self.num_actions: int | None = None
         self.run_id = run_id or secrets.token_hex(8)
         self._ctx = context or zmq.Context.instance()
         s = self.sock = self._ctx.socket(zmq.DEALER)
@@ -989,7 +994,7 @@ class ReplayClient:
     # ------------------------------------------------------------------------------------------
     def send_segment(self, seg: Segment) -> None:
         """Queue one segment for the replay (TimeoutError if the send queue stays full)."""
-        self._send(wire.segment_to_frames(seg, self.config_hash))
+        self._send(wire.segment_to_frames(seg, self.config_hash, self.num_actions))
 
     def recv_acks(self, timeout_ms: int = 0) -> list[tuple[int, bool]]:
         """(seq, duplicate) for every ACK that arrived, waiting up to timeout_ms for the first."""

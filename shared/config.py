@@ -36,13 +36,16 @@ class EnvConfig:
     """Side of the square rendered frame, in pixels."""
     frame_stack: int = 3
     """Frames stacked into one observation (pixels only; state observations use 1)."""
-    action_mode: Literal["grid", "codebook"] = "grid"
+    action_mode: Literal["grid", "codebook", "sampled"] = "grid"
     """`grid`: `bins` values per actuator, joint enumeration (paper Sec. IV); `codebook`: K-means
-    centres read from `codebook_path` (paper Sec. V)."""
+    centres read from `codebook_path` (paper Sec. V); `sampled`: the same grid never enumerated:
+    the search samples `search.sampled_actions` joint actions per node from the factorized policy
+    (Sampled MuZero), so there is no joint-action cap and any MuJoCo id runs."""
     bins: int = 4
     """Values per actuator in `grid` mode, evenly spaced over the actuator's control range."""
     max_joint_actions: int = 4096
-    """Refuse a grid whose joint action count passes this cap (Humanoid with 4 bins is 4^17)."""
+    """Refuse a `grid` whose joint action count passes this cap (Humanoid with 4 bins is 4^17;
+    `sampled` has no cap)."""
     codebook_path: str = ""
     """File of codebook centres (`.npy`, float32 [K, act_dim]) for `codebook` mode; empty: the
     codebook is built when the env spec is made, as K-means over uniformly random actions (what
@@ -135,6 +138,10 @@ class SearchConfig:
     """Gumbel root: c_visit of sigma(q) = (c_visit + max_b N(b)) c_scale q (mctx `maxvisit_init`)."""
     gumbel_c_scale: float = 0.1
     """Gumbel root: c_scale of sigma(q), applied to min-max normalised Q (mctx `value_scale`)."""
+    sampled_actions: int = 16
+    """`env.action_mode = sampled` only: K, the joint actions drawn per expanded node from the
+    factorized policy (Sampled MuZero, Hubert et al. 2021); duplicates merge, and a candidate's
+    prior is its share of the K draws (beta-hat / beta * pi with beta = pi)."""
 
 
 @dataclass(frozen=True)
@@ -590,6 +597,14 @@ def validate(cfg: RunConfig) -> RunConfig:
          f"search.gumbel_considered: {s.gumbel_considered} must be at least 1")
     need(s.gumbel_c_visit >= 0, f"search.gumbel_c_visit: {s.gumbel_c_visit} must be >= 0")
     need(s.gumbel_c_scale >= 0, f"search.gumbel_c_scale: {s.gumbel_c_scale} must be >= 0")
+    need(s.sampled_actions >= 1,
+         f"search.sampled_actions: {s.sampled_actions} must be at least 1")
+    if e.action_mode == "sampled":
+        need(m.policy_head == "factorized",
+             f"env.action_mode=sampled samples joint actions from one softmax per actuator: it "
+             f"needs model.policy_head=factorized (got {m.policy_head!r})")
+        need(s.root == "puct", "env.action_mode=sampled searches with a pUCT root; "
+                               "search.root=gumbel needs an enumerated action set (grid, codebook)")
     need(t.lr > 0, "train.lr must be positive")
     need(t.batch_size >= 1, "train.batch_size must be at least 1")
     need(t.publish_every >= 1, f"train.publish_every: {t.publish_every} must be at least 1")

@@ -10,6 +10,8 @@ Discrete actions (MuZero searches over a finite set):
   index = sum_i b_i * bins**(act_dim - 1 - i), where b_i is actuator i's bin.
 - `codebook` (paper Sec. V): K-means centres of recorded actions, read from a `.npy` file
   (see `shared.codebook`).
+- `sampled`: the `grid` and its index, never enumerated (no action table): the search draws joint
+  actions from the factorized policy, and an index is decoded into actuator values on demand.
 
 Rendering (docs/DESIGN.md Sec. 6): gymnasium's `render_mode="rgb_array"` path gives ~18 frames/s at
 64x64 on llvmpipe; a `mujoco.Renderer` with an offscreen buffer of the frame's own size, no MSAA,
@@ -92,16 +94,47 @@ class EnvSpec:
     act_dim: int  # actuators
     action_low: np.ndarray  # float32 [act_dim], the actuators' control range
     action_high: np.ndarray  # float32 [act_dim]
-    action_table: np.ndarray  # float32 [A, act_dim]; row a is discrete action a
+    action_table: np.ndarray | None  # float32 [A, act_dim]; row a is action a; None: `sampled`
+    bins: int = 0  # values per actuator of a grid (`grid`, `sampled`); 0 for a codebook
 
     @property
     def num_actions(self) -> int:
-        """A: the number of discrete actions (rows of the action table)."""
+        """A: the number of discrete actions (rows of the action table, bins**act_dim when the
+        grid is not enumerated: a Python int, 4^17 for Humanoid)."""
+        if self.action_table is None:
+            return self.bins**self.act_dim
         return int(self.action_table.shape[0])
+
+    @property
+    def sampled(self) -> bool:
+        """True when the action set is a grid that is never enumerated (`action_mode=sampled`)."""
+        return self.action_table is None
+
+    @property
+    def policy_width(self) -> int:
+        """Columns of a policy target: one per action, or for `sampled` one per (actuator, bin):
+        the per-actuator marginals of the search's visit distribution, which is all the
+        factorized policy's cross-entropy reads (learner.losses)."""
+        return self.act_dim * self.bins if self.sampled else self.num_actions
+
+    def action_bins(self, index) -> np.ndarray:
+        """int64 [..., act_dim]: the per-actuator bins of grid action index (first slowest)."""
+        if not self.bins:
+            raise EnvError("a codebook action has no per-actuator bins")
+        idx = np.asarray(index, dtype=np.int64)
+        radix = self.bins ** np.arange(self.act_dim - 1, -1, -1, dtype=np.int64)
+        return (idx[..., None] // radix) % self.bins
 
     def action_values(self, index) -> np.ndarray:
         """float32 [..., act_dim]: the actuator values of discrete action index (int or array)."""
-        return self.action_table[np.asarray(index, dtype=np.int64)]
+        if self.action_table is not None:
+            return self.action_table[np.asarray(index, dtype=np.int64)]
+        b = self.action_bins(index)
+        lo, hi = self.action_low.astype(np.float64), self.action_high.astype(np.float64)
+        # np.linspace's arithmetic (bin * step + low, the last bin exactly high), so an index
+        # gives the values of the enumerated grid's row
+        v = b * ((hi - lo) / (self.bins - 1)) + lo
+        return np.where(b == self.bins - 1, hi, v).astype(np.float32)
 
     @property
     def stacked_shape(self) -> tuple[int, ...]:
@@ -130,8 +163,9 @@ def _check_config(cfg: EnvConfig) -> None:
     without `shared.config.validate`, e.g. in tests)."""
     if cfg.obs_mode not in ("pixels", "state"):
         raise EnvError(f"env.obs_mode: {cfg.obs_mode!r} is not one of 'pixels', 'state'")
-    if cfg.action_mode not in ("grid", "codebook"):
-        raise EnvError(f"env.action_mode: {cfg.action_mode!r} is not one of 'grid', 'codebook'")
+    if cfg.action_mode not in ("grid", "codebook", "sampled"):
+        raise EnvError(f"env.action_mode: {cfg.action_mode!r} is not one of 'grid', 'codebook', "
+                       f"'sampled'")
     if cfg.bins < 2:
         raise EnvError(f"env.bins: {cfg.bins} must be at least 2")
     if cfg.image_size < 8:
@@ -264,12 +298,21 @@ def make_spec(cfg: EnvConfig) -> EnvSpec:
                 f"{cfg.bins}^{act_dim} = {joint} joint actions exceed "
                 f"env.max_joint_actions={cfg.max_joint_actions}; use fewer env.bins or "
                 f"env.action_mode=codebook (build one with `lucidzero codebook`)")
-        table = grid_action_table(low, high, cfg.bins)
+        table: np.ndarray | None = grid_action_table(low, high, cfg.bins)
+    elif cfg.action_mode == "sampled":
+        if cfg.bins**act_dim >= 2**31:  # segments and the replay hold int32 action indices
+            most = max(b for b in range(2, cfg.bins + 1) if b**act_dim < 2**31) \
+                if 2**act_dim < 2**31 else 0
+            raise EnvError(f"{cfg.bins}^{act_dim} = {cfg.bins**act_dim} joint actions do not fit "
+                           f"the 32-bit action index; env.bins at most {most} for {cfg.env_id} "
+                           f"with env.action_mode=sampled")
+        table = None
     else:
         table = _load_codebook(cfg, low, high)
 
     for array in (low, high, table):
-        array.flags.writeable = False  # the spec is shared; nobody may edit the action set
+        if array is not None:
+            array.flags.writeable = False  # the spec is shared; nobody may edit the action set
     if cfg.obs_mode == "pixels":
         frame_shape: tuple[int, ...] = (cfg.image_size, cfg.image_size, 3)
         frame_dtype: type = np.uint8
@@ -278,7 +321,8 @@ def make_spec(cfg: EnvConfig) -> EnvSpec:
         frame_shape, frame_dtype, frame_stack = state_shape, np.float32, 1
     return EnvSpec(env_id=cfg.env_id, obs_mode=cfg.obs_mode, frame_shape=frame_shape,
                    frame_dtype=frame_dtype, frame_stack=frame_stack, act_dim=act_dim,
-                   action_low=low, action_high=high, action_table=table)
+                   action_low=low, action_high=high, action_table=table,
+                   bins=0 if cfg.action_mode == "codebook" else cfg.bins)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -469,7 +513,7 @@ class LucidEnv:
         a = int(action_index)
         if not 0 <= a < self.spec.num_actions:
             raise EnvError(f"action index {a} is outside 0..{self.spec.num_actions - 1}")
-        ctrl = self.spec.action_table[a]
+        ctrl = self.spec.action_values(a)
         total = 0.0
         terminated = False
         obs = None

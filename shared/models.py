@@ -39,19 +39,26 @@ class ModelShapes:
     obs_mode: str  # "pixels" or "state"
     stacked_shape: tuple[int, ...]  # (C, H, W) channels-first frame stack, or (D,)
     frame_channels: int  # channels of one frame (3) or D for state
-    action_table: torch.Tensor  # float32 [A, act_dim], actuator values of each discrete action
+    action_table: torch.Tensor | None  # float32 [A, act_dim] actuator values of each discrete
+    # action; None for a grid that is never enumerated (env.action_mode=sampled)
     action_low: torch.Tensor  # float32 [act_dim]
     action_high: torch.Tensor  # float32 [act_dim]
     action_bins: torch.Tensor | None = None  # int64 [A, act_dim] bin of each actuator (grids)
     bins: int = 0  # values per actuator of a full grid, 0 if the action set is no grid
 
     @property
+    def sampled(self) -> bool:
+        return self.action_table is None
+
+    @property
     def num_actions(self) -> int:
+        if self.action_table is None:
+            return self.bins**self.act_dim
         return int(self.action_table.shape[0])
 
     @property
     def act_dim(self) -> int:
-        return int(self.action_table.shape[1])
+        return int(self.action_low.shape[0])
 
 
 def value_width(cfg: ModelConfig) -> int:
@@ -323,10 +330,16 @@ class LucidModel(nn.Module):
         if self.twohot:  # not persistent: the state dict holds learned tensors only
             self.register_buffer("value_support", centres(cfg.support_bins, cfg.support_limit),
                                  persistent=False)
-        self.register_buffer("action_table", shapes.action_table.float().clone())
-        mid = (shapes.action_high + shapes.action_low) / 2
-        half = ((shapes.action_high - shapes.action_low) / 2).clamp_min(1e-6)
-        self.register_buffer("action_norm", ((shapes.action_table - mid) / half).float())
+        self.sampled = shapes.sampled
+        self._num_actions = shapes.num_actions
+        if self.sampled:  # an index's bins are its base-`bins` digits (first actuator slowest)
+            self.register_buffer("action_radix", shapes.bins ** torch.arange(
+                shapes.act_dim - 1, -1, -1, dtype=torch.long), persistent=False)
+        else:
+            self.register_buffer("action_table", shapes.action_table.float().clone())
+            mid = (shapes.action_high + shapes.action_low) / 2
+            half = ((shapes.action_high - shapes.action_low) / 2).clamp_min(1e-6)
+            self.register_buffer("action_norm", ((shapes.action_table - mid) / half).float())
         L = cfg.latent_dim
         self.latent_dim = L
         if cfg.kind == "lucid":
@@ -345,7 +358,14 @@ class LucidModel(nn.Module):
             raise ValueError(f"model.kind: {cfg.kind!r} is not one of 'lucid', 'muzero'")
         # f: one residual trunk with a policy and a value output (one call per search leaf)
         self.factorized = cfg.policy_head == "factorized"
-        if self.factorized:
+        if self.sampled:
+            # the search draws joint actions from the per-actuator softmaxes themselves:
+            # predict() returns their log-probabilities, [B, act_dim * bins], no joint table
+            if not self.factorized:
+                raise ValueError("env.action_mode='sampled' needs model.policy_head='factorized'")
+            self.bins = shapes.bins
+            n_policy = shapes.act_dim * shapes.bins
+        elif self.factorized:
             if shapes.action_bins is None:
                 raise ValueError("model.policy_head='factorized' needs a grid action set "
                                  "(env.action_mode='grid'); use policy_head='joint'")
@@ -366,7 +386,15 @@ class LucidModel(nn.Module):
 
     @property
     def num_actions(self) -> int:
-        return int(self.action_table.shape[0])
+        return self._num_actions
+
+    def action_inputs(self, action: torch.Tensor) -> torch.Tensor:
+        """The dynamics' action input: actuator values normalised to [-1, 1], [B, act_dim]."""
+        if self.sampled:
+            b = torch.div(action.unsqueeze(-1), self.action_radix, rounding_mode="floor") \
+                % self.bins
+            return b.float() * (2.0 / (self.bins - 1)) - 1.0
+        return self.action_norm[action]
 
     # --- pieces used by training and the pictures ---------------------------------------------
 
@@ -401,7 +429,10 @@ class LucidModel(nn.Module):
         two-hot logits [B, support_bins]; see real_units)."""
         out = self.prediction(self.features(state))
         logits, value = out[:, :-self.value_width], out[:, self.value_cols]
-        if self.factorized:
+        if self.sampled:
+            B = logits.shape[0]
+            logits = F.log_softmax(logits.view(B, -1, self.bins), -1).reshape(B, -1)
+        elif self.factorized:
             # log p(a) = sum_i log p_i(a_i): already normalised over the joint actions.
             # The grid enumerates actions in product order (first actuator slowest), so the
             # joint table is an outer sum, built one actuator at a time.
@@ -418,7 +449,7 @@ class LucidModel(nn.Module):
         """g: (next state, the reward head's raw output as in predict(), mixture or None).
         noise [B, 1+L] samples the next latent; None takes the mixture mean (deterministic, used
         by some pictures)."""
-        a = self.action_norm[action]
+        a = self.action_inputs(action)
         if self.kind == "lucid":
             z, h, c = self.split_state(state)
             mix, reward, h, c = self.dynamics.step(z, a, h, c)
@@ -458,7 +489,11 @@ class LucidModel(nn.Module):
         fp = self._fast_params()
         # torch.split_with_sizes and chunk: Tensor.split is a Python wrapper that costs more
         z, h, c = torch.split_with_sizes(state, fp.sizes, 1)
-        x = torch.cat([z, self._action_embedding().index_select(0, action)], 1)
+        if self.sampled:  # no table of every action's embedding: embed the ones searched
+            emb = F.relu(F.linear(self.action_inputs(action), fp.emb_weight, fp.emb_bias))
+        else:
+            emb = self._action_embedding().index_select(0, action)
+        x = torch.cat([z, emb], 1)
         h, c = torch.lstm_cell(x, (h, c), fp.w_ih, fp.w_hh, fp.b_ih, fp.b_hh)
         out = F.linear(h, fp.w_out, fp.b_out)
         u, eps = torch.split_with_sizes(noise, fp.noise_sizes, 1)
@@ -513,7 +548,10 @@ class LucidModel(nn.Module):
             x = x + F.linear(F.relu(F.linear(F.layer_norm(x, *ln), *fc1)), *fc2)
         out = F.linear(F.relu(F.layer_norm(x, *norm)), *head)
         logits, value = out[:, :-self.value_width], out[:, self.value_cols]
-        if self.factorized:
+        if self.sampled:
+            B = logits.shape[0]
+            logits = F.log_softmax(logits.view(B, -1, self.bins), -1).view(B, -1)
+        elif self.factorized:
             B = logits.shape[0]
             # [B, act_dim, 1, bins]: per[i] broadcasts against the table so far as a new last axis
             per = F.log_softmax(logits.view(B, -1, self.bins), -1).unsqueeze(2).unbind(1)
@@ -578,13 +616,17 @@ def grid_bins(table) -> tuple[torch.Tensor | None, int]:
 
 def shapes_from_spec(spec) -> ModelShapes:  # spec: shared.envs.EnvSpec (kept untyped: no import cycle)
     """ModelShapes read from an EnvSpec."""
-    action_bins, bins = grid_bins(spec.action_table)
+    if spec.action_table is None:  # a sampled grid: no table to read the bins from
+        action_bins, bins = None, int(spec.bins)
+    else:
+        action_bins, bins = grid_bins(spec.action_table)
     return ModelShapes(
         action_bins=action_bins, bins=bins,
         obs_mode=spec.obs_mode,
         stacked_shape=tuple(spec.stacked_shape),
         frame_channels=3 if spec.obs_mode == "pixels" else int(spec.frame_shape[0]),
-        action_table=torch.tensor(spec.action_table, dtype=torch.float32),
+        action_table=None if spec.action_table is None else
+        torch.tensor(spec.action_table, dtype=torch.float32),
         action_low=torch.tensor(spec.action_low, dtype=torch.float32),
         action_high=torch.tensor(spec.action_high, dtype=torch.float32),
     )

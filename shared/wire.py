@@ -513,9 +513,14 @@ def _seg_fail(msg: str) -> WireError:
 
 
 def validate_segment(seg: Segment, expected_obs_shape: Sequence[int] | None = None,
-                     expected_num_actions: int | None = None) -> None:
+                     expected_num_actions: int | None = None,
+                     expected_policy_width: int | None = None) -> None:
     """Check the cross-field invariants of a Segment (see `shared.types.Segment`); WireError if
-    broken: codes "bad_dtype" / "bad_shape" for array types, "bad_segment" for values."""
+    broken: codes "bad_dtype" / "bad_shape" for array types, "bad_segment" for values.
+
+    Actions must lie in [0, expected_num_actions) (default: the policy width). Policy rows have
+    `expected_policy_width` columns (default: expected_num_actions): one per action, or for a
+    sampled grid the per-actuator marginals (shared.envs.EnvSpec.policy_width)."""
     if not isinstance(seg.actor_run_id, str) or not seg.actor_run_id:
         raise _seg_fail("segment has no actor run id")
     for name in ("seq", "episode_id", "start_step"):
@@ -555,15 +560,17 @@ def validate_segment(seg: Segment, expected_obs_shape: Sequence[int] | None = No
         if arr.ndim != ndim or arr.shape[0] != rows:
             raise WireError("bad_shape", f"segment {name} has shape {list(arr.shape)}; "
                                          f"expected {ndim} dims with {rows} rows like obs")
-    num_actions = policies.shape[1]
-    if num_actions < 1:
+    width = policies.shape[1]
+    if width < 1:
         raise WireError("bad_shape", "segment policies have no actions")
     if expected_obs_shape is not None and tuple(obs.shape[1:]) != tuple(expected_obs_shape):
         raise WireError("bad_shape", f"segment obs rows are {list(obs.shape[1:])}, this run's "
                                      f"env gives {list(expected_obs_shape)}")
-    if expected_num_actions is not None and num_actions != expected_num_actions:
-        raise WireError("bad_shape", f"segment has {num_actions} actions, this run's env has "
-                                     f"{expected_num_actions}")
+    want_width = expected_num_actions if expected_policy_width is None else expected_policy_width
+    if want_width is not None and width != want_width:
+        raise WireError("bad_shape", f"segment has {width} policy columns, this run's env has "
+                                     f"{want_width}")
+    num_actions = width if expected_num_actions is None else expected_num_actions
     # Row sums in float64 are finite exactly when every float32 entry is (R x FLT_MAX cannot
     # overflow a double), so one pass over the policies serves the finiteness and sum checks.
     sums = policies.sum(axis=1, dtype=np.float64)
@@ -591,9 +598,12 @@ def validate_segment(seg: Segment, expected_obs_shape: Sequence[int] | None = No
                         f"[{sums.min():.4f}, {sums.max():.4f}]")
 
 
-def segment_to_frames(seg: Segment, config_hash: str) -> list[bytes | memoryview]:
-    """Validate a Segment and encode it as a SEGMENT message (zero copy of its arrays)."""
-    validate_segment(seg)
+def segment_to_frames(seg: Segment, config_hash: str, num_actions: int | None = None
+                      ) -> list[bytes | memoryview]:
+    """Validate a Segment and encode it as a SEGMENT message (zero copy of its arrays);
+    num_actions: the action count when it is not the policy width (a sampled grid)."""
+    validate_segment(seg, expected_num_actions=num_actions,
+                     expected_policy_width=None if num_actions is None else seg.policies.shape[1])
     return encode(Kind.SEGMENT, run_id=seg.actor_run_id, seq=seg.seq, config_hash=config_hash,
                   weights_version=seg.weights_version,
                   meta={"episode_id": seg.episode_id, "start_step": seg.start_step,
@@ -603,7 +613,8 @@ def segment_to_frames(seg: Segment, config_hash: str) -> list[bytes | memoryview
 
 
 def segment_from_message(msg: Message, expected_obs_shape: Sequence[int] | None = None,
-                         expected_num_actions: int | None = None) -> Segment:
+                         expected_num_actions: int | None = None,
+                         expected_policy_width: int | None = None) -> Segment:
     """The Segment in a SEGMENT message, its invariants checked; WireError if broken.
 
     Decode the frames with `allow_nan=SEGMENT_ALLOW_NAN` (or use `decode_segment`). The arrays are
@@ -620,18 +631,20 @@ def segment_from_message(msg: Message, expected_obs_shape: Sequence[int] | None 
                   obs=a["obs"], actions=a["actions"], rewards=a["rewards"],
                   policies=a["policies"], root_values=a["root_values"],
                   ends_episode=m["ends_episode"], terminated=m["terminated"])
-    validate_segment(seg, expected_obs_shape, expected_num_actions)
+    validate_segment(seg, expected_obs_shape, expected_num_actions, expected_policy_width)
     return seg
 
 
 def decode_segment(frames: Sequence[Any], limits: Limits = DEFAULT_LIMITS, *,
                    config_hash: str | None = None,
                    expected_obs_shape: Sequence[int] | None = None,
-                   expected_num_actions: int | None = None) -> Segment:
+                   expected_num_actions: int | None = None,
+                   expected_policy_width: int | None = None) -> Segment:
     """decode(expect={SEGMENT}, allow_nan=SEGMENT_ALLOW_NAN) then segment_from_message."""
     msg = decode(frames, limits, {Kind.SEGMENT}, allow_nan=SEGMENT_ALLOW_NAN,
                  config_hash=config_hash)
-    return segment_from_message(msg, expected_obs_shape, expected_num_actions)
+    return segment_from_message(msg, expected_obs_shape, expected_num_actions,
+                                expected_policy_width)
 
 
 _SEGMENT_META_KEYS = frozenset(META_SCHEMA[Kind.SEGMENT])
@@ -651,7 +664,7 @@ class _SegmentLayout:
     array_bytes: int
     order: tuple[int, ...]  # frame position (0-based, header excluded) of each _SEGMENT_ORDER
     rows: int
-    num_actions: int
+    num_actions: int  # the policy width (columns of the policies array)
     float_obs: bool
 
 
@@ -695,11 +708,14 @@ class SegmentDecoder:
 
     def __init__(self, limits: Limits = DEFAULT_LIMITS, *, config_hash: str | None = None,
                  expected_obs_shape: Sequence[int] | None = None,
-                 expected_num_actions: int | None = None, max_layouts: int = 256) -> None:
+                 expected_num_actions: int | None = None,
+                 expected_policy_width: int | None = None, max_layouts: int = 256) -> None:
         self.limits = limits
         self.config_hash = config_hash
         self.expected_obs_shape = None if expected_obs_shape is None else tuple(expected_obs_shape)
         self.expected_num_actions = expected_num_actions
+        self.expected_policy_width = expected_num_actions if expected_policy_width is None \
+            else expected_policy_width
         self.max_layouts = max_layouts
         self._layouts: dict[bytes, _SegmentLayout] = {}
         n = limits.max_header_bytes
@@ -800,7 +816,8 @@ class SegmentDecoder:
         lay = p.layout
         obs, actions, rewards, policies, root = (self._array(p, j) for j in lay.order)
         # The checks of `decode` and `validate_segment`, each equivalent to the original.
-        R, A = lay.rows, lay.num_actions
+        R = lay.rows
+        A = lay.num_actions if self.expected_num_actions is None else self.expected_num_actions
         last = int(actions[R - 1])
         if last < -1 or last >= A or (last == -1) != p.ends_episode:
             return None
@@ -839,15 +856,16 @@ class SegmentDecoder:
         (row-wise, so joining changes none), or None if any might fail (then per item)."""
         lay0 = items[0].layout
         oi, ai, ri, pi, vi = lay0.order
-        A = lay0.num_actions
-        if any(p.layout.order != lay0.order or p.layout.num_actions != A for p in items):
+        W = lay0.num_actions
+        if any(p.layout.order != lay0.order or p.layout.num_actions != W for p in items):
             return None
+        A = W if self.expected_num_actions is None else self.expected_num_actions
         # Joined copies (bytes, so read-only); each item's arrays are slices of them.
         actions = np.frombuffer(b"".join([p.views[ai] for p in items]), dtype=_I32)
         rewards = np.frombuffer(b"".join([p.views[ri] for p in items]), dtype=_F32)
         root = np.frombuffer(b"".join([p.views[vi] for p in items]), dtype=_F32)
         policies = np.frombuffer(b"".join([p.views[pi] for p in items]),
-                                 dtype=_F32).reshape(-1, A)
+                                 dtype=_F32).reshape(-1, W)
         starts, finals, off = [], [], 0
         for p in items:
             starts.append(off)
@@ -912,7 +930,7 @@ class SegmentDecoder:
             return None
         if self.expected_obs_shape is not None and obs_shape[1:] != self.expected_obs_shape:
             return None
-        if self.expected_num_actions is not None and num_actions != self.expected_num_actions:
+        if self.expected_policy_width is not None and num_actions != self.expected_policy_width:
             return None
         counts = tuple(math.prod(shape) for _, _, shape in specs)
         nbytes = [c * dt.itemsize for c, (_, dt, _) in zip(counts, specs, strict=True)]

@@ -1,0 +1,322 @@
+"""Sampled search over a grid that is never enumerated (env.action_mode=sampled, Sampled MuZero):
+the candidate draws, the batched search against its one-tree twin, hand-made models whose best
+action is known (one of them continuous), the marginal policy target and its loss, the env and
+the wire with 3^17 Humanoid actions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from actor.mcts import BatchedMCTS, grid_marginals, sample_candidates
+from actor.mcts_reference import search_one
+from shared.config import ConfigError, EnvConfig, SearchConfig, load_config
+from shared.envs import EnvError, make_spec
+
+GAMMA = 0.97
+
+
+def _digits(action: torch.Tensor, act_dim: int, bins: int) -> torch.Tensor:
+    radix = bins ** torch.arange(act_dim - 1, -1, -1)
+    return torch.div(action.unsqueeze(-1), radix, rounding_mode="floor") % bins
+
+
+class GridToy:
+    """A random float64 network over a grid of act_dim x bins: stochastic, action-dependent
+    dynamics read the action's bins, the policy is one log-softmax per actuator (what a sampled
+    grid's model returns), values vary. Trees of uneven depth."""
+
+    def __init__(self, act_dim: int, bins: int, S: int = 4, noise_dim: int = 3, seed: int = 0):
+        g = torch.Generator().manual_seed(seed)
+        r = lambda *s: torch.randn(*s, generator=g, dtype=torch.float64)  # noqa: E731
+        self.act_dim, self.bins, self.noise_dim = act_dim, bins, noise_dim
+        self.W, self.U, self.N = r(S, S) * 0.8, r(act_dim, S), r(noise_dim, S) * 0.5
+        self.wr, self.P, self.wv = r(S), r(S, act_dim * bins) * 2, r(S)
+
+    def dynamics_inference(self, state, action, noise):
+        a = _digits(action, self.act_dim, self.bins).to(torch.float64) / (self.bins - 1)
+        nxt = torch.tanh(state @ self.W + a @ self.U + noise.to(torch.float64) @ self.N)
+        return nxt, torch.sin(nxt @ self.wr)
+
+    def prediction_inference(self, state):
+        B = state.shape[0]
+        logits = (state @ self.P).view(B, self.act_dim, self.bins)
+        return torch.log_softmax(logits, -1).view(B, -1), torch.tanh(state @ self.wv)
+
+
+class ContinuousTarget:
+    """One-step task on a grid over [-1, 1]: action values v (bins per actuator) pay
+    -|v - target|^2 at the root, nothing after; the best grid action is the bin nearest the
+    continuous target on each actuator. The policy is what `logp` holds (set by the test)."""
+
+    noise_dim = 1
+
+    def __init__(self, target, bins: int) -> None:
+        self.target = torch.as_tensor(target, dtype=torch.float64)
+        self.act_dim, self.bins = len(target), bins
+        self.logp = torch.full((self.act_dim * bins,), -float(np.log(bins)), dtype=torch.float64)
+
+    def values(self, action: torch.Tensor) -> torch.Tensor:
+        return _digits(action, self.act_dim, self.bins).to(torch.float64) * (
+            2.0 / (self.bins - 1)) - 1.0
+
+    def dynamics_inference(self, state, action, noise):
+        at_root = state[:, 0] == 0
+        pay = -((self.values(action) - self.target) ** 2).sum(-1)
+        return state + 1, torch.where(at_root, pay, torch.zeros_like(pay))
+
+    def prediction_inference(self, state):
+        B = state.shape[0]
+        return self.logp.expand(B, -1).clone(), torch.zeros(B, dtype=torch.float64)
+
+
+def _scfg(simulations: int, k: int, **kw) -> SearchConfig:
+    return SearchConfig(simulations=simulations, sampled_actions=k, **kw)
+
+
+# ----------------------------------------------------------------------------------------------
+# The candidate draws
+# ----------------------------------------------------------------------------------------------
+
+
+def test_sample_candidates_merges_duplicates_and_priors_are_draw_shares():
+    bins, D, K = 3, 2, 12
+    logp = np.log(np.array([[0.7, 0.2, 0.1, 0.1, 0.1, 0.8]]))
+    u = np.random.default_rng(0).random((1, K, D))
+    cand, prior = sample_candidates(logp, u, bins)
+    # the draws by hand: inverse cdf per actuator, joint = b0 * 3 + b1
+    cdf = np.cumsum(np.exp(logp).reshape(D, bins), -1)
+    draws = [int(sum(int((cdf[j, :-1] < u[0, k, j]).sum()) * bins ** (D - 1 - j)
+                     for j in range(D))) for k in range(K)]
+    values, counts = np.unique(draws, return_counts=True)
+    n = len(values)
+    np.testing.assert_array_equal(cand[0, :n], values)
+    assert (cand[0, n:] == -1).all() and np.isneginf(prior[0, n:]).all()
+    np.testing.assert_allclose(prior[0, :n], counts / K)
+    assert prior[0, :n].sum() == pytest.approx(1.0)
+
+
+def test_sample_candidates_follow_the_factorized_policy():
+    bins, D, K = 4, 3, 40_000
+    p = np.random.default_rng(1).dirichlet(np.ones(bins), size=D)  # [D, bins]
+    u = np.random.default_rng(2).random((1, K, D))
+    cand, prior = sample_candidates(np.log(p).reshape(1, -1), u, bins)
+    ok = cand[0] >= 0
+    # the joint frequency of every action is the product of its actuators' probabilities
+    b = (cand[0, ok, None] // bins ** np.arange(D - 1, -1, -1)) % bins
+    want = np.prod(p[np.arange(D), b], axis=1)
+    np.testing.assert_allclose(prior[0, ok], want, atol=0.006)
+
+
+def test_grid_marginals_are_the_visit_distributions_per_actuator():
+    bins, D = 3, 2
+    actions = np.array([[0, 4, 8, -1]])  # (0,0), (1,1), (2,2), unused
+    visits = np.array([[1.0, 2.0, 5.0, 0.0]])
+    m = grid_marginals(actions, visits, D, bins).reshape(D, bins)
+    np.testing.assert_allclose(m * D, [[1 / 8, 2 / 8, 5 / 8]] * 2)
+
+
+# ----------------------------------------------------------------------------------------------
+# Batched == reference
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("add_noise", [False, True])
+@pytest.mark.parametrize("max_depth,k,simulations", [(50, 8, 40), (3, 4, 25), (50, 16, 10)])
+def test_sampled_batched_equals_reference(add_noise, max_depth, k, simulations):
+    D, bins, T = 3, 5, 3
+    model = GridToy(D, bins, seed=k)
+    cfg = _scfg(simulations, k, max_depth=max_depth)
+    g = torch.Generator().manual_seed(7)
+    root_state = torch.randn(T, 4, generator=g, dtype=torch.float64)
+    root_logits, root_value = (t.numpy() for t in model.prediction_inference(root_state))
+    seeds = [3, 4, 5]
+    res = BatchedMCTS(cfg, bins**D, GAMMA, grid=(D, bins)).run(
+        model, root_state, root_logits, root_value,
+        [np.random.default_rng(s) for s in seeds], add_noise)
+    assert res.visits is None and res.q is None  # nothing dense over the joint actions
+    for t, s in enumerate(seeds):
+        visits, value, root = search_one(model, root_state[t:t + 1], root_logits[t],
+                                         float(root_value[t]), cfg, GAMMA,
+                                         np.random.default_rng(s), add_noise, grid=(D, bins))
+        n = len(root.cands)
+        np.testing.assert_array_equal(res.root_actions[t, :n], root.cands)
+        assert (res.root_actions[t, n:] == -1).all()
+        np.testing.assert_array_equal(res.root_visits[t, :n], visits)
+        np.testing.assert_allclose(res.root_value[t], value, rtol=0, atol=1e-12)
+        for i, a in enumerate(root.cands):
+            if a in root.children and root.children[a].visits:
+                np.testing.assert_allclose(res.root_q[t, i], root.children[a].q(GAMMA),
+                                           rtol=0, atol=1e-12)
+        assert int(res.num_nodes[t]) == _count(root)
+        assert res.root_visits[t].sum() == simulations
+
+
+def _count(node) -> int:
+    return 1 + sum(_count(c) for c in node.children.values())
+
+
+# ----------------------------------------------------------------------------------------------
+# Known best actions
+# ----------------------------------------------------------------------------------------------
+
+
+def test_sampled_search_picks_the_best_of_its_candidates():
+    """With a uniform policy over 11^2 actions and K = 24 draws the root sees a subset; the
+    most visited is the best action of that subset (one step, deterministic payoffs)."""
+    bins = 11
+    model = ContinuousTarget([0.33, -0.71], bins)
+    T = 4
+    root = torch.zeros(T, 1, dtype=torch.float64)
+    logits = model.prediction_inference(root)[0].numpy()
+    res = BatchedMCTS(_scfg(200, 24), bins**2, GAMMA, grid=(2, bins)).run(
+        model, root, logits, np.zeros(T), [np.random.default_rng(s) for s in range(T)], False)
+    for t in range(T):
+        ok = res.root_actions[t] >= 0
+        acts = torch.as_tensor(res.root_actions[t, ok])
+        pay = model.dynamics_inference(torch.zeros(len(acts), 1), acts, None)[1].numpy()
+        best = int(res.root_actions[t, ok][np.argmax(pay)])
+        assert int(res.root_actions[t, np.argmax(res.root_visits[t])]) == best
+
+
+def test_sampled_search_and_marginal_targets_find_a_continuous_optimum():
+    """Policy iteration as training does it: search with the current factorized policy, move
+    the policy towards the search's marginal target, repeat. The policy's per-actuator argmax
+    ends on the grid bins nearest the continuous optimum (0.33, -0.71, 0.05) -> (0.4, -0.8, 0)."""
+    bins = 11
+    model = ContinuousTarget([0.33, -0.71, 0.05], bins)
+    T, D = 4, 3
+    mcts = BatchedMCTS(_scfg(32, 16), bins**D, GAMMA, grid=(D, bins))
+    rngs = [np.random.default_rng(s) for s in range(T)]
+    root = torch.zeros(T, 1, dtype=torch.float64)
+    for _ in range(25):
+        logits = model.prediction_inference(root)[0].numpy()
+        res = mcts.run(model, root, logits, np.zeros(T), rngs, add_noise=True)
+        target = res.marginal_policy(D, bins).mean(0).reshape(D, bins) * D
+        p = 0.5 * np.exp(model.logp.numpy().reshape(D, bins)) + 0.5 * target
+        model.logp = torch.as_tensor(np.log(np.maximum(p, 1e-9)).ravel())
+    best = np.exp(model.logp.numpy().reshape(D, bins)).argmax(1)
+    grid = np.linspace(-1, 1, bins)
+    np.testing.assert_allclose(grid[best], [0.4, -0.8, 0.0], atol=1e-9)
+
+
+# ----------------------------------------------------------------------------------------------
+# Model, loss, env, wire
+# ----------------------------------------------------------------------------------------------
+
+
+def test_marginal_policy_loss_equals_the_joint_cross_entropy():
+    """sum_a pi(a) log p(a) = sum_i sum_b pi_i(b) log p_i(b) for a factorized p: the sampled
+    grid's marginal target gives the enumerated factorized head's policy loss."""
+    from learner.losses import TorchBatch, compute_losses
+    from shared.models import build_model
+
+    grid_cfg = load_config("hopper-state", None, [])
+    samp_cfg = load_config("hopper-state", None, ["env.action_mode=sampled"])
+    gspec, sspec = make_spec(grid_cfg.env), make_spec(samp_cfg.env)
+    torch.manual_seed(0)
+    gm = build_model(gspec, grid_cfg.model, 1.0)
+    sm = build_model(sspec, samp_cfg.model, 1.0)
+    missing, unexpected = sm.load_state_dict(gm.state_dict(), strict=False)
+    assert not missing and set(unexpected) == {"action_table", "action_norm", "joint_order"}
+    B, K, A = 6, grid_cfg.train.unroll_steps, gspec.num_actions
+    rng = np.random.default_rng(0)
+    joint = rng.dirichlet(np.full(A, 0.3), size=(B, K + 1)).astype(np.float32)
+    marg = grid_marginals(np.broadcast_to(np.arange(A), (B * (K + 1), A)),
+                          joint.reshape(-1, A), gspec.act_dim, gspec.bins)
+    common = dict(obs=torch.as_tensor(rng.standard_normal((B, K + 1, *gspec.stacked_shape)),
+                                      dtype=torch.float32),
+                  obs_mask=torch.ones(B, K + 1), actions=torch.as_tensor(
+                      rng.integers(0, A, (B, K))), reward_target=torch.zeros(B, K),
+                  reward_mask=torch.ones(B, K), value_target=torch.zeros(B, K + 1),
+                  value_mask=torch.ones(B, K + 1), policy_mask=torch.ones(B, K + 1))
+    torch.manual_seed(1)
+    lg = compute_losses(gm, TorchBatch(policy_target=torch.as_tensor(joint), **common),
+                        grid_cfg.train)
+    torch.manual_seed(1)
+    ls = compute_losses(sm, TorchBatch(policy_target=torch.as_tensor(
+        marg.reshape(B, K + 1, -1), dtype=torch.float32), **common), samp_cfg.train)
+    torch.testing.assert_close(ls.policy, lg.policy, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(ls.total, lg.total, rtol=1e-4, atol=1e-4)
+
+
+def test_sampled_grid_spec_matches_the_enumerated_grid():
+    g = make_spec(EnvConfig(env_id="HalfCheetah-v5", obs_mode="state", bins=4))
+    s = make_spec(EnvConfig(env_id="HalfCheetah-v5", obs_mode="state", bins=4,
+                            action_mode="sampled"))
+    assert s.sampled and s.action_table is None and s.num_actions == 4096
+    assert s.policy_width == 24
+    np.testing.assert_array_equal(s.action_values(np.arange(4096)), g.action_table)
+
+
+def test_humanoid_runs_sampled_with_no_joint_cap_and_refuses_a_grid_too_big_to_index():
+    from actor.self_play import SelfPlay
+    from shared.models import build_model
+
+    cfg = load_config("humanoid-state", None, ["env.action_mode=sampled", "env.bins=3",
+                                               "model.policy_head=factorized",
+                                               "search.simulations=4", "actor.num_envs=2"])
+    spec = make_spec(cfg.env)
+    assert spec.num_actions == 3**17 and spec.policy_width == 51
+    sp = SelfPlay(cfg, spec, build_model(spec, cfg.model, 1.0), num_envs=2, seed=0,
+                  mode="train")
+    try:
+        stats, _ = sp.play_move()
+        rows = sp.rows[0]
+        assert 0 <= rows.actions[0] < 3**17
+        pol = rows.policies[0]
+        assert pol.shape == (51,) and pol.sum() == pytest.approx(1.0, abs=1e-5)
+        np.testing.assert_allclose(pol.reshape(17, 3).sum(1), 1 / 17, atol=1e-6)
+    finally:
+        sp.close()
+    with pytest.raises(EnvError, match="env.bins at most 3"):
+        make_spec(replace(cfg.env, bins=4))
+
+
+def test_sampled_needs_a_factorized_head_and_a_puct_root():
+    with pytest.raises(ConfigError, match="policy_head=factorized"):
+        load_config("humanoid-state", None, ["env.action_mode=sampled"])
+    with pytest.raises(ConfigError, match="pUCT root"):
+        load_config("hopper-state", None, ["env.action_mode=sampled", "search.root=gumbel"])
+
+
+def test_wire_takes_marginal_policies_and_joint_actions_beyond_the_width():
+    from shared import wire
+    from shared.types import Segment
+
+    R, W, A = 5, 24, 4096
+    pol = np.full((R, W), 1 / W, dtype=np.float32)
+    seg = Segment(actor_run_id="a", seq=0, episode_id=0, start_step=0, weights_version=1,
+                  obs=np.zeros((R, 17), np.float32),
+                  actions=np.array([4095, 17, 300, 2, -1], np.int32),
+                  rewards=np.zeros(R, np.float32), policies=pol,
+                  root_values=np.zeros(R, np.float32), ends_episode=True, terminated=False)
+    frames = wire.segment_to_frames(seg, "h", num_actions=A)
+    kw = dict(expected_obs_shape=(17,), expected_num_actions=A, expected_policy_width=W)
+    slow = wire.decode_segment(frames, config_hash="h", **kw)
+    fast = wire.SegmentDecoder(config_hash="h", **kw).try_decode(frames)
+    assert fast is not None
+    for got in (slow, fast.segment):
+        np.testing.assert_array_equal(got.actions, seg.actions)
+    with pytest.raises(wire.WireError, match="actions must be in"):  # the width is no bound
+        wire.segment_to_frames(seg, "h")
+    bad = replace(seg, actions=np.array([4096, 17, 300, 2, -1], np.int32))
+    with pytest.raises(wire.WireError, match="actions must be in"):
+        wire.decode_segment(wire.encode(wire.Kind.SEGMENT, run_id="a", seq=0, config_hash="h",
+                                        weights_version=1,
+                                        meta={"episode_id": 0, "start_step": 0,
+                                              "ends_episode": True, "terminated": False},
+                                        arrays={"obs": bad.obs, "actions": bad.actions,
+                                                "rewards": bad.rewards, "policies": pol,
+                                                "root_values": bad.root_values}),
+                            config_hash="h", **kw)
+    assert wire.SegmentDecoder(config_hash="h", **kw).try_decode(
+        wire.encode(wire.Kind.SEGMENT, run_id="a", seq=0, config_hash="h", weights_version=1,
+                    meta={"episode_id": 0, "start_step": 0, "ends_episode": True,
+                          "terminated": False},
+                    arrays={"obs": bad.obs, "actions": bad.actions, "rewards": bad.rewards,
+                            "policies": pol, "root_values": bad.root_values})) is None

@@ -22,7 +22,7 @@ import torch  # noqa: E402
 
 from actor.mcts import select_action  # noqa: E402
 from actor.mcts_reference import search_one  # noqa: E402
-from actor.self_play import SelfPlay  # noqa: E402
+from actor.self_play import SelfPlay, search_grid  # noqa: E402
 from shared.config import load_config  # noqa: E402
 from shared.envs import FrameStacker, LucidEnv, make_spec  # noqa: E402
 from shared.models import build_model  # noqa: E402
@@ -64,9 +64,12 @@ def bench_search(env_id: str = "HalfCheetah-v5", num_envs: int = 8, simulations:
         for i, (env, st) in enumerate(zip(envs, stackers, strict=True)):
             obs = torch.as_tensor(st.stacked()[None])
             state, logits, value = model.initial_inference(obs)
-            visits, _, _ = search_one(model, state, logits.numpy()[0], float(value[0]), cfg.search,
-                                      cfg.train.discount, rngs[i], add_noise=True)
+            visits, _, root = search_one(model, state, logits.numpy()[0], float(value[0]),
+                                         cfg.search, cfg.train.discount, rngs[i], add_noise=True,
+                                         grid=search_grid(spec))
             a = select_action(visits, cfg.search.temperature, rngs[i])
+            if spec.sampled:  # visits of the root's candidates, in root.cands order
+                a = root.cands[a]
             frame, _, term, trunc = env.step(a)
             ref_steps += 1
             if term or trunc:
@@ -81,6 +84,8 @@ def bench_search(env_id: str = "HalfCheetah-v5", num_envs: int = 8, simulations:
     return {
         "env_id": env_id, "obs_mode": cfg.env.obs_mode, "image_size": cfg.env.image_size,
         "envs": num_envs, "simulations": simulations, "num_actions": spec.num_actions,
+        "action_mode": cfg.env.action_mode,
+        "sampled_actions": cfg.search.sampled_actions if spec.sampled else None,
         "model": cfg.model.kind, "channels": list(cfg.model.channels),
         "rnn_hidden": cfg.model.rnn_hidden, "torch_threads": torch.get_num_threads(),
         "lp_num_threads": os.environ.get("LP_NUM_THREADS"),

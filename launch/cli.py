@@ -136,6 +136,7 @@ ROLE_COMMANDS = [
     ("learner", "learner.service", "the learner: trains, checkpoints, serves weights"),
     ("actor", "actor.service", "a self-play actor: N envs, batched MCTS, streams segments"),
     ("evaluator", "actor.evaluator", "greedy test episodes for each new weights version"),
+    ("reanalyse", "learner.reanalyse", "fresh search targets for stored rows (MuZero Reanalyse)"),
     ("keys", "shared.keys", "make CURVE key pairs for cross-host sockets"),
     ("explain", "launch.explain", "pictures of what a checkpoint believes"),
 ]

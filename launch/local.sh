@@ -1,9 +1,12 @@
 #!/usr/bin/env bash
 # Start a whole LucidZero run on this host: replay, learner, N actors and the evaluator.
 #
-#   bash launch/local.sh [--actors N] [--preset P] [--run-dir D] [--steps S] [--set k=v ...]
+#   bash launch/local.sh [--actors N] [--reanalysers N] [--preset P] [--run-dir D] [--steps S]
+#                        [--set k=v ...]
 #
 #   --actors N    self-play processes (default 2; this machine has 2 cores)
+#   --reanalysers N  `lucidzero reanalyse` processes: fresh search targets for stored rows
+#                 with the newest weights (default 0)
 #   --preset P    config preset (default inverted-pendulum)
 #   --run-dir D   results (default runs/local-<preset>-<time>); an existing run resumes: its
 #                 config.json is reused (flags must agree) and the learner loads its checkpoint
@@ -29,6 +32,7 @@ say() { echo "[local] $*"; }
 die() { echo "[local] ERROR: $*" >&2; exit 2; }
 
 ACTORS=2
+REANALYSERS=0
 PRESET=inverted-pendulum
 RUN_DIR=""
 STEPS=0
@@ -47,11 +51,13 @@ while [[ $# -gt 0 ]]; do
             [[ -d "$KEYS" ]] || die "--keys $KEYS is not a directory"
             SEC_ARGS+=(--keys "$(cd "$KEYS" && pwd -P)") ;;
     --insecure) SEC_ARGS+=(--insecure); shift ;;
-    -h|--help) sed -n '2,22p' "${BASH_SOURCE[0]}"; exit 0 ;;
+    --reanalysers) REANALYSERS="${2:?--reanalysers needs a number}"; shift 2 ;;
+    -h|--help) sed -n '2,25p' "${BASH_SOURCE[0]}"; exit 0 ;;
     *) die "unknown argument $1 (see --help)" ;;
   esac
 done
 [[ "$ACTORS" =~ ^[0-9]+$ ]] || die "--actors must be a number, got $ACTORS"
+[[ "$REANALYSERS" =~ ^[0-9]+$ ]] || die "--reanalysers must be a number, got $REANALYSERS"
 [[ "$STEPS" =~ ^[0-9]+$ ]] || die "--steps must be a number, got $STEPS"
 
 bash "$ROOT/launch/setup.sh"
@@ -148,7 +154,8 @@ shutdown() {
   say "stopping: actors and evaluator, then the learner (last checkpoint), then the replay"
   local others=()
   for name in "${!PIDS[@]}"; do
-    [[ "$name" == actor-* || "$name" == evaluator ]] && others+=("$name")
+    [[ "$name" == actor-* || "$name" == evaluator || "$name" == reanalyse-* ]] \
+      && others+=("$name")
   done
   [[ ${#others[@]} -gt 0 ]] && stop_roles 30 "${others[@]}"
   [[ -n "${PIDS[learner]:-}" ]] && stop_roles 120 learner
@@ -170,11 +177,15 @@ for ((k = 0; k < ACTORS; k++)); do
   start "actor-$k" actor --config-json "$CFG" --replay "$REPLAY" --learner "$LEARNER" \
     --weights-shm "$SHM" --id "$k" --run-dir "$RUN_DIR" "${SEC_ARGS[@]}"
 done
+for ((k = 0; k < REANALYSERS; k++)); do
+  start "reanalyse-$k" reanalyse --config-json "$CFG" --replay "$REPLAY" --weights-shm "$SHM" \
+    --id "$k" --run-dir "$RUN_DIR" "${SEC_ARGS[@]}"
+done
 [[ $EVAL == 1 ]] && start evaluator evaluator --config-json "$CFG" --weights-shm "$SHM" \
   --run-dir "$RUN_DIR" "${SEC_ARGS[@]}"
 
 say "run directory: $RUN_DIR"
-say "logs:    $RUN_DIR/logs/{replay,learner,actor-K,evaluator}.log"
+say "logs:    $RUN_DIR/logs/{replay,learner,actor-K,evaluator,reanalyse-K}.log"
 say "metrics: $RUN_DIR/metrics.csv (learner), eval.csv, replay_stats.csv, actors/actor-K/metrics.csv"
 say "stop with Ctrl-C (the learner writes a last checkpoint)"
 

@@ -294,6 +294,25 @@ class ReplayBuffer:
     def decision_rows(self) -> np.ndarray:
         return np.flatnonzero(self.action >= 0)
 
+    def set_targets(self, rows: np.ndarray, root_values: np.ndarray, policies: np.ndarray
+                    ) -> int:
+        """Replace the search targets of decision rows (reanalysis: a fresher network's root
+        value and policy); rows that are not decision rows with a target are left alone.
+        policies [B, num_actions] dense, kept sparse as `add` keeps them. Returns the count."""
+        rows = np.asarray(rows, dtype=np.int64)
+        ok = (self.action[rows] >= 0) & self.has_policy[rows]
+        rows, root_values, policies = rows[ok], root_values[ok], policies[ok]
+        if rows.size:
+            self.root_value[rows] = root_values
+            if self.P >= self.num_actions:
+                self.policy_idx[rows] = self._arange_P
+                self.policy_p[rows] = policies
+            else:
+                top = self._top_policy_entries(policies)
+                self.policy_idx[rows] = top
+                self.policy_p[rows] = np.take_along_axis(policies, top, axis=1)
+        return int(rows.size)
+
     def sample(self, batch_size: int, unroll_steps: int, td_steps: int, discount: float,
                rng: np.random.Generator, rows: np.ndarray | None = None,
                bootstrap_obs: bool = False) -> Batch:

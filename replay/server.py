@@ -20,6 +20,12 @@ hash; the conversation, each message built and checked by `shared.wire`:
                                     allow; BATCH meta `rows_written` is what PRIORITIES echo
              PRIORITIES          -> stored (no reply); its header seq, if not 0, is the batch's
                                     `rows_written`, so rows overwritten since are skipped
+    reanalyser: HELLO(role=reanalyser) -> HELLO_OK
+             SAMPLE(batch_size)  -> BATCH at once, outside the rate limiter (it trains nothing)
+                                    once the replay holds its minimum size
+             TARGETS             -> the rows' root values and policies replaced (no reply),
+                                    overwritten rows skipped as for PRIORITIES; the log keeps
+                                    the actors' originals (a restarted replay has those)
     any:     STATS_REQUEST -> STATS; HEARTBEAT -> HEARTBEAT
              anything refused -> ERROR(code, text), counted per code and logged (rate-limited);
              a message from a peer that has not said HELLO -> ERROR unknown_peer
@@ -75,16 +81,17 @@ from shared.wire import Kind, WireError
 _log = logging.getLogger("replay.server")
 
 DEFAULT_BIND = "tcp://127.0.0.1:5555"
-ROLES = frozenset({"actor", "learner", "evaluator", "monitor"})
+ROLES = frozenset({"actor", "learner", "evaluator", "monitor", "reanalyser"})
 _ROLE_KINDS: dict[str, frozenset[Kind]] = {
     "actor": frozenset({Kind.SEGMENT}),
     "learner": frozenset({Kind.SAMPLE, Kind.PRIORITIES}),
+    "reanalyser": frozenset({Kind.SAMPLE, Kind.TARGETS}),
     "evaluator": frozenset(),
     "monitor": frozenset(),
 }
 _ANY_ROLE_KINDS = frozenset({Kind.HELLO, Kind.STATS_REQUEST, Kind.HEARTBEAT})
 SERVER_KINDS = frozenset({Kind.HELLO, Kind.SEGMENT, Kind.SAMPLE, Kind.PRIORITIES,
-                          Kind.STATS_REQUEST, Kind.HEARTBEAT})
+                          Kind.TARGETS, Kind.STATS_REQUEST, Kind.HEARTBEAT})
 CLIENT_KINDS = frozenset({Kind.HELLO_OK, Kind.ACK, Kind.BATCH, Kind.STATS, Kind.HEARTBEAT,
                           Kind.ERROR})
 MAX_BATCH_SIZE = 65536
@@ -483,10 +490,14 @@ class ReplayServer:
                                                    f"{peer.role}")
             if msg.kind is Kind.SEGMENT:
                 self._on_segment(ident, msg, frames)
+            elif msg.kind is Kind.SAMPLE and peer.role == "reanalyser":
+                self._on_reanalyse_sample(ident, msg)
             elif msg.kind is Kind.SAMPLE:
                 self._on_sample(ident, msg)
             elif msg.kind is Kind.PRIORITIES:
                 self._on_priorities(msg)
+            elif msg.kind is Kind.TARGETS:
+                self._on_targets(msg)
             elif msg.kind is Kind.STATS_REQUEST:
                 self._send(ident, wire.stats_frames(self.stats(), config_hash=self.config_hash))
             elif msg.kind is Kind.HEARTBEAT:
@@ -556,6 +567,44 @@ class ReplayServer:
         self._pending.pop(ident, None)  # a newer request replaces a waiting one, at the back
         self._pending[ident] = (b, msg.seq)
 
+    def _fresh(self, idx: np.ndarray, sampled_at: int, what: str) -> np.ndarray:
+        """The mask of rows not overwritten since a batch drawn when `sampled_at` rows had been
+        written (0: unknown, all kept); counts the stale ones as `<what>_stale`."""
+        if not sampled_at:
+            return np.ones(idx.size, dtype=bool)
+        # the row's current content was written at absolute row `a`; keep it if a < sampled_at
+        w, cap = self.buffer.rows_written, self.buffer.capacity
+        a = w - 1 - ((w - 1 - idx) % cap)
+        fresh = a < sampled_at
+        self.counters[f"{what}_stale"] += int(idx.size - fresh.sum())
+        return fresh
+
+    def _on_reanalyse_sample(self, ident: bytes, msg: wire.Message) -> None:
+        b = msg.meta["batch_size"]
+        if not 1 <= b <= MAX_BATCH_SIZE:
+            raise WireError("bad_payload", f"batch_size must be in [1, {MAX_BATCH_SIZE}], got {b}")
+        if self.buffer.num_transitions < self.limiter.min_size_to_sample:
+            raise WireError("not_ready", f"the replay holds {self.buffer.num_transitions} "
+                                         f"transitions, fewer than its minimum size "
+                                         f"{self.limiter.min_size_to_sample}; ask again later")
+        batch = self.sample(b)
+        arrays = {name: getattr(batch, name) for name in BATCH_FIELDS}
+        self._send(ident, wire.batch_to_frames(arrays, {"rows_written": self.buffer.rows_written},
+                                               seq=msg.seq, config_hash=self.config_hash))
+        self.counters["reanalyse_batches_served"] += 1
+
+    def _on_targets(self, msg: wire.Message) -> None:
+        idx, rv, pol = wire.targets_from_message(msg)
+        cap = self.buffer.capacity
+        if idx.size and idx.max() >= cap:
+            raise WireError("bad_payload", f"TARGETS index {idx.max()} >= capacity {cap}")
+        if pol.shape[1] != self.spec.policy_width:
+            raise WireError("bad_shape", f"TARGETS policies have {pol.shape[1]} columns, this "
+                                         f"run's env has {self.spec.policy_width}")
+        fresh = self._fresh(idx, msg.seq, "targets")
+        self.counters["targets_updated"] += self.buffer.set_targets(idx[fresh], rv[fresh],
+                                                                    pol[fresh])
+
     def _on_priorities(self, msg: wire.Message) -> None:
         idx, pri = wire.priorities_from_message(msg)
         cap = self.buffer.capacity
@@ -563,11 +612,7 @@ class ReplayServer:
             raise WireError("bad_payload", f"PRIORITIES index {idx.max()} >= capacity {cap}")
         sampled_at = msg.seq
         if sampled_at:
-            # the row's current content was written at absolute row `a`; keep it if a < sampled_at
-            w = self.buffer.rows_written
-            a = w - 1 - ((w - 1 - idx) % cap)
-            fresh = a < sampled_at
-            self.counters["priorities_stale"] += int(idx.size - fresh.sum())
+            fresh = self._fresh(idx, sampled_at, "priorities")
             idx, pri = idx[fresh], pri[fresh]
         if idx.size:
             self.priority[idx] = pri
@@ -778,6 +823,9 @@ class ReplayServer:
             "replay/samples_served": c["samples_served"],
             "replay/priorities_updated": c["priorities_updated"],
             "replay/priorities_stale": c["priorities_stale"],
+            "replay/reanalyse_batches_served": c["reanalyse_batches_served"],
+            "replay/targets_updated": c["targets_updated"],
+            "replay/targets_stale": c["targets_stale"],
             "replay/limiter_overrides": c["limiter_overrides"],
             "replay/send_failed": c["send_failed"],
             "replay/internal_errors": c["internal_errors"],
@@ -1024,6 +1072,12 @@ class ReplayClient:
             sampled_at = int(self.last_batch_meta.get("rows_written", 0))
         self._send(wire.priorities_to_frames(indices, priorities, seq=max(0, sampled_at),
                                              config_hash=self.config_hash))
+
+    def send_targets(self, indices: np.ndarray, root_values: np.ndarray, policies: np.ndarray,
+                     sampled_at: int) -> None:
+        """Reanalysed targets for rows of a batch drawn at `rows_written` = sampled_at."""
+        self._send(wire.targets_to_frames(indices, root_values, policies, seq=max(0, sampled_at),
+                                          config_hash=self.config_hash))
 
     def stats(self, timeout_ms: int = 5000) -> dict[str, float]:
         """The server's STATS; TimeoutError if none came within timeout_ms."""

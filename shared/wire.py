@@ -59,6 +59,7 @@ class Kind(enum.IntEnum):
     STATS = 12  # server -> any: meta is a map of metric name -> number
     HEARTBEAT = 13  # either way
     ERROR = 14  # server -> client: meta code, text
+    TARGETS = 15  # reanalyser -> replay: arrays indices, root_values, policies (fresh targets)
 
 
 CODES = frozenset({
@@ -78,6 +79,8 @@ CODES = frozenset({
     "bad_segment",  # a SEGMENT whose arrays break the `Segment` invariants
     "bad_payload",  # a WEIGHTS / PRIORITIES / ACK payload that breaks its invariants
     "unknown_peer",  # a message from a peer that has not said HELLO (or was forgotten)
+    "not_ready",  # a request the server cannot answer yet (a reanalyser's SAMPLE before the
+    # replay holds its minimum size); ask again later
 })
 
 
@@ -145,6 +148,7 @@ META_SCHEMA: dict[Kind, dict[str, Any]] = {
     Kind.STATS: {},
     Kind.HEARTBEAT: {},
     Kind.ERROR: {"code": str, "text": str},
+    Kind.TARGETS: {},
 }
 
 SEGMENT_ALLOW_NAN = frozenset({"root_values"})
@@ -1051,6 +1055,46 @@ def _check_priorities(arrays: Mapping[str, np.ndarray]) -> None:
         raise WireError("bad_payload", "PRIORITIES hold a negative index")
     if not np.isfinite(pri).all() or (pri.size and pri.min() < 0):
         raise WireError("bad_payload", "PRIORITIES must be finite and non-negative")
+
+
+def targets_to_frames(indices: np.ndarray, root_values: np.ndarray, policies: np.ndarray, *,
+                      seq: int = 0, config_hash: str = "") -> list[bytes | memoryview]:
+    """Reanalysed targets of replay rows: int64 indices [B], float32 root values [B] and
+    policy rows [B, W] (each summing to 1); seq is the sampled batch's `rows_written`."""
+    arrays = {"indices": np.asarray(indices, np.int64),
+              "root_values": np.asarray(root_values, np.float32),
+              "policies": np.asarray(policies, np.float32)}
+    _check_targets(arrays)
+    return encode(Kind.TARGETS, seq=seq, config_hash=config_hash, arrays=arrays)
+
+
+def _check_targets(arrays: Mapping[str, np.ndarray]) -> None:
+    if set(arrays) != {"indices", "root_values", "policies"}:
+        raise WireError("bad_payload", f"TARGETS needs arrays indices, root_values and "
+                                       f"policies, got {sorted(arrays)}")
+    idx, rv, pol = arrays["indices"], arrays["root_values"], arrays["policies"]
+    if idx.dtype != np.int64 or rv.dtype != np.float32 or pol.dtype != np.float32:
+        raise WireError("bad_payload", f"TARGETS are int64 indices, float32 root values and "
+                                       f"policies, got {idx.dtype}, {rv.dtype}, {pol.dtype}")
+    if idx.ndim != 1 or rv.shape != idx.shape or pol.ndim != 2 or pol.shape[0] != idx.size:
+        raise WireError("bad_payload", f"TARGETS shapes indices {list(idx.shape)}, root_values "
+                                       f"{list(rv.shape)}, policies {list(pol.shape)} do not "
+                                       f"match [B], [B], [B, W]")
+    if idx.size and idx.min() < 0:
+        raise WireError("bad_payload", "TARGETS hold a negative index")
+    if not (np.isfinite(rv).all() and np.isfinite(pol).all()):
+        raise WireError("bad_payload", "TARGETS must be finite")
+    if pol.size and (pol.min() < 0 or np.abs(pol.sum(1, dtype=np.float64) - 1).max()
+                     > _POLICY_SUM_TOL):
+        raise WireError("bad_payload", "TARGETS policy rows must be non-negative and sum to 1")
+
+
+def targets_from_message(msg: Message) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(indices int64 [B], root values float32 [B], policies float32 [B, W]) of a TARGETS."""
+    if msg.kind is not Kind.TARGETS:
+        raise WireError("unexpected_kind", f"expected TARGETS, got {msg.kind.name}")
+    _check_targets(msg.arrays)
+    return msg.arrays["indices"], msg.arrays["root_values"], msg.arrays["policies"]
 
 
 def priorities_from_message(msg: Message) -> tuple[np.ndarray, np.ndarray]:

@@ -631,3 +631,42 @@ def test_client_says_hello_again_after_a_server_restart(tmp_path, cfg, spec):
         a.send_segment(make_segment(spec, "r", 0))
         assert acks_for(a, 1) == [(0, True)]
         a.close()
+
+
+def test_reanalyser_targets_replace_stored_ones_and_skip_overwritten_rows(tmp_path, cfg, spec):
+    h = cfg.config_hash()
+    with serving(make_server(cfg, spec, tmp_path, min_size_to_sample=10)) as srv:
+        re = ReplayClient(srv.address, "reanalyser", h)
+        assert re.sample(8, timeout_ms=500) is None  # empty replay: refused as not ready
+        assert any(code == "not_ready" for code, _ in re.errors)
+        a = ReplayClient(srv.address, "actor", h, "r")
+        for i in range(2):
+            a.send_segment(make_segment(spec, "r", i))
+        acks_for(a, 2)
+        batch = re.sample(8)  # served at once: a reanalyser is outside the rate limiter
+        assert batch is not None and batch.indices.shape == (8,)
+        sampled_at = int(re.last_batch_meta["rows_written"])
+        A = spec.num_actions
+        rows = np.arange(10, dtype=np.int64)
+        pol = np.zeros((10, A), np.float32)
+        pol[:, 1] = 1.0
+        rv = np.full(10, 7.5, np.float32)
+        re.send_targets(rows, rv, pol, sampled_at=sampled_at)
+        re.send_targets(rows + 10, rv, pol, sampled_at=1)  # rows 10.. written since: skipped
+        learner = ReplayClient(srv.address, "learner", h)
+        st = learner.stats()
+        assert st["replay/targets_updated"] == 10 and st["replay/targets_stale"] == 10
+        buf = srv.buffer
+        np.testing.assert_array_equal(buf.root_value[:10], 7.5)
+        assert buf.root_value[10] != 7.5
+        got = buf.sample(4, 1, 1, 0.9, np.random.default_rng(0), rows=np.array([3, 4, 5, 6]))
+        np.testing.assert_array_equal(got.policy_target[:, 0].argmax(-1), 1)
+        # a learner may not send targets, nor a reanalyser segments
+        learner.send_targets(rows, rv, pol, sampled_at=0)
+        re.send_segment(make_segment(spec, "r", 5))
+        deadline = time.monotonic() + 10  # two sockets: the reanalyser's may come after STATS
+        while learner.stats()["replay/rejected/unexpected_kind"] < 2:
+            assert time.monotonic() < deadline, "both refusals counted"
+            time.sleep(0.05)
+        for c in (a, re, learner):
+            c.close()

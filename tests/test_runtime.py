@@ -556,3 +556,42 @@ def test_two_actors_replay_learner_evaluator_end_to_end(tmp_path):
         procs.kill_all()
     out = subprocess.run(["ps", "-eo", "pid,args"], capture_output=True, text=True).stdout
     assert str(run_dir) not in out, f"processes left behind:\n{out}"
+
+
+def test_reanalyse_role_renews_stored_targets_with_the_learners_weights(tmp_path):
+    """replay + learner + actor + `lucidzero reanalyse`, real processes: the reanalyser takes
+    the learner's weights over shm, searches stored rows again and the replay replaces their
+    targets; every role stops cleanly on SIGTERM."""
+    run_dir = tmp_path / "run"
+    cfg = preset("smoke")
+    cfg = replace(cfg, train=replace(cfg.train, publish_every=10, training_steps=1_000_000))
+    cfg.write(run_dir)
+    cj = str(run_dir / "config.json")
+    replay, learner = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port_pair()}"
+    shm = f"lz-re-{os.getpid()}"
+    procs = Procs(run_dir)
+    try:
+        procs.start("replay", "replay", "--run-dir", str(run_dir), "--bind", replay,
+                    "--fsync", "none", "--stats-every", "1")
+        procs.start("learner", "learner", "--config-json", cj, "--replay", replay, "--bind",
+                    learner, "--weights-shm", shm, "--run-dir", str(run_dir))
+        procs.start("actor-0", "actor", "--config-json", cj, "--replay", replay, "--run-dir",
+                    str(run_dir), "--id", "0", "--weights-shm", shm)
+        procs.start("reanalyse", "reanalyse", "--config-json", cj, "--replay", replay,
+                    "--weights-shm", shm, "--run-dir", str(run_dir), "--batch-size", "16",
+                    "--metrics-every-s", "1")
+
+        def renewed() -> bool:
+            procs.check_alive()
+            return _num(_last_row(run_dir / "replay_stats.csv"), "replay/targets_updated") >= 50
+
+        _wait_for(renewed, 120, "50 stored rows with reanalysed targets")
+        codes = procs.stop(["actor-0", "reanalyse"])
+        codes.update(procs.stop(["learner"]))
+        codes.update(procs.stop(["replay"]))
+        assert codes == dict.fromkeys(codes, 0), codes
+        rows = _last_row(run_dir / "reanalyse" / "reanalyse-0" / "metrics.csv")
+        assert _num(rows, "reanalyse/rows") >= 50 and _num(rows, "reanalyse/weights_version") >= 1
+        assert "[reanalyse] stopped:" in procs.log("reanalyse")
+    finally:
+        procs.kill_all()

@@ -1,0 +1,159 @@
+"""`lucidzero reanalyse`: fresh search targets for stored data (MuZero Reanalyse).
+
+    lucidzero reanalyse --replay tcp://HOST:PORT (--learner tcp://HOST:PORT | --weights-shm NAME)
+                        --run-dir D [--batch-size 64] [--config-json F] [--keys DIR]
+
+A process beside the actors. It takes the learner's newest weights as an actor does, asks the
+replay for batches of stored decision rows (a reanalyser's SAMPLE is served at once, outside the
+rate limiter: it trains nothing), searches each row's observation again with those weights (no
+root noise, as the test episodes search) and sends the root values and policies back as TARGETS.
+The replay replaces the rows' targets unless they were overwritten meanwhile, so the learner's
+value targets (n-step returns bootstrapped from stored root values) and policy targets come from
+a network at most a few hundred updates old instead of the one that played the move. Rows are
+drawn uniformly: each row is reanalysed about `rows/s x age / replay size` times in its life.
+
+Written in <run_dir>/reanalyse/reanalyse-<id>/metrics.csv: rows reanalysed, per second, the weights version used
+and the mean fresh root value; the replay counts `replay/targets_updated` and
+`replay/targets_stale` (rows overwritten before their targets came back).
+
+The in-learner `train.reanalyse_fraction` is the other form: value targets recomputed from the
+target network inside each batch. This role also renews the policy targets, on its own core.
+"""
+
+from __future__ import annotations
+
+import argparse
+import secrets
+import time
+
+import numpy as np
+import torch
+
+from actor.mcts import BatchedMCTS
+from actor.self_play import search_grid
+from actor.service import (
+    StopFlag,
+    add_config_arguments,
+    cap_threads,
+    connect_replay,
+    resolve_config,
+)
+from replay.server import ReplayError
+from shared.metrics import MetricsWriter
+from shared.security import SecurityConfig, add_security_arguments
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_config_arguments(p)
+    p.add_argument("--replay", required=True, help="replay server, tcp://HOST:PORT")
+    p.add_argument("--learner", default=None, help="learner weights server, tcp://HOST:PORT")
+    p.add_argument("--weights-shm", default=None, help="the learner's shared-memory slot")
+    p.add_argument("--run-dir", required=True, help="reanalyse/metrics.csv goes here")
+    p.add_argument("--id", type=int, default=0, help="this reanalyser's number (metrics dir)")
+    p.add_argument("--batch-size", type=int, default=64, help="rows searched together")
+    p.add_argument("--metrics-every-s", type=float, default=10.0)
+    p.add_argument("--max-rows", type=int, default=0, help="stop after this many (0: never)")
+    add_security_arguments(p)
+
+
+def reanalyse_batch(model, mcts: BatchedMCTS, spec, obs0: np.ndarray, seed: int
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """(root values [B], policy rows [B, policy_width]) of a fresh search at each observation."""
+    rngs = [np.random.default_rng([seed, i]) for i in range(obs0.shape[0])]
+    state, logits, value = model.initial_inference(torch.as_tensor(obs0))
+    res = mcts.run(model, state, logits.numpy(), value.numpy(), rngs, add_noise=False)
+    pol = res.marginal_policy(spec.act_dim, spec.bins) if spec.sampled else res.policy()
+    return res.root_value.astype(np.float32), pol.astype(np.float32)
+
+
+def run(args: argparse.Namespace) -> int:
+    cap_threads()
+    cfg = resolve_config(args)
+    from learner.weights import WeightsClient, WeightsManifest, load_snapshot
+    from shared.envs import make_spec
+    from shared.models import build_model
+
+    def log(line: str) -> None:
+        print(line, flush=True)
+
+    if not args.learner and not args.weights_shm:
+        log("lucidzero reanalyse: give --learner ADDR and/or --weights-shm NAME")
+        return 2
+    if args.batch_size < 1:
+        log(f"lucidzero reanalyse: --batch-size {args.batch_size} must be at least 1")
+        return 2
+    stop = StopFlag().install(log=log, role="reanalyse", what="after this batch")
+    security = SecurityConfig.from_args(args)
+    security.check_client()
+    spec = make_spec(cfg.env)
+    model = build_model(spec, cfg.model, cfg.train.value_scale)
+    model.eval()
+    run_id = "reanalyse-" + secrets.token_hex(4)
+    weights = WeightsClient(args.learner, cfg.config_hash(), run_id,
+                            WeightsManifest.from_state_dict(model.state_dict()),
+                            shm_name=args.weights_shm, log=log, security=security)
+    try:
+        replay = connect_replay(args.replay, "reanalyser", cfg.config_hash(), run_id, stop, log,
+                                security=security)
+    except ReplayError as e:
+        log(f"[reanalyse] the replay refused us: {e}")
+        weights.close()
+        return 2
+    if replay is None:
+        weights.close()
+        return 0
+    mcts = BatchedMCTS(cfg.search, spec.num_actions, cfg.train.discount, grid=search_grid(spec))
+    from pathlib import Path
+
+    out = MetricsWriter(Path(args.run_dir) / "reanalyse" / f"reanalyse-{args.id}", columns=[
+        "wall_s", "reanalyse/rows", "reanalyse/rows_per_s", "reanalyse/weights_version",
+        "reanalyse/mean_root_value"])
+    version, rows_done, batches, t0, last = 0, 0, 0, time.monotonic(), time.monotonic()
+    rows_at_last, deltas = 0, []
+    log(f"[reanalyse] config {cfg.config_hash()} ({cfg.preset}), batches of {args.batch_size} "
+        f"rows, {cfg.search.simulations} simulations each")
+    try:
+        while not stop.set:
+            if weights.fatal:
+                log(f"[reanalyse] stopping: {weights.fatal}")
+                return 2
+            snap = weights.poll()
+            while snap is not None:
+                if snap.version >= 1:
+                    load_snapshot(model, snap)
+                    model.eval()
+                    version = snap.version
+                snap = weights.poll()
+            if version < 1:  # nothing fresher than the actors' own targets yet
+                time.sleep(0.2)
+                continue
+            batch = replay.sample(args.batch_size, timeout_ms=2000)
+            if batch is None:
+                continue
+            sampled_at = int(replay.last_batch_meta.get("rows_written", 0))
+            keep = batch.policy_mask[:, 0] > 0  # decision rows with a search target
+            if not keep.any():
+                continue
+            idx = batch.indices[keep]
+            rv, pol = reanalyse_batch(model, mcts, spec, batch.obs[keep, 0], seed=batches)
+            replay.send_targets(idx, rv, pol, sampled_at)
+            deltas.append(float(np.mean(rv)))
+            rows_done += int(idx.size)
+            batches += 1
+            now = time.monotonic()
+            if now - last >= args.metrics_every_s:
+                rate = (rows_done - rows_at_last) / (now - last)
+                out.write({"wall_s": now - t0, "reanalyse/rows": rows_done,
+                                      "reanalyse/rows_per_s": rate,
+                                      "reanalyse/weights_version": version,
+                                      "reanalyse/mean_root_value": float(np.mean(deltas))})
+                log(f"[reanalyse] {rows_done} rows ({rate:.1f}/s) with weights v{version}")
+                last, rows_at_last, deltas = now, rows_done, []
+            if args.max_rows and rows_done >= args.max_rows:
+                break
+        log(f"[reanalyse] stopped: {rows_done} rows in {time.monotonic() - t0:.0f} s")
+        return 0
+    finally:
+        out.close()
+        replay.close()
+        weights.close()

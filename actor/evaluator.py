@@ -9,7 +9,9 @@ to <run_dir>/eval.csv (shared.metrics.EvalRecord, the rows inline training write
 paper's maximum test reward against training step (Fig. 5).
 Versions that arrive while an evaluation runs are skipped in favour of the newest; with
 `--every-updates N` a version is evaluated only when its learner step is at least N past the
-last one evaluated (default `eval.every_updates`; 0: every version).
+last one evaluated (default `eval.every_updates`; 0: every version). With `eval.video_steps`
+it also plays one clip per evaluation into TensorBoard (`eval/video`, its own events file in
+<run_dir>/tb/).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from __future__ import annotations
 import argparse
 import secrets
 import time
+from pathlib import Path
 
 from actor.self_play import evaluate
 from actor.service import StopFlag, add_config_arguments, cap_threads, resolve_config
@@ -62,6 +65,7 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     last_step: int | None = None
     evals = 0
+    tb = None  # TensorBoard, only for eval.video_steps
     log(f"[evaluator] config {cfg.config_hash()} ({cfg.preset}), {cfg.eval.episodes} greedy "
         f"episodes per version, versions at least {gap} learner steps apart")
     try:
@@ -92,12 +96,22 @@ def run(args: argparse.Namespace) -> int:
             log(f"[evaluator] weights v{snap.version} (learner step {snap.learner_step}, "
                 f"{snap.env_steps:.0f} env steps): return mean {row.return_mean:.1f} max "
                 f"{row.return_max:.1f} min {row.return_min:.1f} in {row.eval_s:.1f} s")
+            if cfg.eval.video_steps:
+                if tb is None:  # its own event file in the run's tb/, beside the learner's
+                    from shared.metrics import TensorBoardWriter
+                    tb = TensorBoardWriter(Path(args.run_dir) / "tb")
+                from explain.play import write_eval_video
+                write_eval_video(tb, cfg, spec, model, snap.learner_step,
+                                 seed=10_000 + 97 * (evals - 1), log=log)
+                tb.flush()
             if args.max_evals and evals >= args.max_evals:
                 break
         return 0
     finally:
         out.close()
         weights.close()
+        if tb is not None:
+            tb.close()
 
 
 def stop_wait(stop: StopFlag, seconds: float) -> None:

@@ -12,7 +12,7 @@ import os
 import sys
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -71,8 +71,14 @@ def load_run(run_dir: str | Path, checkpoint: str | Path | None = None) -> Loade
         path = Path(checkpoint)
         if not path.is_file():
             raise ExplainError(f"checkpoint {str(path)!r} does not exist")
-        payload = load_checkpoint(path)
+        try:
+            payload = load_checkpoint(path)
+        except Exception as e:  # not a checkpoint, truncated, or holds objects weights_only refuses
+            raise ExplainError(f"checkpoint {str(path)!r} is not a readable checkpoint: "
+                               f"{type(e).__name__}: {str(e).splitlines()[0][:200]}") from None
     else:
+        if not run_dir.is_dir():
+            raise ExplainError(f"run directory {str(run_dir)!r} does not exist")
         found = load_latest(run_dir)
         if found is None:
             raise ExplainError(f"no readable checkpoint under {run_dir / 'checkpoints'}; "
@@ -264,6 +270,13 @@ _EXCLUDED_POSITIONS = {"InvertedPendulum": 0, "Hopper": 1, "Walker2d": 1, "HalfC
                        "Swimmer": 2}
 
 
+class HasEnv(Protocol):
+    """What a simulator renderer needs: the run's config and env facts (a `Loaded` has them)."""
+
+    cfg: RunConfig
+    spec: EnvSpec
+
+
 class StateRenderer:
     """Puts state observations (real or decoded) into the simulator and renders them.
 
@@ -272,7 +285,7 @@ class StateRenderer:
     seen from the same place. Velocities do not change a picture; they are copied when mapped.
     """
 
-    def __init__(self, loaded: Loaded, size: int = 128) -> None:
+    def __init__(self, loaded: HasEnv, size: int = 128) -> None:
         self.size = int(size)
         self.env = LucidEnv(loaded.cfg.env, loaded.spec, seed=0)
         self.env.reset()

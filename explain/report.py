@@ -1,6 +1,7 @@
 """`explain report`: one static HTML page per run, <run_dir>/explain/report.html.
 
 It makes the pictures (latent, imagine, tree, curves; unless told to only gather what exists) and
+the episode video of `lucidzero play` (explain/play.mp4, an H.264 MP4 in a <video> element), and
 puts them on one page with short captions on how to read each. Pictures are referenced by
 relative paths beside the page, so the folder opens from disk (file://) with no server and can
 be copied as a whole. A small inline script checks, once the page has loaded, that every picture
@@ -45,10 +46,39 @@ SECTIONS = [
      "min to max."),
 ]
 
-# Checks every <img> once the page has loaded and writes the result on <body>.
+VIDEO = ("play", "Episode video (lucidzero play)", "play.mp4", "play.json",
+         "Greedy episodes with this checkpoint (no root noise, temperature 0), one frame per "
+         "decision. Left to right: the simulator; what the VAE keeps of it (pixels: the decoded "
+         "frame; state: the decoded state put back into the simulator); the played action per "
+         "actuator; the search's root value (orange) and the network's value (blue) against the "
+         "real discounted return from that step (black), and the predicted reward (orange) "
+         "against the real one (black), so far; the search's most visited root candidates with "
+         "their share of the visits, the played one in orange. Where orange and black part, the "
+         "model is wrong about what comes next.")
+
+# Checks every <img> once the page has loaded, and each <video> once its metadata loaded, and
+# writes the results on <body> (data-videos="src:duration_s:WxH ...", data-videos-failed).
 _CHECK_SCRIPT = """
 window.addEventListener("error", function (e) {
   document.body.setAttribute("data-js-error", String(e.message || e));
+});
+document.addEventListener("DOMContentLoaded", function () {
+  var ok = [], bad = [];
+  function put() {
+    document.body.setAttribute("data-videos", ok.join(" "));
+    document.body.setAttribute("data-videos-failed", bad.join(" "));
+  }
+  Array.prototype.forEach.call(document.querySelectorAll("video"), function (v) {
+    var src = v.getAttribute("src");
+    v.addEventListener("loadedmetadata", function () {
+      ok.push(src + ":" + v.duration.toFixed(3) + ":" + v.videoWidth + "x" + v.videoHeight); put();
+    });
+    v.addEventListener("error", function () {
+      bad.push(src + ":" + (v.error ? v.error.code : "?")); put();
+    });
+    if (v.readyState >= 1) { v.dispatchEvent(new Event("loadedmetadata")); }
+  });
+  put();
 });
 window.addEventListener("load", function () {
   var imgs = Array.prototype.slice.call(document.images);
@@ -66,7 +96,7 @@ h1 { font-size: 1.4em; } h2 { font-size: 1.15em; margin-top: 1.8em; border-botto
 .caption { max-width: 60em; line-height: 1.4; }
 .numbers { font-family: monospace; font-size: 0.9em; color: #444; }
 .missing { color: #a00; }
-img { max-width: 100%; height: auto; border: 1px solid #ddd; }
+img, video { max-width: 100%; height: auto; border: 1px solid #ddd; }
 table { border-collapse: collapse; } td { padding: 0.1em 0.8em 0.1em 0; }
 """
 
@@ -85,6 +115,13 @@ def _numbers(name: str, data: dict) -> str:
         return (f"{data['simulations']} simulations, {data['num_nodes']} nodes "
                 f"({data['shown_nodes']} shown); red path {data['best_path']} with return "
                 f"{data['best_return']:.4g}; action played a{data['chosen_action']}")
+    if name == "play":
+        eps = data["episodes"]
+        rets = ", ".join(f"{e['return']:.1f}" for e in eps)
+        lengths = ", ".join(str(e["length"]) for e in eps)
+        return (f"{len(eps)} episode(s): returns {rets}; lengths {lengths}; {data['frames']} frames "
+                f"{data['frame_width']}x{data['frame_height']}, {data['codec']}, checkpoint step "
+                f"{data['checkpoint_step']}")
     if name == "curves":
         return "; ".join(f"{r['label']}: best max {max(r['return_max']):.4g} over "
                          f"{len(r['return_max'])} evaluations" for r in data["runs"])
@@ -103,6 +140,7 @@ def write_report(run_dir: str | Path, title: str, notes: dict[str, str] | None =
              f"<code>lucidzero explain report</code>. Each picture is a file in this folder "
              f"(PNG; the tree and the curves also as SVG); the numbers behind each are in the JSON "
              f"beside it.</p>"]
+    parts += _video_section(out, notes)
     for name, heading, png, js, caption in SECTIONS:
         parts.append(f"<h2 id='{name}'>{html.escape(heading)}</h2>")
         if (out / png).is_file():
@@ -125,6 +163,24 @@ def write_report(run_dir: str | Path, title: str, notes: dict[str, str] | None =
     path = out / "report.html"
     path.write_text("\n".join(parts))
     return path
+
+
+def _video_section(out: Path, notes: dict[str, str]) -> list[str]:
+    name, heading, mp4, js, caption = VIDEO
+    parts = [f"<h2 id='{name}'>{html.escape(heading)}</h2>"]
+    if not (out / mp4).is_file():
+        why = notes.get(name, "not made yet: run `lucidzero play --run-dir D`")
+        return parts + [f"<p class='missing'>{html.escape(why)}</p>"]
+    parts.append(f"<p class='caption'>{html.escape(caption)}</p>")
+    if (out / js).is_file():
+        try:
+            line = _numbers(name, json.loads((out / js).read_text()))
+        except (KeyError, ValueError, IndexError, TypeError):
+            line = ""
+        if line:
+            parts.append(f"<p class='numbers'>{html.escape(line)} (<a href='{js}'>{js}</a>)</p>")
+    parts.append(f"<video src='{mp4}' controls loop muted preload='auto'></video>")
+    return parts
 
 
 def run_report(loaded: Loaded | None, run_dir: str | Path,

@@ -3,6 +3,7 @@
     lucidzero train --inline --preset P [--run-dir D] [--config F.toml] [--set k=v ...]
     lucidzero bench render|search|pipeline [--json]
     lucidzero codebook --trajectories F --k 64 --out codebook.npy
+    lucidzero play --run-dir D [--checkpoint F] [--episodes N] [--video out.mp4]
 
 Every config problem is reported before anything starts, naming the field and the allowed values.
 """
@@ -138,6 +139,7 @@ ROLE_COMMANDS = [
     ("evaluator", "actor.evaluator", "greedy test episodes for each new weights version"),
     ("keys", "shared.keys", "make CURVE key pairs for cross-host sockets"),
     ("explain", "launch.explain", "pictures of what a checkpoint believes"),
+    ("play", "launch.play", "greedy episodes with a checkpoint, as a video beside the model's view"),
 ]
 
 

@@ -4,7 +4,10 @@
     lucidzero explain imagine --run-dir D [--horizon 10] [--dyn-samples 3] [--start T]
     lucidzero explain tree    --run-dir D [--step K] [--simulations 300] [--top-k 3]
     lucidzero explain curves  --run-dir A [--run-dir B ...] [--label L ...] [--out DIR]
-    lucidzero explain report  --run-dir D [--gather-only]
+    lucidzero explain report  --run-dir D [--gather-only] [--steps 200]
+
+The report also shows the episode video of `lucidzero play` (explain/play.mp4): kept when it was
+made with the same checkpoint, else made anew (one greedy episode of at most --steps steps).
 
 Every file goes under <run_dir>/explain/ (curves of several runs: the first run's, or --out);
 the paths are printed one per line. The latest checkpoint is used unless --checkpoint names one.
@@ -34,7 +37,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", choices=("search", "random"), default="search",
                    help="how episodes are played: greedy search with the checkpoint, or random")
     p.add_argument("--steps", type=int, default=200,
-                   help="latent/imagine: environment steps played to pick states from")
+                   help="latent/imagine: environment steps played to pick states from; "
+                        "report: most steps of the episode video when it is made")
     p.add_argument("--samples", type=int, default=8, help="latent: states shown")
     p.add_argument("--horizon", type=int, default=10, help="imagine: dynamics steps")
     p.add_argument("--dyn-samples", type=int, default=3,
@@ -67,7 +71,27 @@ def _makers(args, loaded) -> dict:
                                  args.max_nodes, args.policy, args.seed,
                                  max_depth=args.max_depth),
         "curves": lambda: run_curves(args.run_dirs, args.out, args.labels),
+        "play": lambda: report_video(loaded, args.steps, args.seed),
     }
+
+
+def report_video(loaded, max_steps: int, seed: int) -> list:
+    """The report's episode video: <run_dir>/explain/play.mp4 as `lucidzero play` left it when
+    it was made with this checkpoint, else one greedy episode of at most `max_steps` steps."""
+    import json
+
+    from explain.common import explain_dir
+    from explain.play import run_play
+
+    out = explain_dir(loaded.run_dir)
+    try:
+        made = json.loads((out / "play.json").read_text())
+        if (out / "play.mp4").is_file() and made.get("checkpoint") == str(loaded.checkpoint):
+            return [out / "play.mp4", out / "play.json"]
+    except (OSError, ValueError):
+        pass
+    video, js, _ = run_play(loaded, episodes=1, seed=seed, max_steps=max_steps)
+    return [video, js]
 
 
 def run(args) -> int:
@@ -95,7 +119,7 @@ def run(args) -> int:
             except ExplainError as e:  # no (usable) checkpoint: curves and what exists
                 print(f"[explain] {e}", file=sys.stderr)
                 loaded = None
-                notes = {k: f"not made: {e}" for k in ("latent", "imagine", "tree")}
+                notes = {k: f"not made: {e}" for k in ("latent", "imagine", "tree", "play")}
             makers = None
             if not args.gather_only:
                 makers = _makers(args, loaded)

@@ -254,6 +254,10 @@ class TrainingLoop:
         self.tb.write(rec.tensorboard_row())
         self.log(f"[eval] step {rec.learner_step} env_steps {rec.env_steps:.0f} wall "
                  f"{rec.wall_s / 60:.1f} min: mean {rec.return_mean:.1f} max {rec.return_max:.1f}")
+        if self.cfg.eval.video_steps:
+            from explain.play import write_eval_video
+            write_eval_video(self.tb, self.cfg, self.spec, self.learner.model, rec.learner_step,
+                             seed=10_000 + 97 * (len(self.evals) - 1), log=self.log)
         return rec
 
     def bootstrap(self) -> bool:

@@ -223,6 +223,11 @@ class EvalConfig:
     """Evaluate after this many learner updates."""
     every_seconds: float = 0.0
     """Also evaluate when this much wall time passed since the last evaluation (0 = off)."""
+    video_steps: int = 0
+    """0 = off. N > 0: after each evaluation, one more greedy episode of at most N steps is
+    drawn as `lucidzero play` draws it and added to TensorBoard as `eval/video` (an animated
+    GIF, what SummaryWriter.add_video writes), by inline training and by the evaluator role.
+    Off by default: it costs its episode's search plus ~the drawing (README, Watching it play)."""
 
 
 @dataclass(frozen=True)
@@ -603,6 +608,7 @@ def validate(cfg: RunConfig) -> RunConfig:
     need(t.bootstrap_samples >= 0, "train.bootstrap_samples must be >= 0")
     need(t.value_scale > 0, "train.value_scale must be positive")
     need(t.recon_pixel_scale > 0, "train.recon_pixel_scale must be positive")
+    need(cfg.eval.video_steps >= 0, f"eval.video_steps: {cfg.eval.video_steps} must be >= 0")
     need(a.num_envs >= 1, "actor.num_envs must be at least 1")
     need(a.segment_length >= 1, "actor.segment_length must be at least 1")
     need(cfg.torch_threads >= 1, "torch_threads must be at least 1")

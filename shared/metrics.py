@@ -156,11 +156,38 @@ class TensorBoardWriter:
         for tag, img in images.items():
             self.writer.add_image(tag, img, int(step), dataformats="HWC")
 
+    def add_video(self, tag: str, frames: Any, step: int, fps: float = 30.0) -> int:
+        """A clip (uint8 [T, H, W, 3]) as TensorBoard's video record: an animated GIF in an
+        image summary, shown in the Images tab. That is what SummaryWriter.add_video writes,
+        but it encodes with moviepy, which this project does not install; Pillow (matplotlib's
+        image library) encodes the same GIF here. Returns the GIF's size in bytes."""
+        from tensorboard.compat.proto.summary_pb2 import Summary
+
+        data = gif_bytes(frames, fps)
+        _, h, w, c = frames.shape
+        image = Summary.Image(height=h, width=w, colorspace=c, encoded_image_string=data)
+        self.writer._get_file_writer().add_summary(
+            Summary(value=[Summary.Value(tag=tag, image=image)]), int(step), time.time())
+        return len(data)
+
     def flush(self) -> None:
         self.writer.flush()
 
     def close(self) -> None:
         self.writer.close()
+
+
+def gif_bytes(frames: Any, fps: float) -> bytes:
+    """A looping animated GIF of RGB uint8 frames [T, H, W, 3] (Pillow)."""
+    import io
+
+    from PIL import Image
+
+    images = [Image.fromarray(f) for f in frames]
+    buf = io.BytesIO()
+    images[0].save(buf, format="GIF", save_all=True, append_images=images[1:],
+                   duration=max(20, int(round(1000 / fps))), loop=0)
+    return buf.getvalue()
 
 
 class TeeWriter:

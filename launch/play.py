@@ -1,0 +1,72 @@
+"""`lucidzero play`: greedy episodes with a checkpoint, written as a video of what the agent sees,
+believes and weighs (explain/play.py draws the panels).
+
+    lucidzero play --run-dir D [--checkpoint F] [--episodes N] [--video out.mp4]
+                   [--max-steps S] [--seed K] [--fps 30]
+
+The video goes to <run_dir>/explain/play.mp4 unless --video names a file; the returns and lengths
+go beside it as JSON (play.json, or out.json) and are printed at the end. `lucidzero explain
+report` shows the video when it is at the default place. Exit status 2 with the reason on stderr
+for a missing run directory, a missing or unreadable checkpoint, or a bad argument.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import warnings
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.description = __doc__
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
+    p.add_argument("--run-dir", required=True, help="run directory (config and checkpoints)")
+    p.add_argument("--checkpoint", default=None, help="checkpoint file (default: the latest)")
+    p.add_argument("--episodes", type=int, default=1, help="greedy episodes played")
+    p.add_argument("--video", default=None,
+                   help="output .mp4 (default <run_dir>/explain/play.mp4); JSON beside it")
+    p.add_argument("--max-steps", type=int, default=0,
+                   help="stop after this many decisions in all (0: whole episodes)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the episodes")
+    p.add_argument("--fps", type=float, default=30.0, help="frames per second of the video")
+
+
+def run(args: argparse.Namespace) -> int:
+    # shared.models converts the read-only action table with torch.as_tensor: harmless here
+    warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
+    import torch
+
+    from explain.common import ExplainError, load_run
+
+    torch.set_num_threads(1)  # several processes share the cores (launch.cli caps the others)
+    bad = [f"--{name} {v}: must be at least {lo}" for name, v, lo in
+           (("episodes", args.episodes, 1), ("max-steps", args.max_steps, 0))
+           if v < lo]
+    if args.fps <= 0:
+        bad.append(f"--fps {args.fps}: must be positive")
+    if args.video is not None and not args.video.lower().endswith(".mp4"):
+        bad.append(f"--video {args.video}: the file name must end in .mp4")
+    if bad:
+        print(f"lucidzero play: {'; '.join(bad)}", file=sys.stderr)
+        return 2
+    try:
+        loaded = load_run(args.run_dir, args.checkpoint)
+    except ExplainError as e:
+        print(f"lucidzero play: {e}", file=sys.stderr)
+        return 2
+    from explain.play import run_play
+
+    video, js, summary = run_play(loaded, args.episodes, args.seed, args.video, args.max_steps,
+                                  args.fps)
+    for i, ep in enumerate(summary["episodes"]):
+        print(f"[play] episode {i + 1}: return {ep['return']:.2f}, length {ep['length']}"
+              f"{'' if ep['ended'] else ' (cut by --max-steps)'}", flush=True)
+    print(f"[play] mean return {summary['return_mean']:.2f}, mean length "
+          f"{summary['length_mean']:.1f}; {summary['frames']} frames "
+          f"{summary['frame_width']}x{summary['frame_height']} ({summary['codec']}, "
+          f"{summary['video_bytes'] / 1e6:.2f} MB)", flush=True)
+    print(video, flush=True)
+    print(js, flush=True)
+    print(json.dumps({k: summary[k] for k in ("return_mean", "length_mean", "steps")}), flush=True)
+    return 0

@@ -1,0 +1,207 @@
+"""`lucidzero play`: on checkpoints trained through the real CLI (InvertedPendulum from pixels and
+from state, Hopper from state; tiny budgets), the MP4 is H.264, reads back with one frame per
+step played at the documented size, its episodes are the evaluation's own, the report's <video>
+plays it in headless Chromium (duration and size read from the element, a screenshot taken),
+inline training puts the clip into TensorBoard when eval.video_steps asks, and bad input gets
+a clear error.
+
+The three runs are trained once per module (~25 s together); the muzero checkpoint is an
+untrained model saved directly (it only has to draw its "no decoder" panel).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from explain.play import FRAME_H, FRAME_W  # noqa: E402
+from explain.video import read_video  # noqa: E402
+from launch.cli import main as cli_main  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+
+# name -> the smoke preset's overrides; budgets small enough to train in seconds
+RUNS = {
+    "ip-pixels": ["eval.video_steps=6"],  # also checks the TensorBoard clip of inline training
+    "ip-state": ["env.obs_mode=state"],
+    "hopper-state": ["env.env_id=Hopper-v5", "env.obs_mode=state", "env.max_episode_steps=30"],
+}
+
+
+def _train(run_dir: Path, sets: list[str]) -> Path:
+    env = {**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1", "LP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "launch.cli", "train", "--inline", "--preset", "smoke",
+           "--run-dir", str(run_dir), "--set", "max_env_steps=150",
+           "--set", "train.training_steps=40"]
+    for s in sets:
+        cmd += ["--set", s]
+    out = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    assert list((run_dir / "checkpoints").glob("ckpt-*.pt"))
+    return run_dir
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> dict[str, Path]:
+    base = tmp_path_factory.mktemp("play")
+    return {name: _train(base / name, sets) for name, sets in RUNS.items()}
+
+
+def cli(capsys, *args: str) -> tuple[int, str, str]:
+    capsys.readouterr()
+    rc = cli_main(list(args))
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def _chromium() -> str | None:
+    for name in ("chromium", "chromium-browser", "google-chrome"):
+        if shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", list(RUNS))
+def test_play_mp4_reads_back_and_episodes_are_the_evaluations(runs, name, capsys, tmp_path):
+    from actor.self_play import evaluate
+    from explain.common import load_run
+
+    video = tmp_path / "clip.mp4"
+    rc, out, err = cli(capsys, "play", "--run-dir", str(runs[name]), "--episodes", "2",
+                       "--seed", "3", "--video", str(video))
+    assert rc == 0, err
+    summary = json.loads((tmp_path / "clip.json").read_text())
+    info, frames = read_video(video, keep=(0,))
+    assert info.codec == "h264"
+    assert (info.width, info.height) == (FRAME_W, FRAME_H) == (1136, 240)
+    lengths = [e["length"] for e in summary["episodes"]]
+    assert len(lengths) == 2 and all(e["ended"] for e in summary["episodes"])
+    assert info.frames == sum(lengths) == summary["frames"] == summary["steps"]
+    assert info.fps == pytest.approx(30.0)
+    # printed at the end, and the same as in the JSON
+    for i, e in enumerate(summary["episodes"]):
+        assert f"episode {i + 1}: return {e['return']:.2f}, length {e['length']}" in out
+    assert json.loads(out.strip().splitlines()[-1])["return_mean"] == pytest.approx(
+        summary["return_mean"])
+    # the first episode is the one the evaluation plays with that seed
+    loaded = load_run(runs[name])
+    assert evaluate(loaded.cfg, loaded.spec, loaded.model, 1, seed=3)[0] == pytest.approx(
+        summary["episodes"][0]["return"])
+    # the world panel holds a rendered scene, not a blank
+    world = frames[0][42:42 + 192, 4:4 + 192]
+    assert world.std() > 5.0
+
+
+@pytest.mark.parametrize("name", list(RUNS))
+def test_report_video_plays_in_headless_chromium(runs, name, capsys, tmp_path):
+    rc, out, err = cli(capsys, "play", "--run-dir", str(runs[name]), "--max-steps", "40")
+    assert rc == 0, err
+    rc, out, err = cli(capsys, "explain", "report", "--run-dir", str(runs[name]), "--gather-only")
+    assert rc == 0, err
+    page = runs[name] / "explain" / "report.html"
+    assert "<video src='play.mp4'" in page.read_text()
+    frames = json.loads((page.parent / "play.json").read_text())["frames"]
+    browser = _chromium()
+    if browser is None:
+        pytest.skip("chromium is not installed (launch/setup.sh installs it as root); the page "
+                    "and the MP4 were checked above")
+    common = [browser, "--headless=new", "--disable-gpu", "--no-sandbox",
+              "--virtual-time-budget=10000"]
+    dom = subprocess.run([*common, "--dump-dom", page.resolve().as_uri()], capture_output=True,
+                         text=True, timeout=90)
+    assert dom.returncode == 0, dom.stderr[-2000:]
+    body = dom.stdout[dom.stdout.find("<body"):].split(">", 1)[0]
+    assert 'data-videos-failed=""' in body and "data-js-error" not in body, body
+    videos = body.split('data-videos="', 1)[1].split('"', 1)[0].split()
+    assert len(videos) == 1, body
+    src, duration, size = videos[0].split(":")
+    assert src == "play.mp4" and size == f"{FRAME_W}x{FRAME_H}"
+    assert float(duration) == pytest.approx(frames / 30.0, abs=0.05)
+    shot = tmp_path / "report.png"
+    res = subprocess.run([*common, "--window-size=1300,900", f"--screenshot={shot}",
+                          page.resolve().as_uri()], capture_output=True, text=True, timeout=90)
+    assert res.returncode == 0 and shot.is_file(), res.stderr[-2000:]
+    import cv2
+
+    img = cv2.imread(str(shot))
+    assert img is not None and img.shape[:2] == (900, 1300) and img.std() > 5.0
+
+
+def test_report_keeps_a_video_of_its_checkpoint_and_remakes_others(runs, capsys):
+    from explain.common import load_run
+    from launch.explain import report_video
+
+    run = runs["ip-state"]
+    loaded = load_run(run)
+    out = run / "explain"
+    out.mkdir(exist_ok=True)
+    for f in ("play.mp4", "play.json"):
+        (out / f).unlink(missing_ok=True)
+    first = report_video(loaded, 7, 0)  # none yet: made, at most 7 steps
+    made = json.loads(first[1].read_text())
+    assert made["frames"] <= 7 and read_video(first[0])[0].frames == made["frames"]
+    stamp = first[0].stat().st_mtime_ns
+    assert report_video(loaded, 7, 0) == first and first[0].stat().st_mtime_ns == stamp
+    made["checkpoint"] = "another.pt"
+    first[1].write_text(json.dumps(made))
+    report_video(loaded, 3, 0)  # made with another checkpoint: made anew
+    assert json.loads(first[1].read_text())["frames"] <= 3
+
+
+def test_inline_training_puts_the_clip_into_tensorboard(runs):
+    from PIL import Image
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(runs["ip-pixels"] / "tb"), size_guidance={"images": 0})
+    acc.Reload()
+    assert "eval/video" in acc.Tags()["images"]
+    clips = acc.Images("eval/video")
+    assert clips and all(c.width == FRAME_W and c.height == FRAME_H for c in clips)
+    gif = Image.open(io.BytesIO(clips[-1].encoded_image_string))
+    assert gif.format == "GIF" and 1 <= gif.n_frames <= 6
+    assert "eval/video_s" in acc.Tags()["scalars"]
+
+
+def test_muzero_baseline_plays_without_a_model_view(tmp_path, capsys):
+    from learner.checkpoint import learner_payload, save_checkpoint
+    from learner.trainer import Learner
+    from shared.config import load_config
+    from shared.envs import make_spec
+
+    cfg = load_config("smoke", None, ["model.kind=muzero", "env.obs_mode=state"])
+    cfg.write(tmp_path)
+    save_checkpoint(tmp_path, 0, learner_payload(Learner(cfg, make_spec(cfg.env))))
+    rc, out, err = cli(capsys, "play", "--run-dir", str(tmp_path), "--max-steps", "5")
+    assert rc == 0, err
+    info, _ = read_video(tmp_path / "explain" / "play.mp4")
+    assert info.frames == json.loads((tmp_path / "explain" / "play.json").read_text())["frames"]
+    assert 1 <= info.frames <= 5
+
+
+def test_bad_input_is_named(tmp_path, capsys, runs):
+    rc, _, err = cli(capsys, "play", "--run-dir", str(tmp_path / "nowhere"))
+    assert rc == 2 and "run directory" in err and "does not exist" in err
+    rc, _, err = cli(capsys, "play", "--run-dir", str(tmp_path))
+    assert rc == 2 and "no readable checkpoint" in err
+    rc, _, err = cli(capsys, "play", "--run-dir", str(runs["ip-state"]), "--checkpoint",
+                     str(tmp_path / "missing.pt"))
+    assert rc == 2 and "missing.pt" in err and "does not exist" in err
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    rc, _, err = cli(capsys, "play", "--run-dir", str(runs["ip-state"]), "--checkpoint", str(junk))
+    assert rc == 2 and "junk.pt" in err and "not a readable checkpoint" in err
+    rc, _, err = cli(capsys, "play", "--run-dir", str(runs["ip-state"]), "--episodes", "0",
+                     "--video", str(tmp_path / "x.avi"))
+    assert rc == 2 and "--episodes 0" in err and "x.avi" in err

@@ -85,7 +85,8 @@ def _mix_noise(p: np.ndarray, rngs: list[np.random.Generator], cfg: SearchConfig
     return p
 
 
-def sample_candidates(logp: np.ndarray, u: np.ndarray, bins: int) -> tuple[np.ndarray, np.ndarray]:
+def sample_candidates(logp: np.ndarray, u: np.ndarray, bins: int, mode_first: bool = False
+                      ) -> tuple[np.ndarray, np.ndarray]:
     """Sampled MuZero's candidate actions of n nodes from their factorized policies.
 
     logp [n, act_dim * bins]: per-actuator log-probabilities (the model's output for a sampled
@@ -94,11 +95,15 @@ def sample_candidates(logp: np.ndarray, u: np.ndarray, bins: int) -> tuple[np.nd
     sum_j b_j bins^(act_dim - 1 - j) (first actuator slowest, as the grid's enumeration).
     Returns (cand [n, K] int64: the distinct draws ascending, then -1; prior [n, K] float64:
     each distinct draw's share of the K draws, beta-hat, -inf in the unused slots, so pUCT
-    never picks them). Both search implementations call this one function."""
+    never picks them). `mode_first`: draw 0 is the policy's mode (each actuator's most likely
+    bin, the lowest on ties) instead of a sample (its uniforms unused), so the action a greedy
+    policy would take is always searched. Both search implementations call this function."""
     n, K, D = u.shape
     p = np.exp(np.asarray(logp, dtype=np.float64).reshape(n, D, bins))
     cdf = np.cumsum(p, -1)[:, :, :-1]  # [n, D, bins - 1]
     b = (cdf[:, None, :, :] < u[..., None]).sum(-1)  # [n, K, D]
+    if mode_first:
+        b[:, 0] = p.argmax(-1)
     radix = bins ** np.arange(D - 1, -1, -1, dtype=np.int64)
     srt = np.sort(b.astype(np.int64) @ radix, axis=1)  # [n, K]
     first = np.ones((n, K), dtype=bool)
@@ -374,7 +379,8 @@ class BatchedMCTS:
             full_root_prior = None
             act_dim, bins = self.grid
             u = np.stack([r.random((C, act_dim)) for r in rngs])
-            tr.cand[base], tr.cand_prior[base] = sample_candidates(root_logits, u, bins)
+            tr.cand[base], tr.cand_prior[base] = sample_candidates(root_logits, u, bins,
+                                                                   cfg.sampled_mode_first)
             if add_noise and cfg.exploration_fraction > 0:
                 for t in range(T):
                     noise_sampled_root(tr.cand_prior[base[t]], tr.cand[base[t]], rngs[t], cfg)
@@ -457,7 +463,8 @@ class BatchedMCTS:
                 logits = leaf_logits if new_t.size == T else leaf_logits[torch.from_numpy(new_t)]
                 if self.grid:
                     u = np.stack([rngs[t].random((C, self.grid[0])) for t in new_t])
-                    lc, lprior = sample_candidates(logits.numpy(), u, self.grid[1])
+                    lc, lprior = sample_candidates(logits.numpy(), u, self.grid[1],
+                                                   cfg.sampled_mode_first)
                 else:
                     lp = torch.softmax(logits.float().contiguous(), -1)  # = softmax(), float32
                     lc = top_candidates(lp, C)

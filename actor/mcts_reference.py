@@ -55,7 +55,7 @@ def _sample(node: Node, logits: np.ndarray, rng: np.random.Generator, cfg: Searc
             grid: tuple[int, int]) -> None:
     """A sampled grid's node: K draws from its factorized policy, the distinct ones kept."""
     cand, prior = sample_candidates(logits[None], rng.random((1, cfg.sampled_actions, grid[0])),
-                                    grid[1])
+                                    grid[1], cfg.sampled_mode_first)
     node.cands = [int(a) for a in cand[0] if a >= 0]
     node.cand_priors = [float(p) for a, p in zip(cand[0], prior[0], strict=True) if a >= 0]
 

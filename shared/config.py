@@ -142,6 +142,9 @@ class SearchConfig:
     """`env.action_mode = sampled` only: K, the joint actions drawn per expanded node from the
     factorized policy (Sampled MuZero, Hubert et al. 2021); duplicates merge, and a candidate's
     prior is its share of the K draws (beta-hat / beta * pi with beta = pi)."""
+    sampled_mode_first: bool = False
+    """`sampled` only: the first of the K draws of every node is the policy's mode (each
+    actuator's most likely bin), so the greedy action is always among the candidates."""
 
 
 @dataclass(frozen=True)

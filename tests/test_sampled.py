@@ -100,6 +100,19 @@ def test_sample_candidates_merges_duplicates_and_priors_are_draw_shares():
     assert prior[0, :n].sum() == pytest.approx(1.0)
 
 
+def test_mode_first_puts_the_greedy_action_among_the_candidates():
+    bins, D, K = 4, 3, 5
+    p = np.array([[0.1, 0.2, 0.3, 0.4], [0.7, 0.1, 0.1, 0.1], [0.25, 0.25, 0.4, 0.1]])
+    u = np.random.default_rng(3).random((1, K, D))
+    mode = 3 * 16 + 0 * 4 + 2
+    cand, prior = sample_candidates(np.log(p).reshape(1, -1), u, bins, mode_first=True)
+    assert mode in cand[0]
+    assert prior[0, list(cand[0]).index(mode)] >= 1 / K
+    # the other draws are the ones made without it: only draw 0 changed
+    rest, _ = sample_candidates(np.log(p).reshape(1, -1), u[:, 1:], bins)
+    assert set(rest[0][rest[0] >= 0]) | {mode} == set(cand[0][cand[0] >= 0])
+
+
 def test_sample_candidates_follow_the_factorized_policy():
     bins, D, K = 4, 3, 40_000
     p = np.random.default_rng(1).dirichlet(np.ones(bins), size=D)  # [D, bins]
@@ -126,11 +139,13 @@ def test_grid_marginals_are_the_visit_distributions_per_actuator():
 
 
 @pytest.mark.parametrize("add_noise", [False, True])
-@pytest.mark.parametrize("max_depth,k,simulations", [(50, 8, 40), (3, 4, 25), (50, 16, 10)])
-def test_sampled_batched_equals_reference(add_noise, max_depth, k, simulations):
+@pytest.mark.parametrize("max_depth,k,simulations,mode_first",
+                         [(50, 8, 40, False), (3, 4, 25, False), (50, 16, 10, False),
+                          (50, 8, 30, True)])
+def test_sampled_batched_equals_reference(add_noise, max_depth, k, simulations, mode_first):
     D, bins, T = 3, 5, 3
     model = GridToy(D, bins, seed=k)
-    cfg = _scfg(simulations, k, max_depth=max_depth)
+    cfg = _scfg(simulations, k, max_depth=max_depth, sampled_mode_first=mode_first)
     g = torch.Generator().manual_seed(7)
     root_state = torch.randn(T, 4, generator=g, dtype=torch.float64)
     root_logits, root_value = (t.numpy() for t in model.prediction_inference(root_state))

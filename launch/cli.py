@@ -1,7 +1,7 @@
 """The `lucidzero` command: one entry point, a subcommand per role or tool.
 
     lucidzero train --inline --preset P [--run-dir D] [--config F.toml] [--set k=v ...]
-    lucidzero bench render|search|pipeline [--json]
+    lucidzero bench render|search|pipeline|learner [--json]
     lucidzero codebook --trajectories F --k 64 --out codebook.npy
     lucidzero play --run-dir D [--checkpoint F] [--episodes N] [--video out.mp4]
 
@@ -67,6 +67,10 @@ def cmd_bench(args) -> int:
     if args.what == "render":
         from bench.render import bench_render
         out = bench_render(args.env or "HalfCheetah-v5", args.size, args.steps)
+    elif args.what == "learner":
+        from bench.learner import bench_learner
+        out = bench_learner(preset=args.preset or "hopper", sets=args.sets, rounds=args.rounds,
+                            threads=args.threads)
     elif args.what == "pipeline":
         from bench.pipeline import bench_pipeline
         out = bench_pipeline(preset=args.preset or "smoke", sets=args.sets)
@@ -98,7 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.set_defaults(func=cmd_train)
 
     b = sub.add_parser("bench", help="benchmarks that print JSON")
-    b.add_argument("what", choices=["render", "search", "pipeline"])
+    b.add_argument("what", choices=["render", "search", "pipeline", "learner"])
     b.add_argument("--env", default=None, help="gymnasium MuJoCo id (default HalfCheetah-v5)")
     b.add_argument("--size", type=int, default=64, help="render: frame side")
     b.add_argument("--steps", type=int, default=300, help="render: steps per path")
@@ -106,8 +110,12 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--simulations", type=int, default=20, help="search: simulations per move")
     b.add_argument("--moves", type=int, default=30, help="search: moves timed per variant")
     b.add_argument("--preset", default=None,
-                   help="preset of the model and env (search: halfcheetah, pipeline: smoke)")
-    b.add_argument("--set", dest="sets", action="append", default=[], help="search: overrides")
+                   help="preset of the model and env (search: halfcheetah, pipeline: smoke, "
+                        "learner: hopper)")
+    b.add_argument("--set", dest="sets", action="append", default=[], help="search, learner: overrides")
+    b.add_argument("--rounds", type=int, default=7,
+                   help="learner: interleaved rounds (plain, fast) of 3 updates each")
+    b.add_argument("--threads", type=int, default=1, help="learner: torch threads")
     b.add_argument("--json", action="store_true", help="one line of JSON")
     b.set_defaults(func=cmd_bench)
 

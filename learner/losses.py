@@ -16,6 +16,7 @@ and halves the gradient entering each recurrent step (MuZero Appendix G).
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import torch
@@ -41,7 +42,14 @@ class TorchBatch:
 
     @staticmethod
     def from_batch(b: Batch, device: str | torch.device = "cpu") -> TorchBatch:
-        t = lambda a: torch.as_tensor(a, device=device)  # noqa: E731
+        """The batch's arrays as tensors on `device`: shared with the numpy arrays on the CPU;
+        on CUDA copied through pinned host memory without blocking (the update's first kernels
+        wait for them on the same stream, the host goes on queuing work)."""
+        device = torch.device(device)
+        if device.type == "cuda":
+            t = lambda a: torch.as_tensor(a).pin_memory().to(device, non_blocking=True)  # noqa: E731
+        else:
+            t = lambda a: torch.as_tensor(a, device=device)  # noqa: E731
         return TorchBatch(obs=t(b.obs), obs_mask=t(b.obs_mask), actions=t(b.actions),
                           reward_target=t(b.reward_target), reward_mask=t(b.reward_mask),
                           value_target=t(b.value_target), value_mask=t(b.value_mask),
@@ -85,9 +93,35 @@ def head_loss(model: LucidModel, raw: torch.Tensor, target: torch.Tensor) -> tor
     return F.smooth_l1_loss(raw, target / model.value_scale, reduction="none")
 
 
+class SectionClock:
+    """Wall time per named section of an update, for `lucidzero bench learner`: mark(name)
+    charges the time since the previous mark to `name`. On CUDA it synchronises first, so a
+    section holds its kernels' time, not their launch. The train loop passes none (no cost)."""
+
+    def __init__(self, device: torch.device) -> None:
+        self.cuda = device.type == "cuda"
+        self.seconds: dict[str, float] = {}
+        self.start()
+
+    def start(self) -> None:
+        if self.cuda:
+            torch.cuda.synchronize()
+        self._t = time.perf_counter()
+
+    def mark(self, name: str) -> None:
+        if self.cuda:
+            torch.cuda.synchronize()
+        now = time.perf_counter()
+        self.seconds[name] = self.seconds.get(name, 0.0) + now - self._t
+        self._t = now
+
+
 def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
-                   pretrain: bool = False) -> LossTerms:
-    """l for one batch. `pretrain` (the bootstrap phase) keeps l_h and l_g only."""
+                   pretrain: bool = False, clock: SectionClock | None = None,
+                   batched_heads: bool = False) -> LossTerms:
+    """l for one batch. `pretrain` (the bootstrap phase) keeps l_h and l_g only. `clock`
+    (benchmarks) times the sections encode, decode, unroll. `batched_heads` (the learner's
+    fast path) runs the prediction heads once over all K+1 steps: the same l."""
     B, K1 = b.obs.shape[:2]
     K = K1 - 1
     lucid = model.kind == "lucid"
@@ -100,6 +134,8 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
         with torch.no_grad():
             rest = b.obs[:, 1:].reshape(B * K, *b.obs.shape[2:])
             mu_rest = model.representation.encode(rest)[0].view(B, K, -1)
+    if clock is not None:
+        clock.mark("encode")
 
     if lucid:
         z0 = mu0 + (0.5 * logvar0).exp() * torch.randn_like(mu0)
@@ -112,20 +148,26 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
     else:
         z0 = mu0
         recon_loss = kl = zero
+    if clock is not None:
+        clock.mark("decode")
     # the heads and the dynamics start from the sample or from the mean the search acts on
     state = model.root_from_latent(mu0 if cfg.root_latent == "mean" else z0)
 
-    logits, values = [], []
-    lg, lv = model.predict(state)
-    logits.append(lg)
-    values.append(lv)
+    # f on each step's state: one call per step (the plain path), or one call on the K+1
+    # states stacked (batched_heads: the same rows through the same layers, 6x fewer ops)
+    states, logits, values = [state], [], []
+    if not batched_heads:
+        lg, lv = model.predict(state)
+        logits.append(lg)
+        values.append(lv)
     latent_nll, reward_loss, consistency = [], [], []
     L = model.latent_dim
     for k in range(1, K1):
         state = scale_gradient(state, 0.5)
         noise = None
         if lucid:
-            noise = torch.cat([torch.rand(B, 1), torch.randn(B, L)], -1).to(state)
+            noise = torch.cat([torch.rand(B, 1, device=state.device),
+                               torch.randn(B, L, device=state.device)], -1)
         state, r, mix = model.transition(state, b.actions[:, k - 1], noise)
         rl = head_loss(model, r, b.reward_target[:, k - 1])
         reward_loss.append(_masked_mean(rl, b.reward_mask[:, k - 1]))
@@ -136,12 +178,20 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
             pred = model.latent_of(state)
             tz = target_z if lucid else model.root_from_latent(target_z)
             consistency.append(_masked_mean((pred - tz).pow(2).mean(-1), b.obs_mask[:, k]))
-        lg, lv = model.predict(state)
-        logits.append(lg)
-        values.append(lv)
+        if batched_heads:
+            states.append(state)
+        else:
+            lg, lv = model.predict(state)
+            logits.append(lg)
+            values.append(lv)
 
-    logits_t = torch.stack(logits, 1)  # [B, K+1, A]
-    values_t = torch.stack(values, 1)  # [B, K+1], or [B, K+1, bins] for the twohot head
+    if batched_heads:  # rows k*B .. (k+1)*B - 1 are step k
+        lg, lv = model.predict(torch.cat(states, 0))
+        logits_t = lg.view(K1, B, *lg.shape[1:]).transpose(0, 1)
+        values_t = lv.view(K1, B, *lv.shape[1:]).transpose(0, 1)
+    else:
+        logits_t = torch.stack(logits, 1)  # [B, K+1, A]
+        values_t = torch.stack(values, 1)  # [B, K+1], or [B, K+1, bins] for the twohot head
     v_loss = _masked_mean(head_loss(model, values_t, b.value_target), b.value_mask)
     # a target the replay truncated to its largest entries (a Gumbel root's dense improved
     # policy) is renormalised over what it kept; a full visit distribution sums to 1 already
@@ -165,5 +215,7 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
     total = l_g + l_h + cfg.latent_consistency_weight * cons_t
     if not pretrain:
         total = total + cfg.value_loss_weight * v_loss + cfg.policy_loss_weight * p_loss
+    if clock is not None:
+        clock.mark("unroll")
     return LossTerms(total=total, latent_nll=latent_t, reward=reward_t, value=v_loss,
                      policy=p_loss, recon=recon_loss, kl=kl, consistency=cons_t)

@@ -7,8 +7,9 @@ import time
 import numpy as np
 import torch
 
-from learner.losses import TorchBatch, compute_losses
+from learner.losses import SectionClock, TorchBatch, compute_losses
 from shared.config import RunConfig
+from shared.device import resolve_conv_dtype, resolve_device
 from shared.models import LucidModel, build_model
 from shared.types import Batch
 
@@ -24,19 +25,20 @@ def reanalyse_values(target: LucidModel, tb: TorchBatch, batch: Batch, fraction:
     n = min(B, int(np.ceil(fraction * B)))
     if n == 0:
         return 0
-    boot = torch.as_tensor(batch.bootstrap_obs[:n])  # [n, K+1, ...]
+    dev = tb.value_target.device
+    boot = torch.as_tensor(batch.bootstrap_obs[:n]).to(dev)  # [n, K+1, ...]
     flat = boot.reshape(-1, *boot.shape[2:])
-    disc = torch.as_tensor(batch.bootstrap_discount[:n])
+    disc = torch.as_tensor(batch.bootstrap_discount[:n]).to(dev)
     need = disc.reshape(-1) > 0
-    v = torch.zeros(flat.shape[0])
+    v = torch.zeros(flat.shape[0], device=dev)
     if bool(need.any()):
         _, _, v_need = target.initial_inference(flat[need])
         v[need] = v_need.float()
-    z = torch.as_tensor(batch.value_reward_sum[:n]) + disc * v.view(disc.shape)
+    z = torch.as_tensor(batch.value_reward_sum[:n]).to(dev) + disc * v.view(disc.shape)
     tb.value_target = tb.value_target.clone()
     tb.value_mask = tb.value_mask.clone()
     tb.value_target[:n] = z
-    tb.value_mask[:n] = torch.as_tensor(batch.bootstrap_mask[:n])
+    tb.value_mask[:n] = torch.as_tensor(batch.bootstrap_mask[:n]).to(dev)
     return n
 
 
@@ -47,12 +49,19 @@ class Learner:
     independent of the update count, so actors can be told which weights a move was played with.
     """
 
-    def __init__(self, cfg: RunConfig, spec) -> None:
-        self.cfg = cfg
+    def __init__(self, cfg: RunConfig, spec, plain: bool = False) -> None:
+        """`plain`: the fp32 eager reference path (contiguous layout, the foreach Adam), what
+        `lucidzero bench learner` and tests/test_fast_update.py compare the fast path with;
+        otherwise `train.precision`, `train.channels_last` and a fused Adam apply."""
+        self.cfg, self.plain = cfg, plain
+        self.device = resolve_device(cfg.device)
         torch.manual_seed(cfg.train.seed)
-        self.model: LucidModel = build_model(spec, cfg.model, cfg.train.value_scale)
+        self.model: LucidModel = build_model(spec, cfg.model, cfg.train.value_scale).to(self.device)
+        self.conv_dtype = None if plain else resolve_conv_dtype(cfg.train.precision, self.device)
+        self.model.use_fast_convs(self.conv_dtype, cfg.train.channels_last and not plain)
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.train.lr,
-                                    weight_decay=cfg.train.weight_decay)
+                                    weight_decay=cfg.train.weight_decay,
+                                    **({} if plain else {"fused": True}))
         self.step = 0  # learner updates done
         self.weights_version = 0
         self.update_seconds = 0.0
@@ -60,14 +69,18 @@ class Learner:
         self.target_model: LucidModel | None = None
         self._target_step = -1  # learner step of its last refresh (-1: before the first)
         if cfg.train.reanalyse_fraction > 0:
-            self.target_model = build_model(spec, cfg.model, cfg.train.value_scale)
+            self.target_model = build_model(spec, cfg.model, cfg.train.value_scale).to(self.device)
             self.target_model.load_state_dict(self.model.state_dict())
             self.target_model.eval()
 
-    def update(self, batch: Batch, pretrain: bool = False) -> dict[str, float]:
-        """One update; returns named metrics (losses, gradient norm)."""
+    def update(self, batch: Batch, pretrain: bool = False,
+               clock: SectionClock | None = None) -> dict[str, float]:
+        """One update; returns named metrics (losses, gradient norm). `clock` (benchmarks)
+        times its sections: batch, encode, decode, unroll, backward, optimizer."""
         t0 = time.perf_counter()
-        tb = TorchBatch.from_batch(batch)
+        tb = TorchBatch.from_batch(batch, self.device)
+        if clock is not None:
+            clock.mark("batch")
         reanalysed = 0
         if self.target_model is not None and not pretrain and batch.bootstrap_obs.size:
             if self.step - self._target_step >= self.cfg.train.target_update_every or \
@@ -77,11 +90,16 @@ class Learner:
             reanalysed = reanalyse_values(self.target_model, tb, batch,
                                           self.cfg.train.reanalyse_fraction)
         self.model.train()
-        terms = compute_losses(self.model, tb, self.cfg.train, pretrain)
+        terms = compute_losses(self.model, tb, self.cfg.train, pretrain, clock,
+                               batched_heads=not self.plain)
         self.opt.zero_grad(set_to_none=True)
         terms.total.backward()
+        if clock is not None:
+            clock.mark("backward")
         gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.train.grad_clip)
         self.opt.step()
+        if clock is not None:
+            clock.mark("optimizer")
         self.step += 1
         self.update_seconds += time.perf_counter() - t0
         out = terms.metrics()
@@ -97,4 +115,6 @@ class Learner:
         return self.weights_version
 
     def weights(self) -> dict[str, torch.Tensor]:
-        return {k: v.detach().clone() for k, v in self.model.state_dict().items()}
+        """The model's weights as contiguous CPU copies (they load on any device)."""
+        return {k: v.detach().to("cpu", memory_format=torch.contiguous_format, copy=True)
+                for k, v in self.model.state_dict().items()}

@@ -212,6 +212,14 @@ class TrainConfig:
     (model.value_head=scalar; the twohot head ignores it)."""
     seed: int = 0
     """Seed of torch and numpy in the learner."""
+    precision: Literal["auto", "fp32", "bf16"] = "auto"
+    """Precision of the learner's convolutions (VAE encoder and decoder; the rest of the update
+    stays fp32): `bf16` autocast, `fp32`, or `auto`: bf16 on CUDA and on CPUs with native bf16
+    (AVX512-BF16 / AMX), fp32 elsewhere. The loss terms match the fp32 path to about 1e-2
+    relative (tests/test_fast_update.py); `lucidzero bench learner` measures the gain."""
+    channels_last: bool = True
+    """Pixels: the learner's convolutions use the NHWC memory layout (oneDNN's fast path on CPU,
+    tensor cores on CUDA). Exact: the same numbers in another layout."""
 
 
 @dataclass(frozen=True)
@@ -257,6 +265,10 @@ class RunConfig:
     """Checkpoints kept in the run directory (oldest deleted)."""
     torch_threads: int = 1
     """torch intra-op threads per process (several processes share 2 cores)."""
+    device: str = "auto"
+    """Where the learner trains and actors and the evaluator run their networks: `auto` (CUDA if
+    torch sees a device, else the CPU), `cpu`, `cuda` or `cuda:N` (refused where there is no CUDA
+    device). Checkpoints and published weights are device-free: they load anywhere."""
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -627,4 +639,7 @@ def validate(cfg: RunConfig) -> RunConfig:
     need(a.num_envs >= 1, "actor.num_envs must be at least 1")
     need(a.segment_length >= 1, "actor.segment_length must be at least 1")
     need(cfg.torch_threads >= 1, "torch_threads must be at least 1")
+    need(cfg.device in ("auto", "cpu", "cuda") or
+         (cfg.device.startswith("cuda:") and cfg.device[5:].isdigit()),
+         f"device: {cfg.device!r} is not one of 'auto', 'cpu', 'cuda', 'cuda:N'")
     return cfg

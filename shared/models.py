@@ -20,6 +20,7 @@ joint actions share what the model learned about them, for grids and codebooks a
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -111,6 +112,13 @@ class ResidualMLP(nn.Module):
 # ----------------------------------------------------------------------------------------------
 
 
+def conv_autocast(x: torch.Tensor, dtype: torch.dtype | None):
+    """autocast to `dtype` on x's device, or nothing (fp32) for None."""
+    if dtype is None:
+        return contextlib.nullcontext()
+    return torch.autocast(device_type=x.device.type, dtype=dtype)
+
+
 class ConvEncoder(nn.Module):
     """Four stride-2 4x4 convolutions (World Models' encoder, channels from the config)."""
 
@@ -123,9 +131,12 @@ class ConvEncoder(nn.Module):
         self.net = nn.Sequential(*layers)
         self.feat_side = size // 16
         self.fc = nn.Linear(c * self.feat_side * self.feat_side, out)
+        self.conv_dtype: torch.dtype | None = None  # see LucidModel.use_fast_convs
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.fc(self.net(x).flatten(1))
+        with conv_autocast(x, self.conv_dtype):
+            h = self.net(x)
+        return self.fc(h.flatten(1).float())  # the latent's layer in fp32
 
 
 class DeconvDecoder(nn.Module):
@@ -144,13 +155,19 @@ class DeconvDecoder(nn.Module):
             if i + 1 < len(rev):
                 layers.append(nn.ReLU())
         self.net = nn.Sequential(*layers)
+        self.conv_dtype: torch.dtype | None = None  # see LucidModel.use_fast_convs
+        self.channels_last = False
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         """Unbounded pixel values (no sigmoid: frames that are mostly black background drive a
         sigmoid into saturation, where the few foreground pixels no longer pass a gradient and
         the VAE collapses to a black image; measured on InvertedPendulum)."""
         x = F.relu(self.fc(z)).view(-1, self.c0, self.side, self.side)
-        return self.net(x)
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        with conv_autocast(x, self.conv_dtype):
+            out = self.net(x)
+        return out.float()
 
 
 class Representation(nn.Module):
@@ -160,6 +177,8 @@ class Representation(nn.Module):
         super().__init__()
         self.pixels = shapes.obs_mode == "pixels"
         self.variational = variational
+        self.channels_last = False  # see LucidModel.use_fast_convs
+        self.conv_dtype: torch.dtype | None = None
         L = cfg.latent_dim
         out = 2 * L if variational else L
         if self.pixels:
@@ -180,10 +199,19 @@ class Representation(nn.Module):
                             if variational else None)
 
     def prepare(self, obs: torch.Tensor) -> torch.Tensor:
-        """uint8 frames -> float in [0, 1]; state vectors unchanged."""
-        return obs.float() / 255.0 if self.pixels else obs.float()
+        """uint8 frames -> float in [0, 1]; state vectors unchanged. With bf16 convolutions
+        (use_fast_convs) the frames go to bf16 straight from uint8: what autocast would cast
+        the fp32 frames to, within one bf16 rounding, at a quarter of the memory traffic
+        (measured: 3 ms instead of 14 for the 160 target frames of a hopper batch)."""
+        if not self.pixels:
+            return obs.float()
+        if self.conv_dtype is not None:
+            return obs.to(self.conv_dtype).mul_(1.0 / 255.0)
+        return obs / 255.0  # the same float32 numbers as .float() / 255.0
 
     def encode(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.channels_last and obs.dim() == 4:  # convert the uint8 frames: 4x fewer bytes
+            obs = obs.contiguous(memory_format=torch.channels_last)
         out = self.encoder(self.prepare(obs))
         if not self.variational:
             return out, torch.zeros_like(out)
@@ -194,7 +222,7 @@ class Representation(nn.Module):
         """What decode_raw reconstructs from obs: the whole stack or its newest frame, in
         [0, 1] (pixels); the newest state vector (state)."""
         if self.pixels:
-            return obs[:, -self.recon_channels:].float() / 255.0
+            return obs[:, -self.recon_channels:] / 255.0
         return obs.float()
 
     def decode_raw(self, z: torch.Tensor) -> torch.Tensor:
@@ -239,7 +267,7 @@ class MixtureOut:
         cdf = F.softmax(self.logit_pi, -1).cumsum(-1).detach()
         # component = number of cdf entries below u (inverse-cdf sampling)
         k = (cdf[:, :-1] < u).sum(-1)
-        rows = torch.arange(k.shape[0])
+        rows = torch.arange(k.shape[0], device=k.device)
         return self.mu[rows, k] + self.log_std[rows, k].exp() * eps
 
     def mean(self) -> torch.Tensor:
@@ -388,6 +416,26 @@ class LucidModel(nn.Module):
     def num_actions(self) -> int:
         return self._num_actions
 
+    def use_fast_convs(self, conv_dtype: torch.dtype | None, channels_last: bool) -> LucidModel:
+        """The learner's fast path for pixels (learner.trainer, bench/learner.py): the VAE's
+        convolutions under autocast to `conv_dtype` (None: fp32; their latent-side linear
+        layers stay fp32) and in the NHWC layout. Only the convolutions' arithmetic and layout
+        change; the parameters stay fp32 and state_dict() loads into any model. A no-op for
+        state observations."""
+        rep = self.representation
+        if not rep.pixels:
+            return self
+        rep.channels_last, rep.conv_dtype = channels_last, conv_dtype
+        fmt = torch.channels_last if channels_last else torch.contiguous_format
+        for part in (rep.encoder, rep.decoder):
+            if part is None:
+                continue
+            part.conv_dtype = conv_dtype
+            part.net.to(memory_format=fmt)
+            if isinstance(part, DeconvDecoder):
+                part.channels_last = channels_last
+        return self
+
     def action_inputs(self, action: torch.Tensor) -> torch.Tensor:
         """The dynamics' action input: actuator values normalised to [-1, 1], [B, act_dim]."""
         if self.sampled:
@@ -523,7 +571,7 @@ class LucidModel(nn.Module):
         if fp is None:
             d: MDNRNN = self.dynamics
             L, K = d.L, d.K
-            lat = torch.arange(L)
+            lat = torch.arange(L, device=d.mdn.weight.device)
             fp = self._fp = _StepParams(
                 L=L, K=K, sizes=[L, d.H, d.H], noise_sizes=[1, L],
                 w_ih=d.cell.weight_ih, w_hh=d.cell.weight_hh, b_ih=d.cell.bias_ih,

@@ -180,7 +180,16 @@ def inline_loop(cfg: RunConfig, run_dir: str | Path, *, log: Callable[[str], Non
     actor_model = build_model(spec, cfg.model, cfg.train.value_scale)
     source = InlineReplaySource(cfg, spec, actor_model)
 
+    eval_model = None  # a CPU copy when the learner trains elsewhere (device=cuda): the
+    # search and the environments run on the CPU
+
     def run_evaluation(model: torch.nn.Module, i: int) -> list[float]:
+        nonlocal eval_model
+        if next(model.parameters()).device.type != "cpu":
+            if eval_model is None:
+                eval_model = build_model(spec, cfg.model, cfg.train.value_scale).eval()
+            eval_model.load_state_dict(model.state_dict())
+            model = eval_model
         return evaluate(cfg, spec, model, cfg.eval.episodes, seed=10_000 + 97 * i)
 
     if stop is None:

@@ -3,7 +3,8 @@
 #
 #   1. system GL libraries for headless MuJoCo rendering (MUJOCO_GL=egl on Mesa llvmpipe)
 #   2. a virtual environment at <repo>/.venv
-#   3. torch==2.13.0 (CPU build here) when the venv has no torch, before anything else pulls one
+#   3. torch==2.13.0 when the venv has no torch, before anything else pulls one: the CUDA build
+#      where nvidia-smi finds an NVIDIA GPU, the CPU build otherwise
 #   4. `pip install -e ".[dev]"` when the project is not installed or pyproject.toml changed
 #      (stamp: .venv/.lucidzero-stamp holds the sha256 of pyproject.toml at the last install)
 #   +  test dependency: headless `chromium` (tests/test_explain.py loads the HTML report in it),
@@ -11,7 +12,9 @@
 #
 # Works from any directory. Environment knobs:
 #   PYTHON=...                 interpreter that creates the venv (default: python3, needs >= 3.11)
-#   LUCIDZERO_TORCH=...        pip requirement for torch (default: torch==2.13.0)
+#   LUCIDZERO_TORCH=...        pip requirement for torch (default: torch==2.13.0; setting it
+#                              also turns off the CUDA index below)
+#   LUCIDZERO_TORCH_CUDA_INDEX=...  index of CUDA builds (default .../whl/cu128)
 #   LUCIDZERO_SKIP_APT=1       never try to install system libraries (only warn)
 set -Eeuo pipefail
 
@@ -26,6 +29,7 @@ VPY="$VENV/bin/python"
 STAMP="$VENV/.lucidzero-stamp"
 PYTHON="${PYTHON:-python3}"
 TORCH_REQ="${LUCIDZERO_TORCH:-torch==2.13.0}"
+TORCH_CUDA_INDEX="${LUCIDZERO_TORCH_CUDA_INDEX:-https://download.pytorch.org/whl/cu128}"
 GL_PACKAGES=(libegl1 libegl-mesa0 libopengl0 libgl1-mesa-dri)
 t0=$SECONDS
 
@@ -149,14 +153,26 @@ pip_q() {
 # ---------------------------------------------------------------------------------------------
 # 3. torch
 # ---------------------------------------------------------------------------------------------
+# A host with an NVIDIA GPU (nvidia-smi present and answering) gets a CUDA build of torch from
+# the PyTorch index ($TORCH_CUDA_INDEX); any other host the CPU build.
+has_nvidia_gpu() { command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi -L >/dev/null 2>&1; }
 setup_torch() {
-  local v
-  if v="$("$VPY" -W ignore -c 'import torch; print(torch.__version__)' 2>/dev/null)"; then
+  local v args=()
+  if v="$("$VPY" -W ignore -c 'import torch; print(torch.__version__, torch.version.cuda or "cpu")' 2>/dev/null)"; then
     say "3/4 torch: present ($v), skipping"
+    if has_nvidia_gpu && [[ "$v" == *" cpu" ]]; then
+      say "    WARNING: this host has an NVIDIA GPU but torch is a CPU build; for the GPU:"
+      say "    $VPY -m pip install --force-reinstall $TORCH_REQ --index-url $TORCH_CUDA_INDEX"
+    fi
     return 0
   fi
-  say "3/4 torch: not importable; pip install $TORCH_REQ"
-  pip_q install -q "$TORCH_REQ" || die "pip install $TORCH_REQ failed"
+  if has_nvidia_gpu && [[ -z "${LUCIDZERO_TORCH:-}" ]]; then
+    args=(--index-url "$TORCH_CUDA_INDEX")
+    say "3/4 torch: not importable; NVIDIA GPU found: pip install $TORCH_REQ (CUDA build, $TORCH_CUDA_INDEX)"
+  else
+    say "3/4 torch: not importable; pip install $TORCH_REQ"
+  fi
+  pip_q install -q "$TORCH_REQ" "${args[@]}" || die "pip install $TORCH_REQ failed"
   v="$("$VPY" -W ignore -c 'import torch; print(torch.__version__)')" || die "torch installed but 'import torch' fails"
   say "    torch $v installed"
 }

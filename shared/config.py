@@ -339,10 +339,12 @@ def _preset_humanoid() -> RunConfig:
 
 _HOPPER = EnvConfig(env_id="Hopper-v5", bins=4)  # 4^3 = 64 joint actions
 _HALFCHEETAH = EnvConfig(env_id="HalfCheetah-v5", bins=4)  # 4^6 = 4096, factorized policy head
-# 4 bins over 17 actuators is 4^17 joint actions: no grid can be enumerated, so Humanoid uses a
-# K-means codebook (paper Sec. V): built from random actions when no file is given, or from
-# recorded trajectories with `lucidzero codebook` and env.codebook_path.
-_HUMANOID = EnvConfig(env_id="Humanoid-v5", action_mode="codebook", bins=4)
+# 17 actuators: no grid can be enumerated (3^17 joint actions), so Humanoid searches a sampled
+# grid of 3 bins per actuator (Sampled MuZero; 3^17 fits the 32-bit action index, 4^17 does
+# not). Run hum-sampled reached 367 at 43k env steps where the 64-action K-means codebook (paper
+# Sec. V; env.action_mode=codebook, model.policy_head=joint) stayed at 205, what standing still
+# scores (README, "Does it learn?").
+_HUMANOID = EnvConfig(env_id="Humanoid-v5", action_mode="sampled", bins=3)
 
 
 def _state_locomotion(name: str, env: EnvConfig) -> RunConfig:
@@ -375,9 +377,7 @@ def _preset_halfcheetah_state() -> RunConfig:
 
 
 def _preset_humanoid_state() -> RunConfig:
-    cfg = _state_locomotion("humanoid-state", _HUMANOID)
-    # the codebook is no grid: one logit per codebook action
-    return replace(cfg, model=replace(cfg.model, policy_head="joint"))
+    return _state_locomotion("humanoid-state", _HUMANOID)
 
 
 def _preset_inverted_pendulum() -> RunConfig:

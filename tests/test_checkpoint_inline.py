@@ -196,7 +196,7 @@ def test_inline_smoke_run_end_to_end(tmp_path):
 @pytest.mark.parametrize("args,needles", [
     (["--set", "env.obs_mode=foo"], ["env.obs_mode", "foo"]),
     (["--set", "env.env_id=Nope-v0"], ["env.env_id", "Nope-v0"]),
-    (["--preset", "humanoid", "--set", "env.action_mode=grid"], ["4^17", "max_joint_actions"]),
+    (["--preset", "humanoid", "--set", "env.action_mode=grid"], ["3^17", "max_joint_actions"]),
 ])
 def test_bad_config_exits_2_naming_the_problem_before_any_run_dir(tmp_path, capsys, args,
                                                                   needles):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -159,11 +161,12 @@ def test_codebook_mode_refuses_bad_files(tmp_path, table, text):
 
 
 def test_codebook_mode_without_a_file_builds_one_from_random_actions():
-    # `--preset humanoid` starts with no file: K-means over uniformly random actions, the
-    # middle action first, inside the control range, the same table every time it is built
+    # `--preset humanoid --set env.action_mode=codebook` starts with no file: K-means over
+    # uniformly random actions, the middle action first, inside the control range, the same
+    # table every time it is built
     from shared.config import preset
 
-    cfg = preset("humanoid").env
+    cfg = replace(preset("humanoid").env, action_mode="codebook")
     a, b = make_spec(cfg), make_spec(cfg)
     assert a.num_actions == cfg.codebook_size == 64 and a.act_dim == 17
     np.testing.assert_array_equal(a.action_table, b.action_table)

@@ -272,9 +272,8 @@ def test_humanoid_runs_sampled_with_no_joint_cap_and_refuses_a_grid_too_big_to_i
     from actor.self_play import SelfPlay
     from shared.models import build_model
 
-    cfg = load_config("humanoid-state", None, ["env.action_mode=sampled", "env.bins=3",
-                                               "model.policy_head=factorized",
-                                               "search.simulations=4", "actor.num_envs=2"])
+    cfg = load_config("humanoid-state", None, ["search.simulations=4", "actor.num_envs=2"])
+    assert cfg.env.action_mode == "sampled" and cfg.env.bins == 3  # the preset's own grid
     spec = make_spec(cfg.env)
     assert spec.num_actions == 3**17 and spec.policy_width == 51
     sp = SelfPlay(cfg, spec, build_model(spec, cfg.model, 1.0), num_envs=2, seed=0,
@@ -294,7 +293,7 @@ def test_humanoid_runs_sampled_with_no_joint_cap_and_refuses_a_grid_too_big_to_i
 
 def test_sampled_needs_a_factorized_head_and_a_puct_root():
     with pytest.raises(ConfigError, match="policy_head=factorized"):
-        load_config("humanoid-state", None, ["env.action_mode=sampled"])
+        load_config("humanoid-state", None, ["model.policy_head=joint"])
     with pytest.raises(ConfigError, match="pUCT root"):
         load_config("hopper-state", None, ["env.action_mode=sampled", "search.root=gumbel"])
 

@@ -14,7 +14,7 @@ between moves, from the learner's shared-memory slot when on its host, else over
 
 Delivery (docs/DESIGN.md Sec. 2): every segment carries this process's random run id and a sequence
 number; the actor keeps it in a bounded window (count and bytes) until the replay acks it, resends
-it when no ack came within `--ack-timeout-s` (which also covers a reconnect: messages queued to a
+it when no ack came within `actor.ack_timeout_s` (which also covers a reconnect: messages queued to a
 vanished peer are gone), and stops stepping while the window is full. It waits; it never drops.
 
 Metrics go to <run_dir>/actors/actor-K/metrics.csv, a summary to summary.json beside it.
@@ -246,14 +246,10 @@ ACTOR_COLUMNS = [
 
 @dataclass
 class ActorOptions:
+    """What differs between the actors of one run (the unacked window is the run's config:
+    `actor.window_segments`, `actor.window_mb`, `actor.ack_timeout_s`)."""
+
     actor_id: int = 0
-    window_segments: int = 0
-    """Unacked segments at most (backpressure beyond); 0: 2 per environment, at least 4. Kept
-    small: segments the replay's rate limiter holds are stale by the time they are stored."""
-    window_bytes: int = 64 << 20
-    """Unacked bytes at most."""
-    ack_timeout_s: float = 10.0
-    """Resend a segment not acked after this long."""
     drain_s: float = 5.0
     """On stop, wait this long for the last acks."""
     metrics_every_s: float = 10.0
@@ -284,8 +280,9 @@ class ActorService:
             cfg.train.seed + 7919 * (opts.actor_id + 1) + int(self.run_id[:6], 16) % 100_000)
         self.sp = SelfPlay(cfg, self.spec, None, num_envs=cfg.actor.num_envs, seed=seed,
                            mode="random", actor_run_id=self.run_id)
-        window = opts.window_segments or max(4, 2 * cfg.actor.num_envs)
-        self.window = SegmentWindow(window, opts.window_bytes)
+        a = cfg.actor
+        self.window = SegmentWindow(a.window_segments or max(4, 2 * a.num_envs),
+                                    int(a.window_mb * 2**20))
         sock = getattr(sink, "sock", None)
         self.reconnect = ReconnectWatch(sock) if sock is not None else None
         self.reconnects = 0
@@ -372,7 +369,7 @@ class ActorService:
             self.log(f"[actor {self.opts.actor_id}] replay reconnected: resending "
                      f"{len(due)} unacked segments")
         else:
-            due = self.window.due(now, self.opts.ack_timeout_s)
+            due = self.window.due(now, self.cfg.actor.ack_timeout_s)
         for p in due:
             self.sink.send_segment(p.seg)
             p.sent_at, p.sends = now, p.sends + 1
@@ -491,10 +488,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weights-shm", default=None,
                    help="name of the learner's shared-memory weights slot (same host only)")
     p.add_argument("--run-dir", default=None, help="where actors/actor-K/ metrics go")
-    p.add_argument("--window-segments", type=int, default=ActorOptions.window_segments,
-                   help="unacked segments at most (0: 2 per env, at least 4)")
-    p.add_argument("--window-mb", type=float, default=ActorOptions.window_bytes / 2**20)
-    p.add_argument("--ack-timeout-s", type=float, default=ActorOptions.ack_timeout_s)
     p.add_argument("--metrics-every-s", type=float, default=ActorOptions.metrics_every_s)
     p.add_argument("--max-env-steps", type=int, default=0,
                    help="stop after this many env steps (0: until SIGINT/SIGTERM)")
@@ -536,9 +529,7 @@ def run(args: argparse.Namespace) -> int:
         weights.close()
         return 0
     sink.num_actions = spec.num_actions
-    opts = ActorOptions(actor_id=args.actor_id, window_segments=args.window_segments,
-                        window_bytes=int(args.window_mb * 2**20), ack_timeout_s=args.ack_timeout_s,
-                        metrics_every_s=args.metrics_every_s, max_env_steps=args.max_env_steps)
+    opts = ActorOptions(actor_id=args.actor_id, metrics_every_s=args.metrics_every_s, max_env_steps=args.max_env_steps)
     _log(f"[actor {args.actor_id}] run id {run_id}, config {cfg.config_hash()} ({cfg.preset}), "
          f"{cfg.actor.num_envs} envs, replay {args.replay}, weights "
          f"{'shm ' + args.weights_shm if args.weights_shm else 'tcp ' + str(args.learner)}, "

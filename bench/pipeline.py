@@ -28,6 +28,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -137,6 +138,11 @@ def _pump_window(send, recv_acks, frames_list: list, window: int) -> float:
     return time.perf_counter() - t0
 
 
+def _ratio_off(cfg):
+    """cfg with the replay's samples-per-insert ratio off (no learner draws in these benches)."""
+    return replace(cfg, replay=replace(cfg.replay, samples_per_insert=0.0))
+
+
 def bench_ingest(cfg, spec, n_segments: int = 2000, window: int = 16) -> dict[str, float]:
     # 2000 smoke segments are 121 MB, ~0.2 s through raw ZeroMQ; 300 (18 MB) took 35 ms
     # there, too short to time: the ratio swung from 0.37 to 0.62 between runs.
@@ -145,6 +151,7 @@ def bench_ingest(cfg, spec, n_segments: int = 2000, window: int = 16) -> dict[st
     from replay.server import ReplayClient
     from shared import wire
 
+    cfg = _ratio_off(cfg)  # before any frame carries its hash
     segs = _sample_segments(cfg, spec, n_segments)
     frames = [wire.segment_to_frames(s, cfg.config_hash()) for s in segs]
     mb = sum(sum(memoryview(f).nbytes for f in fr) for fr in frames) / 2**20
@@ -176,12 +183,11 @@ def bench_ingest(cfg, spec, n_segments: int = 2000, window: int = 16) -> dict[st
     # A real replay server process (durable log, fsync off, limiter ratio off).
     tmp = Path(tempfile.mkdtemp(prefix="lz-bench-ingest-"))
     try:
-        cfg_big = cfg  # capacity must hold the segments: the preset's own is used as it is
-        cfg_big.write(tmp)
+        cfg.write(tmp)  # capacity must hold the segments: the preset's own is used as it is
         procs = _Procs(tmp)
         rport = _free_port()
         procs.start("replay", "replay", "--run-dir", str(tmp), "--bind",
-                    f"tcp://127.0.0.1:{rport}", "--fsync", "none", "--samples-per-insert", "0")
+                    f"tcp://127.0.0.1:{rport}", "--fsync", "none")
         client = ReplayClient(f"tcp://127.0.0.1:{rport}", "actor", cfg.config_hash(), "bench",
                               hello_timeout_ms=60_000)
 
@@ -357,12 +363,12 @@ def bench_actors(cfg, spec, actors: int, seconds: float = 30.0) -> float:
     writer = ShmWeightsWriter(shm, WeightsManifest.from_state_dict(model.state_dict()))
     writer.publish(1, model.state_dict(), 0)
     try:
+        cfg = _ratio_off(cfg)
         cfg.write(tmp)
         cj = str(tmp / "config.json")
         rport = _free_port()
         replay = f"tcp://127.0.0.1:{rport}"
-        procs.start("replay", "replay", "--run-dir", str(tmp), "--bind", replay, "--fsync", "none",
-                    "--samples-per-insert", "0")
+        procs.start("replay", "replay", "--run-dir", str(tmp), "--bind", replay, "--fsync", "none")
         for k in range(actors):
             procs.start(f"actor-{k}", "actor", "--config-json", cj, "--replay", replay,
                         "--weights-shm", shm, "--id", str(k), "--run-dir", str(tmp),

@@ -245,7 +245,7 @@ class ServedWeightsPublisher:
 
 def learner_loop(cfg: RunConfig, run_dir: str | Path, replay_addr: str, *,
                  bind: str | None = "tcp://127.0.0.1:5557", announce_bind: str | None = None,
-                 shm_name: str | None = None, steps: int = 0, prefetch: int = 4,
+                 shm_name: str | None = None, steps: int = 0,
                  metrics_every_s: float = 10.0, log=print, stop: StopFlag | None = None,
                  security: SecurityConfig | None = None, tb_images_every: int = 1000
                  ) -> TrainingLoop | None:
@@ -270,7 +270,7 @@ def learner_loop(cfg: RunConfig, run_dir: str | Path, replay_addr: str, *,
         rid = run_id + "-prefetch-" + secrets.token_hex(2)
         return ReplayClient(replay_addr, "learner", config_hash, rid, security=security)
 
-    source = ReplayBatchSource(cfg, replay, make_client, prefetch)
+    source = ReplayBatchSource(cfg, replay, make_client, cfg.replay.prefetch)
     manifest = WeightsManifest.from_state_dict(build_model(spec, cfg.model,
                                                            cfg.train.value_scale).state_dict())
     server = WeightsServer(bind, config_hash, announce_bind, security=security) if bind else None
@@ -304,7 +304,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="also publish into this shared-memory slot (actors on this host)")
     p.add_argument("--steps", type=int, default=0,
                    help="stop after this many learner steps in all (0: train.training_steps)")
-    p.add_argument("--prefetch", type=int, default=4, help="batches kept ready")
     p.add_argument("--metrics-every-s", type=float, default=10.0)
     p.add_argument("--tb-images-every", type=int, default=1000,
                    help="learner steps between TensorBoard latent/imagination pictures (0: none)")
@@ -323,7 +322,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         loop = learner_loop(cfg, args.run_dir, args.replay, bind=args.bind,
                             announce_bind=args.announce_bind, shm_name=args.weights_shm,
-                            steps=args.steps, prefetch=args.prefetch,
+                            steps=args.steps,
                             metrics_every_s=args.metrics_every_s, log=log, stop=stop,
                             security=security, tb_images_every=args.tb_images_every)
     except ReplayError as e:

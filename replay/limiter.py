@@ -131,15 +131,23 @@ class RateLimiter:
 def limiter_for(cfg, capacity: int, samples_per_insert: float | None = None,
                 min_size_to_sample: int | None = None, error_buffer: float | None = None,
                 sample_credit: float | None = None) -> RateLimiter:
-    """The run's limiter (cfg: shared.config.RunConfig): `train.updates_per_env_step` x
-    `train.batch_size` samples per insert, sampling from `train.bootstrap_samples` transitions
-    on (at most the capacity), a window of one actor segment plus two batches, and a credit of
-    the pretraining batches. The arguments override the config (the replay's flags)."""
-    t = cfg.train
-    spi = t.updates_per_env_step * t.batch_size if samples_per_insert is None \
-        else samples_per_insert
-    min_size = t.bootstrap_samples if min_size_to_sample is None else min_size_to_sample
+    """The run's limiter (cfg: shared.config.RunConfig), from its `replay` section: by default
+    (-1) `train.updates_per_env_step` x `train.batch_size` samples per insert, sampling from
+    `train.bootstrap_samples` transitions on (at most the capacity), a window of one actor
+    segment plus two batches; and a credit of the pretraining batches. The arguments override
+    the config (tests, in-process servers)."""
+    t, r = cfg.train, cfg.replay
+    if samples_per_insert is None:
+        samples_per_insert = r.samples_per_insert
+    if samples_per_insert < 0:
+        samples_per_insert = t.updates_per_env_step * t.batch_size
+    spi = samples_per_insert
+    if min_size_to_sample is None:
+        min_size_to_sample = r.min_size
+    min_size = t.bootstrap_samples if min_size_to_sample < 0 else min_size_to_sample
     if error_buffer is None:
+        error_buffer = r.error_buffer
+    if error_buffer < 0:
         error_buffer = max(spi, 0.0) * cfg.actor.segment_length + 2 * t.batch_size
     credit = (t.pretrain_steps * t.batch_size if spi > 0 else 0.0) if sample_credit is None \
         else sample_credit

@@ -1,7 +1,7 @@
 """The replay server (`lucidzero replay`) and the small socket client actors and learners use.
 
     lucidzero replay --run-dir runs/R [--bind tcp://127.0.0.1:5555] [--fsync always|none]
-                     [--log-file-mb 64] [--prioritized] [--preset P --config F --set k=v]
+                     [--log-file-mb 64] [--preset P --config F --set k=v]
                      [--keys DIR | --insecure]
 
 A non-loopback --bind needs CURVE keys (`--keys`, shared/security.py) or an explicit --insecure.
@@ -246,7 +246,7 @@ class ReplayServer:
 
     def __init__(self, cfg: RunConfig, spec: EnvSpec, bind: str = DEFAULT_BIND,
                  run_dir: str | Path = "runs/replay", *, fsync: str = "always",
-                 log_file_bytes: int = 64 << 20, prioritized: bool = False,
+                 log_file_bytes: int = 64 << 20, prioritized: bool | None = None,
                  samples_per_insert: float | None = None, min_size_to_sample: int | None = None,
                  error_buffer: float | None = None, sample_credit: float | None = None,
                  max_held_segments: int = 256,
@@ -261,7 +261,9 @@ class ReplayServer:
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self._print = log or (lambda s: print(s, flush=True))
-        self.prioritized = bool(prioritized)
+        # the limiter and sampling come from cfg.replay; the keyword arguments override it for
+        # in-process servers (tests), the command line passes none
+        self.prioritized = cfg.replay.prioritized if prioritized is None else bool(prioritized)
         self.rng = np.random.default_rng(seed)
         t = cfg.train
         self.buffer = ReplayBuffer(t.replay_capacity, spec.frame_shape, spec.frame_dtype,
@@ -1110,15 +1112,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fsync", choices=["always", "none"], default="always",
                    help="fsync the log before each ack (always) or leave it to the OS (none)")
     p.add_argument("--log-file-mb", type=float, default=64.0, help="rotate log files at this size")
-    p.add_argument("--prioritized", action="store_true",
-                   help="sample proportionally to learner priorities (alpha 1)")
-    p.add_argument("--samples-per-insert", type=float, default=None,
-                   help="limiter ratio in unrolls per transition (default: train.batch_size x "
-                        "train.updates_per_env_step; 0 turns the ratio off)")
-    p.add_argument("--min-size", type=int, default=None,
-                   help="transitions held before sampling starts (default train.bootstrap_samples)")
-    p.add_argument("--error-buffer", type=float, default=None,
-                   help="limiter slack in samples (default: one segment plus two batches)")
     p.add_argument("--stats-every", type=float, default=10.0,
                    help="seconds between rows of <run-dir>/replay_stats.csv")
     add_security_arguments(p)
@@ -1134,6 +1127,9 @@ def _resolve_config(args: argparse.Namespace) -> RunConfig:
         except (ValueError, KeyError, TypeError) as e:
             raise ConfigError(f"{path} is not a LucidZero config.json: {e}") from None
     if args.preset is None:
+        if args.config or args.sets:
+            raise ConfigError("--config and --set change a preset: give --preset too (without "
+                              "it the run's config.json is used as it is)")
         if stored is None:
             raise ConfigError(f"{path} does not exist; give --preset (and --config/--set) or "
                               f"start the run with a command that writes it")
@@ -1156,9 +1152,6 @@ def run(args: argparse.Namespace) -> int:
     spec = make_spec(cfg.env)
     server = ReplayServer(cfg, spec, args.bind, args.run_dir, fsync=args.fsync,
                           log_file_bytes=max(1, int(args.log_file_mb * (1 << 20))),
-                          prioritized=args.prioritized,
-                          samples_per_insert=args.samples_per_insert,
-                          min_size_to_sample=args.min_size, error_buffer=args.error_buffer,
                           stats_every_s=args.stats_every, security=security)
 
     def on_signal(signum, frame):  # noqa: ARG001

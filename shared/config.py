@@ -220,6 +220,14 @@ class ActorConfig:
     """Environments stepped together by one actor process; their trees are searched together."""
     segment_length: int = 200
     """Transitions per trajectory segment sent to the replay (an episode is up to 1000 steps)."""
+    window_segments: int = 0
+    """Segments sent but not yet acked by the replay, at most (then the actor stops stepping:
+    the backpressure); 0: 2 per environment, at least 4. Kept small: segments the replay's rate
+    limiter holds are stale by the time they are stored (docs/DESIGN.md Sec. 2)."""
+    window_mb: float = 64.0
+    """Unacked segment bytes at most, in MiB (a single larger segment still goes alone)."""
+    ack_timeout_s: float = 10.0
+    """Resend a segment not acked after this long (doubling with each resend, up to 8x)."""
 
 
 @dataclass(frozen=True)
@@ -238,6 +246,35 @@ class EvalConfig:
 
 
 @dataclass(frozen=True)
+class ReplayConfig:
+    """The replay's rate limiter and sampling, and how far ahead the distributed learner asks
+    (replay/limiter.py, docs/DESIGN.md Sec. 4). -1 means "derived from train.*", as said."""
+
+    samples_per_insert: float = -1.0
+    """Unrolls sampled per transition inserted (Reverb's SampleToInsertRatio): the replay ratio
+    the limiter holds. -1: train.batch_size x train.updates_per_env_step; 0: no ratio (only
+    `min_size` applies: benches and tests)."""
+    min_size: int = -1
+    """Transitions held before sampling starts (at most the capacity); -1:
+    train.bootstrap_samples."""
+    error_buffer: float = -1.0
+    """Slack of the limiter's window in samples; -1: one actor segment at the ratio plus two
+    batches (the window must hold one insert and one batch, or both sides wait)."""
+    prioritized: bool = False
+    """Prioritized replay (Schaul et al. 2016; MuZero App. G): rows sampled with probability
+    p_i^alpha / sum_k p_k^alpha, p_i the |value error| the learner last sent for the row (new
+    rows: the largest priority seen), each unroll's loss weighted by (N P(i))^-beta / max over the
+    batch. Distributed runs only: `train --inline` refuses it. False: uniform sampling."""
+    priority_alpha: float = 1.0
+    """alpha, the priority exponent (MuZero: 1; 0 is uniform)."""
+    priority_beta: float = 1.0
+    """beta, the importance-sampling exponent (MuZero: 1, the full correction; not annealed)."""
+    prefetch: int = 4
+    """Batches the distributed learner keeps requested ahead (its prefetch thread): more hides
+    the round trip, and adds to the policy lag."""
+
+
+@dataclass(frozen=True)
 class RunConfig:
     preset: str = "inverted-pendulum"
     """Name of the preset this config started from."""
@@ -247,6 +284,7 @@ class RunConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
     actor: ActorConfig = field(default_factory=ActorConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
     max_env_steps: int = 0
     """Stop training after this many environment transitions (0 = no limit)."""
     max_wall_seconds: float = 0.0
@@ -443,7 +481,7 @@ def preset(name: str) -> RunConfig:
 # Overrides
 # ----------------------------------------------------------------------------------------------
 
-_SECTIONS = {"env", "model", "search", "train", "actor", "eval"}
+_SECTIONS = {"env", "model", "search", "train", "actor", "eval", "replay"}
 
 
 def _coerce(path: str, hint: Any, value: Any) -> Any:
@@ -627,4 +665,21 @@ def validate(cfg: RunConfig) -> RunConfig:
     need(a.num_envs >= 1, "actor.num_envs must be at least 1")
     need(a.segment_length >= 1, "actor.segment_length must be at least 1")
     need(cfg.torch_threads >= 1, "torch_threads must be at least 1")
+    _validate_runtime(cfg, need)
     return cfg
+
+
+def _validate_runtime(cfg: RunConfig, need: Any) -> None:
+    """The replay section and the actor's unacked window."""
+    r, a = cfg.replay, cfg.actor
+    need(r.samples_per_insert == -1 or r.samples_per_insert >= 0,
+         f"replay.samples_per_insert: {r.samples_per_insert} must be >= 0 (or -1: derived)")
+    need(r.min_size >= -1, f"replay.min_size: {r.min_size} must be >= 0 (or -1: derived)")
+    need(r.error_buffer == -1 or r.error_buffer > 0,
+         f"replay.error_buffer: {r.error_buffer} must be positive (or -1: derived)")
+    need(r.priority_alpha >= 0, f"replay.priority_alpha: {r.priority_alpha} must be >= 0")
+    need(0 <= r.priority_beta <= 1, f"replay.priority_beta: {r.priority_beta} must be in [0, 1]")
+    need(r.prefetch >= 1, f"replay.prefetch: {r.prefetch} must be at least 1")
+    need(a.window_segments >= 0, f"actor.window_segments: {a.window_segments} must be >= 0")
+    need(a.window_mb > 0, f"actor.window_mb: {a.window_mb} must be positive")
+    need(a.ack_timeout_s > 0, f"actor.ack_timeout_s: {a.ack_timeout_s} must be positive")

@@ -176,7 +176,8 @@ def test_sigkill_each_role_and_restart_keeps_every_acked_segment_once(tmp_path):
     run_dir = tmp_path / "run"
     cfg = preset("smoke")
     # a budget it cannot finish first: the learner must still be training when it is stopped
-    cfg = replace(cfg, train=replace(cfg.train, publish_every=10, training_steps=1_000_000))
+    cfg = replace(cfg, train=replace(cfg.train, publish_every=10, training_steps=1_000_000),
+                  actor=replace(cfg.actor, ack_timeout_s=3.0))
     spec = make_spec(cfg.env)
     cfg.write(run_dir)
     cj = str(run_dir / "config.json")
@@ -233,7 +234,7 @@ def test_sigkill_each_role_and_restart_keeps_every_acked_segment_once(tmp_path):
                     learner, "--weights-shm", shm, "--run-dir", str(run_dir),
                     "--steps", "1000000", "--metrics-every-s", "3")
         actor_args = ("--config-json", cj, "--replay", replay, "--run-dir", str(run_dir),
-                      "--metrics-every-s", "1", "--ack-timeout-s", "3")
+                      "--metrics-every-s", "1")
         procs.start("actor-0", "actor", *actor_args, "--id", "0", "--weights-shm", shm)
         procs.start("actor-1", "actor", *actor_args, "--id", "1", "--learner", learner)
         procs.start("evaluator", "evaluator", "--config-json", cj, "--weights-shm", shm,

@@ -417,12 +417,13 @@ def _start_replay(run_dir: Path, port: int, *extra: str) -> subprocess.Popen:
 
 
 def test_kill9_then_restart_keeps_every_acked_segment_once(tmp_path):
-    cfg = load_config("smoke")  # what `--preset smoke` gives the subprocess
+    # ratio off: no learner samples here, and the limiter would (rightly) hold the inserts
+    off = ["replay.samples_per_insert=0"]
+    cfg = load_config("smoke", sets=off)  # what `--preset smoke --set ...` gives the subprocess
     spec = make_spec(cfg.env)
     h, port, n = cfg.config_hash(), _free_port(), 30
     segs = [make_segment(spec, "r", i, start=i * ROWS) for i in range(n)]
-    # ratio off: no learner samples here, and the limiter would (rightly) hold the inserts
-    p = _start_replay(tmp_path, port, "--preset", "smoke", "--samples-per-insert", "0")
+    p = _start_replay(tmp_path, port, "--preset", "smoke", "--set", off[0])
     acked: set[int] = set()
     try:
         a = ReplayClient(f"tcp://127.0.0.1:{port}", "actor", h, "r")
@@ -439,7 +440,7 @@ def test_kill9_then_restart_keeps_every_acked_segment_once(tmp_path):
         p.kill()
     assert acked, "some segments were acked before the kill"
 
-    p = _start_replay(tmp_path, port, "--samples-per-insert", "0")  # config.json from the first
+    p = _start_replay(tmp_path, port)  # config.json from the first
     try:
         a = ReplayClient(f"tcp://127.0.0.1:{port}", "actor", h, "r")
         for seg in segs:  # the actor's window resends everything
@@ -670,3 +671,53 @@ def test_reanalyser_targets_replace_stored_ones_and_skip_overwritten_rows(tmp_pa
             time.sleep(0.05)
         for c in (a, re, learner):
             c.close()
+
+
+# ----------------------------------------------------------------------------------------------
+# Run-shaping knobs live in the config (hash, config.json), and the server reads them there
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("key,value", [
+    ("train.updates_per_env_step", "0.3"), ("replay.samples_per_insert", "4"),
+    ("train.publish_every", "7"), ("replay.min_size", "10"), ("replay.error_buffer", "99"),
+    ("replay.prioritized", "true"), ("replay.prefetch", "2"), ("actor.window_segments", "3"),
+    ("actor.ack_timeout_s", "3"), ("actor.window_mb", "8")])
+def test_every_run_shaping_knob_changes_the_config_hash(key, value, tmp_path):
+    base = load_config("smoke")
+    changed = load_config("smoke", sets=[f"{key}={value}"])
+    assert changed.config_hash() != base.config_hash()
+    section, name = key.split(".")
+    changed.write(tmp_path)
+    body = __import__("json").loads((tmp_path / "config.json").read_text())
+    assert body["config"][section][name] == getattr(getattr(changed, section), name)
+    assert body["config_hash"] == changed.config_hash()
+
+
+def test_replay_defaults_are_the_old_flag_defaults():
+    cfg = preset("hopper-state")
+    t, lim = cfg.train, limiter_for(cfg, cfg.train.replay_capacity)
+    assert lim.samples_per_insert == t.updates_per_env_step * t.batch_size
+    assert lim.min_size_to_sample == t.bootstrap_samples
+    assert lim.error_buffer == lim.samples_per_insert * cfg.actor.segment_length + 2 * t.batch_size
+
+
+def test_server_built_from_a_config_uses_its_replay_section(spec, tmp_path):
+    cfg = load_config("smoke", sets=["replay.samples_per_insert=3", "replay.min_size=17",
+                                     "replay.error_buffer=123", "replay.prioritized=true"])
+    srv = ReplayServer(cfg, spec, "tcp://127.0.0.1:*", tmp_path, stats_every_s=3600,
+                       log=lambda s: None)
+    try:
+        lim = srv.limiter
+        assert (lim.samples_per_insert, lim.min_size_to_sample, lim.error_buffer) == (3, 17, 123)
+        assert srv.prioritized
+    finally:
+        srv.close()
+
+
+def test_replay_cli_refuses_set_without_preset(tmp_path):
+    load_config("smoke").write(tmp_path)
+    r = subprocess.run([sys.executable, "-m", "launch.cli", "replay", "--run-dir", str(tmp_path),
+                        "--set", "replay.min_size=5", "--bind", "tcp://127.0.0.1:0"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0 and "--preset" in (r.stdout + r.stderr)

@@ -337,16 +337,17 @@ def _wait_for(cond, timeout_s: float, what: str) -> None:
     raise AssertionError(f"timed out waiting for {what}")
 
 
-def _actor_against(port: int, cfg, **opts) -> tuple[ActorService, StopFlag, threading.Thread]:
+def _actor_against(port: int, cfg, **window) -> tuple[ActorService, StopFlag, threading.Thread]:
     """An ActorService running in a thread (built there: an EGL context belongs to the thread
-    that made it), with a real ReplayClient."""
+    that made it), with a real ReplayClient; `window`: actor.* fields (the unacked window)."""
     from replay.server import ReplayClient
 
+    cfg = replace(cfg, actor=replace(cfg.actor, **window))
     stop, made = StopFlag(), []
 
     def main() -> None:
         client = ReplayClient(f"tcp://127.0.0.1:{port}", "actor", cfg.config_hash(), "feedc0de")
-        actor = ActorService(cfg, client, None, ActorOptions(actor_id=0, drain_s=0.5, **opts),
+        actor = ActorService(cfg, client, None, ActorOptions(actor_id=0, drain_s=0.5),
                              run_id="feedc0de", log=lambda s: None, stop=stop)
         made.append(actor)
         try:

@@ -198,14 +198,14 @@ from pathlib import Path
 import numpy as np
 from learner.weights import WeightsClient, WeightsManifest
 from replay.server import ReplayClient, ReplayError
-from shared.config import preset
+from shared.config import load_config
 from shared.envs import make_spec
 from shared.security import SecurityConfig
 from shared.types import Segment
 
 replay, learner, keys, run_id = sys.argv[1:5]
 sec = SecurityConfig(Path(keys) if keys != "-" else None)
-cfg = preset("smoke")
+cfg = load_config("smoke", sets=["replay.samples_per_insert=0"])  # the replay's --set
 spec = make_spec(cfg.env)
 out = {"run_id": run_id}
 rows = 5
@@ -247,13 +247,14 @@ import signal, sys, time
 from pathlib import Path
 import numpy as np
 from learner.weights import WeightsServer
-from shared.config import preset
+from shared.config import load_config
 from shared.security import SecurityConfig
 
 bind, keys = sys.argv[1:3]
 stop = []
 signal.signal(signal.SIGTERM, lambda *a: stop.append(1))
-srv = WeightsServer(bind, preset("smoke").config_hash(), security=SecurityConfig(Path(keys)))
+cfg = load_config("smoke", sets=["replay.samples_per_insert=0"])  # the replay's config
+srv = WeightsServer(bind, cfg.config_hash(), security=SecurityConfig(Path(keys)))
 srv.publish(1, {"w": np.arange(4, dtype=np.float32)})
 print("serving", flush=True)
 while not stop:
@@ -294,7 +295,7 @@ def test_curve_on_a_veth_address_allowlisted_keys_only(netns, tmp_path):
     py = sys.executable
     replay = netns.popen(netns.ns1, py, "-m", "launch.cli", "replay", "--run-dir", str(run_dir),
                          "--preset", "smoke", "--bind", replay_addr, "--fsync", "none",
-                         "--samples-per-insert", "0", "--keys", str(keys / "server"),
+                         "--set", "replay.samples_per_insert=0", "--keys", str(keys / "server"),
                          log=tmp_path / "replay.log", env=ENV)
     (tmp_path / "weights.py").write_text(WEIGHTS)
     weights = netns.popen(netns.ns1, py, str(tmp_path / "weights.py"), learner_addr,
@@ -348,7 +349,7 @@ def test_insecure_allows_a_plain_non_loopback_bind(netns, tmp_path):
     addr = f"tcp://{netns.addr1}:5565"
     replay = netns.popen(netns.ns1, sys.executable, "-m", "launch.cli", "replay", "--run-dir",
                          str(tmp_path / "run"), "--preset", "smoke", "--bind", addr,
-                         "--fsync", "none", "--samples-per-insert", "0", "--insecure",
+                         "--fsync", "none", "--set", "replay.samples_per_insert=0", "--insecure",
                          log=tmp_path / "replay.log", env=ENV)
     _wait_text(tmp_path / "replay.log", "listening on", replay, 60)
     (tmp_path / "client.py").write_text(CLIENT)

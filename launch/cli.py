@@ -54,6 +54,11 @@ def cmd_train(args) -> int:
         print("lucidzero train: only --inline is available here; the distributed roles are "
               "started by launch/local.sh", file=sys.stderr)
         return 2
+    if cfg.replay.prioritized:
+        print("lucidzero train --inline: replay.prioritized is served by the replay server of a "
+              "distributed run (launch/local.sh); the inline replay samples uniformly",
+              file=sys.stderr)
+        return 2
     from launch.inline import inline_loop
     run_dir = Path(args.run_dir) if args.run_dir else _default_run_dir(cfg)
     print(f"[train] run directory: {run_dir} (config.json, metrics.csv, eval.csv, checkpoints/)",

@@ -82,6 +82,10 @@ class BatchSource(Protocol):
         """The next batch the replay ratio allows (inline: playing moves until it does);
         None if stopped first."""
 
+    def update_priorities(self, batch: Batch, priorities: np.ndarray) -> None:
+        """New priorities for the rows of `batch` (NaN: none); called for batches that came
+        with importance weights (replay.prioritized) only, so the inline source has none."""
+
     def env_steps(self) -> float:
         """Env steps of the whole run so far (bootstrap included)."""
 
@@ -298,6 +302,8 @@ class TrainingLoop:
             if batch is None:
                 break
             m = self.learner.update(batch)
+            if self.learner.priorities is not None:  # prioritized replay (distributed)
+                self.source.update_priorities(batch, self.learner.priorities)
             step = self.learner.step
             if self.pictures is not None and self.pictures_every and step % self.pictures_every == 0:
                 self._add_pictures(batch)

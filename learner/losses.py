@@ -38,6 +38,7 @@ class TorchBatch:
     value_mask: torch.Tensor
     policy_target: torch.Tensor
     policy_mask: torch.Tensor
+    weight: torch.Tensor | None = None  # [B] importance weights (prioritized replay), or None
 
     @staticmethod
     def from_batch(b: Batch, device: str | torch.device = "cpu") -> TorchBatch:
@@ -45,7 +46,8 @@ class TorchBatch:
         return TorchBatch(obs=t(b.obs), obs_mask=t(b.obs_mask), actions=t(b.actions),
                           reward_target=t(b.reward_target), reward_mask=t(b.reward_mask),
                           value_target=t(b.value_target), value_mask=t(b.value_mask),
-                          policy_target=t(b.policy_target), policy_mask=t(b.policy_mask))
+                          policy_target=t(b.policy_target), policy_mask=t(b.policy_mask),
+                          weight=t(b.importance_weights) if b.importance_weights.size else None)
 
 
 @dataclass
@@ -60,6 +62,8 @@ class LossTerms:
     recon: torch.Tensor  # l_h, reconstruction part
     kl: torch.Tensor  # l_h, KL part
     consistency: torch.Tensor  # optional latent MSE (0 weight by default)
+    # [B] |v_0 - z_0| in real units (NaN: no target), for a batch with importance weights only
+    value_error: torch.Tensor | None = None
 
     def metrics(self) -> dict[str, float]:
         return {f"learner/loss/{k}": float(getattr(self, k).detach())
@@ -67,7 +71,12 @@ class LossTerms:
                           "consistency")}
 
 
-def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+def _masked_mean(x: torch.Tensor, mask: torch.Tensor,
+                 weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean of x over the entries mask keeps; `weight` [B] (importance weights) scales each
+    sample's entries in the sum, not the count (Schaul et al. 2016, Alg. 1)."""
+    if weight is not None:
+        x = x * weight.view(-1, *([1] * (x.dim() - 1)))
     return (x * mask).sum() / mask.sum().clamp_min(1.0)
 
 
@@ -91,6 +100,7 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
     B, K1 = b.obs.shape[:2]
     K = K1 - 1
     lucid = model.kind == "lucid"
+    w = b.weight  # importance weights of prioritized replay: None (all 1) otherwise
     # Only step 0 is encoded with gradients: the latents of later steps are fixed targets
     # (World Models), so encoding them without a graph saves most of the encoder's backward.
     mu0, logvar0 = model.representation.encode(b.obs[:, 0])
@@ -107,8 +117,11 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
         target = model.representation.recon_target(b.obs[:, 0])
         if model.representation.pixels:  # a Huber likelihood with scale recon_pixel_scale
             recon, target = recon / cfg.recon_pixel_scale, target / cfg.recon_pixel_scale
-        recon_loss = F.smooth_l1_loss(recon, target, reduction="none").flatten(1).sum(-1).mean()
-        kl = (-0.5 * (1 + logvar0 - mu0.pow(2) - logvar0.exp()).sum(-1)).mean()
+        recon_loss = F.smooth_l1_loss(recon, target, reduction="none").flatten(1).sum(-1)
+        kl = -0.5 * (1 + logvar0 - mu0.pow(2) - logvar0.exp()).sum(-1)
+        if w is not None:
+            recon_loss, kl = recon_loss * w, kl * w
+        recon_loss, kl = recon_loss.mean(), kl.mean()
     else:
         z0 = mu0
         recon_loss = kl = zero
@@ -128,21 +141,21 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
             noise = torch.cat([torch.rand(B, 1), torch.randn(B, L)], -1).to(state)
         state, r, mix = model.transition(state, b.actions[:, k - 1], noise)
         rl = head_loss(model, r, b.reward_target[:, k - 1])
-        reward_loss.append(_masked_mean(rl, b.reward_mask[:, k - 1]))
+        reward_loss.append(_masked_mean(rl, b.reward_mask[:, k - 1], w))
         target_z = mu_rest[:, k - 1] if need_targets else None
         if lucid:
-            latent_nll.append(_masked_mean(-mix.log_prob(target_z), b.obs_mask[:, k]))
+            latent_nll.append(_masked_mean(-mix.log_prob(target_z), b.obs_mask[:, k], w))
         if cfg.latent_consistency_weight > 0:
             pred = model.latent_of(state)
             tz = target_z if lucid else model.root_from_latent(target_z)
-            consistency.append(_masked_mean((pred - tz).pow(2).mean(-1), b.obs_mask[:, k]))
+            consistency.append(_masked_mean((pred - tz).pow(2).mean(-1), b.obs_mask[:, k], w))
         lg, lv = model.predict(state)
         logits.append(lg)
         values.append(lv)
 
     logits_t = torch.stack(logits, 1)  # [B, K+1, A]
     values_t = torch.stack(values, 1)  # [B, K+1], or [B, K+1, bins] for the twohot head
-    v_loss = _masked_mean(head_loss(model, values_t, b.value_target), b.value_mask)
+    v_loss = _masked_mean(head_loss(model, values_t, b.value_target), b.value_mask, w)
     # a target the replay truncated to its largest entries (a Gumbel root's dense improved
     # policy) is renormalised over what it kept; a full visit distribution sums to 1 already
     if model.sampled:
@@ -156,7 +169,7 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
     else:
         target = b.policy_target / b.policy_target.sum(-1, keepdim=True).clamp_min(1e-12)
         ce = -(target * F.log_softmax(logits_t, -1)).sum(-1)
-    p_loss = _masked_mean(ce, b.policy_mask)
+    p_loss = _masked_mean(ce, b.policy_mask, w)
 
     mean_or_zero = lambda xs: torch.stack(xs).mean() if xs else zero  # noqa: E731
     latent_t, reward_t, cons_t = mean_or_zero(latent_nll), mean_or_zero(reward_loss), mean_or_zero(consistency)
@@ -165,5 +178,12 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
     total = l_g + l_h + cfg.latent_consistency_weight * cons_t
     if not pretrain:
         total = total + cfg.value_loss_weight * v_loss + cfg.policy_loss_weight * p_loss
+    value_error = None
+    if w is not None:  # a batch drawn by priority: its new priorities, |v_0 - z_0|
+        with torch.no_grad():
+            v0 = model.real_units(values_t[:, 0]).float()
+            value_error = torch.where(b.value_mask[:, 0] > 0, (v0 - b.value_target[:, 0]).abs(),
+                                      torch.full_like(v0, float("nan")))
     return LossTerms(total=total, latent_nll=latent_t, reward=reward_t, value=v_loss,
-                     policy=p_loss, recon=recon_loss, kl=kl, consistency=cons_t)
+                     policy=p_loss, recon=recon_loss, kl=kl, consistency=cons_t,
+                     value_error=value_error)

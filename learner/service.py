@@ -29,6 +29,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from actor.service import (
     StopFlag,
     add_config_arguments,
@@ -92,7 +94,8 @@ class BatchPrefetcher:
     def __init__(self, make_client, batch_size: int, depth: int = 4,
                  request_timeout_ms: int = 1000) -> None:
         self.batch_size, self.request_timeout_ms = batch_size, request_timeout_ms
-        self.q: queue.Queue[Batch] = queue.Queue(maxsize=depth)
+        # (batch, the replay's rows_written when it was drawn: what PRIORITIES echo)
+        self.q: queue.Queue[tuple[Batch, int]] = queue.Queue(maxsize=depth)
         self._make_client = make_client
         self._stop = threading.Event()
         self.error: BaseException | None = None
@@ -121,9 +124,10 @@ class BatchPrefetcher:
                 if batch is None:
                     self.empty_replies += 1
                     continue
+                drawn_at = int(client.last_batch_meta.get("rows_written", 0))
                 while not self._stop.is_set():
                     try:
-                        self.q.put(batch, timeout=0.2)
+                        self.q.put((batch, drawn_at), timeout=0.2)
                         break
                     except queue.Full:
                         continue
@@ -132,7 +136,8 @@ class BatchPrefetcher:
         finally:
             client.close()
 
-    def get(self, timeout_s: float) -> Batch | None:
+    def get(self, timeout_s: float) -> tuple[Batch, int] | None:
+        """(batch, rows_written when drawn), or None if none came within timeout_s."""
         if self.error is not None:
             raise RuntimeError(f"batch prefetcher failed: {self.error!r}") from self.error
         try:
@@ -156,6 +161,8 @@ class ReplayBatchSource:
         self.prefetch_depth = prefetch
         self.prefetcher: BatchPrefetcher | None = None
         self.counter = EnvStepCounter()
+        self._drawn_at = 0  # rows_written of the replay when the last batch was drawn
+        self.priorities_sent = 0
         self.stats: dict[str, Any] = {}
         self.stats_every_s = stats_every_s
         self._stats_t = -1e9
@@ -200,10 +207,27 @@ class ReplayBatchSource:
         if self.prefetcher is None:
             self.prefetcher = BatchPrefetcher(self._make_client, self.cfg.train.batch_size,
                                               self.prefetch_depth)
-        batch = None
-        while batch is None and not stop.set:
-            batch = self.prefetcher.get(0.2)
+        got = None
+        while got is None and not stop.set:
+            got = self.prefetcher.get(0.2)
+        if got is None:
+            return None
+        batch, self._drawn_at = got
         return batch
+
+    def update_priorities(self, batch: Batch, priorities) -> None:
+        """PRIORITIES for the batch just handed out (rows without a value target keep theirs),
+        on the main client; the replay skips rows overwritten since the batch was drawn."""
+        keep = np.isfinite(priorities)
+        if not keep.any():
+            return
+        try:
+            self.replay.update_priorities(batch.indices[keep],
+                                          np.maximum(priorities[keep], 1e-6).astype(np.float32),
+                                          sampled_at=self._drawn_at)
+            self.priorities_sent += int(keep.sum())
+        except TimeoutError:
+            pass  # the replay is gone or busy: the next batch's priorities will try again
 
     def env_steps(self) -> float:
         self.refresh_stats()

@@ -54,6 +54,9 @@ class Learner:
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.train.lr,
                                     weight_decay=cfg.train.weight_decay)
         self.step = 0  # learner updates done
+        # |value error| per sample of the last update's batch when it came by priority (the
+        # replay's new priorities for its rows, NaN: no value target); None otherwise
+        self.priorities: np.ndarray | None = None
         self.weights_version = 0
         self.update_seconds = 0.0
         # the network reanalysed value targets come from, refreshed every target_update_every
@@ -78,6 +81,7 @@ class Learner:
                                           self.cfg.train.reanalyse_fraction)
         self.model.train()
         terms = compute_losses(self.model, tb, self.cfg.train, pretrain)
+        self.priorities = None if terms.value_error is None else terms.value_error.numpy()
         self.opt.zero_grad(set_to_none=True)
         terms.total.backward()
         gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.train.grad_clip)

@@ -43,6 +43,7 @@ from __future__ import annotations
 import argparse
 import collections
 import csv
+import dataclasses
 import errno
 import json
 import logging
@@ -103,6 +104,14 @@ LINGER_MS = 1000
 HEARTBEAT_IVL_MS = 2000
 HEARTBEAT_TIMEOUT_MS = 10000
 HEARTBEAT_TTL_MS = 10000
+
+
+def importance_weights(probs: np.ndarray, n: int, beta: float) -> np.ndarray:
+    """Prioritized replay's importance-sampling weights (Schaul et al. 2016, Sec. 3.4):
+    w_i = (n P(i))^-beta for samples drawn with probabilities `probs` from `n` rows, divided by
+    the batch's largest, so they only ever scale a loss down. float32 [B]."""
+    w = (n * probs.astype(np.float64)) ** -beta
+    return (w / w.max()).astype(np.float32)
 
 
 def segment_limits(cfg: RunConfig, spec: EnvSpec) -> tuple[wire.Limits, int]:
@@ -724,17 +733,24 @@ class ReplayServer:
         return served
 
     def sample(self, batch_size: int) -> Batch:
-        """A batch drawn now (uniformly, or proportionally to priority with `prioritized`)."""
+        """A batch drawn now: uniformly, or with `prioritized` row i with probability
+        P(i) = p_i^alpha / sum_k p_k^alpha and the importance weights of `importance_weights`."""
         t = self.cfg.train
-        rows = None
+        rows, weights = None, None
         if self.prioritized:
             cand = self.buffer.decision_rows()
-            w = self.priority[cand]
-            total = w.sum()
+            r = self.cfg.replay
+            p = self.priority[cand] ** r.priority_alpha
+            total = p.sum()
             if cand.size and total > 0:
-                rows = cand[self.rng.choice(cand.size, size=batch_size, p=w / total)]
-        return self.buffer.sample(batch_size, t.unroll_steps, t.td_steps, t.discount, self.rng,
-                                  rows=rows, bootstrap_obs=t.reanalyse_fraction > 0)
+                chosen = self.rng.choice(cand.size, size=batch_size, p=p / total)
+                rows = cand[chosen]
+                weights = importance_weights(p[chosen] / total, cand.size, r.priority_beta)
+        batch = self.buffer.sample(batch_size, t.unroll_steps, t.td_steps, t.discount, self.rng,
+                                   rows=rows, bootstrap_obs=t.reanalyse_fraction > 0)
+        if weights is not None:
+            batch = dataclasses.replace(batch, importance_weights=weights)
+        return batch
 
     def _evict_files(self) -> None:
         """Delete log files whose rows the ring has all overwritten (never the current one)."""

@@ -75,6 +75,9 @@ class Batch:
     bootstrap_discount: np.ndarray = field(default_factory=_empty)  # float32 [B, K+1]; gamma^m
     bootstrap_mask: np.ndarray = field(default_factory=_empty)  # float32 [B, K+1]; z defined
     bootstrap_obs: np.ndarray = field(default_factory=_empty)  # like obs, at the bootstrap rows
+    # Prioritized replay (replay.prioritized): each sample's importance-sampling weight
+    # (N P(i))^-beta / max over the batch, which multiplies its loss; empty [0]: all 1.
+    importance_weights: np.ndarray = field(default_factory=_empty)  # float32 [B]
 
     @property
     def size(self) -> int:

@@ -383,3 +383,34 @@ def test_value_and_reward_losses_equal_a_per_entry_loop(kind, value_head, value_
     assert b.value_mask.sum() > 0 and b.reward_mask.sum() > 0
     assert float(terms.value.detach()) == pytest.approx(want_value, rel=1e-5, abs=1e-6)
     assert float(terms.reward.detach()) == pytest.approx(want_reward, rel=1e-5, abs=1e-6)
+
+
+def test_importance_weights_scale_each_samples_loss_linearly(pixel_data, smoke_cfg):
+    # Prioritized replay: the loss with weights w is sum_j w_j (the loss with weight e_j), term
+    # by term: each unroll's loss scaled by its weight, the count it is averaged over unchanged.
+    spec, buf, _ = pixel_data
+    b = _rich_batch(buf, smoke_cfg, size=6)
+    model = _model(smoke_cfg, spec)
+    names = ("latent_nll", "reward", "value", "policy", "recon", "kl", "total")
+    plain = _terms(model, b, smoke_cfg, pretrain=False)
+    ones = _terms(model, replace(b, importance_weights=np.ones(6, np.float32)), smoke_cfg, False)
+    for name in names:
+        torch.testing.assert_close(getattr(ones, name), getattr(plain, name))
+    assert plain.value_error is None  # no weights: the batch was not drawn by priority
+    w = np.random.default_rng(1).random(6).astype(np.float32)
+    weighted = _terms(model, replace(b, importance_weights=w), smoke_cfg, False)
+    each = [_terms(model, replace(b, importance_weights=np.eye(6, dtype=np.float32)[j]),
+                   smoke_cfg, False) for j in range(6)]
+    for name in names:
+        torch.testing.assert_close(getattr(weighted, name),
+                                   sum(float(w[j]) * getattr(each[j], name) for j in range(6)))
+    # the priorities sent back: |v_0 - z_0| in real units, per sample (from the encoder mean,
+    # so that it can be computed here again)
+    mean_cfg = replace(smoke_cfg, train=replace(smoke_cfg.train, root_latent="mean"))
+    err = _terms(model, replace(b, importance_weights=w), mean_cfg, False).value_error.numpy()
+    with torch.no_grad():
+        tb = TorchBatch.from_batch(b)
+        _, v0 = model.predict(model.root_from_latent(model.representation.encode(tb.obs[:, 0])[0]))
+    assert err.shape == (6,) and np.all(np.isfinite(err)) and np.all(err >= 0)
+    np.testing.assert_allclose(err, np.abs(model.real_units(v0).numpy() - b.value_target[:, 0]),
+                               rtol=1e-4, atol=1e-5)

@@ -721,3 +721,68 @@ def test_replay_cli_refuses_set_without_preset(tmp_path):
                         "--set", "replay.min_size=5", "--bind", "tcp://127.0.0.1:0"],
                        cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode != 0 and "--preset" in (r.stdout + r.stderr)
+
+
+def test_prioritized_batches_carry_importance_weights_of_a_plain_computation(tmp_path, spec):
+    alpha, beta = 0.6, 0.4
+    cfg = load_config("smoke", sets=["train.replay_capacity=100", "replay.prioritized=true",
+                                     f"replay.priority_alpha={alpha}",
+                                     f"replay.priority_beta={beta}"])
+    h = cfg.config_hash()
+    with serving(make_server(cfg, spec, tmp_path)) as srv:
+        a = ReplayClient(srv.address, "actor", h, "r")
+        learner = ReplayClient(srv.address, "learner", h)
+        for i in range(2):
+            a.send_segment(make_segment(spec, "r", i))
+        acks_for(a, 2)
+        uniform = learner.sample(8)  # every row at the first (largest) priority: weights all 1
+        np.testing.assert_allclose(uniform.importance_weights, 1.0)
+        rows = np.arange(40, dtype=np.int64)
+        pri = (np.arange(40, dtype=np.float32) % 7) + 0.5
+        learner.update_priorities(rows, pri)
+        batch = learner.sample(64)
+        decision = [r for r in range(40) if srv.buffer.action[r] >= 0]
+        p = {r: float(pri[r]) ** alpha for r in decision}
+        total, n = sum(p.values()), len(decision)
+        plain = [(n * p[int(i)] / total) ** -beta for i in batch.indices]
+        plain = [x / max(plain) for x in plain]
+        np.testing.assert_allclose(batch.importance_weights, plain, rtol=1e-5)
+        assert batch.importance_weights.dtype == np.float32 and batch.importance_weights.max() == 1
+        a.close()
+        learner.close()
+
+
+def test_uniform_batches_carry_no_importance_weights(tmp_path, cfg, spec):
+    h = cfg.config_hash()
+    with serving(make_server(cfg, spec, tmp_path)) as srv:
+        a = ReplayClient(srv.address, "actor", h, "r")
+        learner = ReplayClient(srv.address, "learner", h)
+        a.send_segment(make_segment(spec, "r", 0))
+        acks_for(a, 1)
+        assert learner.sample(4).importance_weights.size == 0
+        a.close()
+        learner.close()
+
+
+def test_learner_sends_value_error_priorities_for_prioritized_batches(tmp_path, spec):
+    from learner.service import learner_loop
+
+    class NoStop:
+        set = False
+
+    cfg = load_config("smoke", sets=["train.replay_capacity=200", "replay.prioritized=true"])
+    h = cfg.config_hash()
+    with serving(make_server(cfg, spec, tmp_path / "replay")) as srv:
+        a = ReplayClient(srv.address, "actor", h, "r")
+        for i in range(5):
+            a.send_segment(make_segment(spec, "r", i))
+        acks_for(a, 5)
+        a.close()
+        steps = cfg.train.pretrain_steps + 6
+        loop = learner_loop(cfg, tmp_path / "run", srv.address, bind=None, steps=steps,
+                            tb_images_every=0, log=lambda s: None, stop=NoStop())
+        assert loop.run()["learner_step"] == steps
+        st = srv.stats()
+        # the train phase's batches (not pretraining's) sent their |value error| back
+        assert 0 < st["replay/priorities_updated"] <= 6 * cfg.train.batch_size
+        assert not np.all(srv.priority[srv.buffer.decision_rows()] == 1.0)

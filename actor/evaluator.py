@@ -19,12 +19,16 @@ from __future__ import annotations
 import argparse
 import secrets
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from actor.self_play import evaluate
-from actor.service import StopFlag, add_config_arguments, cap_threads, resolve_config
 from shared.metrics import EvalRecord, EvalWriter
+from shared.process import StopFlag, add_config_arguments, cap_threads, resolve_config
 from shared.security import SecurityConfig, add_security_arguments
+
+# (tensorboard writer, config, env spec, model, learner step, seed=, log=) -> None
+EvalVideo = Callable[..., None]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -38,13 +42,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_security_arguments(p)
 
 
-def run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace, eval_video: EvalVideo | None = None) -> int:
+    """The role's entry point. `eval_video` draws the `eval.video_steps` episode into
+    TensorBoard (launch/cli.py passes explain.play.write_eval_video; off without it)."""
     cap_threads()
     stop = StopFlag().install()
     cfg = resolve_config(args)
-    from learner.weights import WeightsClient, WeightsManifest, load_snapshot
     from shared.envs import make_spec
     from shared.models import build_model
+    from shared.weights import WeightsClient, WeightsManifest, load_snapshot
 
     def log(line: str) -> None:
         print(line, flush=True)
@@ -96,12 +102,11 @@ def run(args: argparse.Namespace) -> int:
             log(f"[evaluator] weights v{snap.version} (learner step {snap.learner_step}, "
                 f"{snap.env_steps:.0f} env steps): return mean {row.return_mean:.1f} max "
                 f"{row.return_max:.1f} min {row.return_min:.1f} in {row.eval_s:.1f} s")
-            if cfg.eval.video_steps:
+            if cfg.eval.video_steps and eval_video is not None:
                 if tb is None:  # its own event file in the run's tb/, beside the learner's
                     from shared.metrics import TensorBoardWriter
                     tb = TensorBoardWriter(Path(args.run_dir) / "tb")
-                from explain.play import write_eval_video
-                write_eval_video(tb, cfg, spec, model, snap.learner_step,
+                eval_video(tb, cfg, spec, model, snap.learner_step,
                                  seed=10_000 + 97 * (evals - 1), log=log)
                 tb.flush()
             if args.max_evals and evals >= args.max_evals:

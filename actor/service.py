@@ -25,9 +25,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import os
 import secrets
-import signal
 import sys
 import time
 from collections import OrderedDict, deque
@@ -38,97 +36,11 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from shared.config import PRESETS, RunConfig, config_from_dict, load_config
+from replay.client import ReplayError, connect_replay
+from shared.config import RunConfig
+from shared.process import StopFlag, add_config_arguments, cap_threads, resolve_config
 from shared.security import SecurityConfig, add_security_arguments
 from shared.types import Segment
-
-# ----------------------------------------------------------------------------------------------
-# Config for every role: the resolved config.json written once by the launcher, or a preset
-# ----------------------------------------------------------------------------------------------
-
-
-def add_config_arguments(p: argparse.ArgumentParser) -> None:
-    """--config-json (what launchers pass: every role then runs the same config and hash), or
-    --preset / --config / --set as for `lucidzero train`."""
-    p.add_argument("--config-json", help="resolved config.json of the run (written by the "
-                                         "launcher or `RunConfig.write`); overrides --preset")
-    p.add_argument("--preset", default="inverted-pendulum",
-                   help=", ".join(PRESETS))
-    p.add_argument("--config", help="TOML file of overrides")
-    p.add_argument("--set", dest="sets", action="append", default=[],
-                   metavar="SECTION.FIELD=VALUE", help="override one field (repeatable)")
-
-
-def resolve_config(args: argparse.Namespace) -> RunConfig:
-    if getattr(args, "config_json", None):
-        body = json.loads(Path(args.config_json).read_text())
-        cfg = config_from_dict(body["config"])
-        stored = body.get("config_hash")
-        if stored and stored != cfg.config_hash():
-            raise SystemExit(f"{args.config_json}: stored hash {stored} != recomputed "
-                             f"{cfg.config_hash()} (edited by hand, or another version)")
-        return cfg
-    return load_config(args.preset, args.config, args.sets)
-
-
-def cap_threads() -> None:
-    """Several processes share the cores: one torch and one llvmpipe thread each."""
-    os.environ.setdefault("LP_NUM_THREADS", "1")
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    import torch
-
-    torch.set_num_threads(1)
-
-
-class StopFlag:
-    """SIGINT / SIGTERM set it; loops check it between units of work.
-
-    Installed with a `log`, it says so when the first signal comes, and a second signal aborts
-    at once (exit 130) instead of waiting for the unit of work to finish."""
-
-    def __init__(self) -> None:
-        self.set = False
-        self.signum = 0
-        self._log: Callable[[str], None] | None = None
-        self._what = ""
-
-    def install(self, log: Callable[[str], None] | None = None, role: str = "",
-                what: str = "after this step") -> StopFlag:
-        self._log, self._what = log, f"[{role}] " if role else ""
-        self._what += f"{{}}: stopping {what} (again to abort)"
-        for s in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(s, self._on_signal)
-        return self
-
-    def _on_signal(self, signum: int, frame: Any) -> None:
-        if self.set and self._log is not None:
-            sys.exit(130)
-        self.set, self.signum = True, signum
-        if self._log is not None:
-            self._log(self._what.format(signal.Signals(signum).name))
-
-
-def connect_replay(addr: str, role: str, config_hash: str, run_id: str, stop: StopFlag,
-                   log: Callable[[str], None] = print, hello_timeout_ms: int = 5000,
-                   security: SecurityConfig | None = None):
-    """A `ReplayClient` once the replay answers HELLO; retries while it is not up yet. None if
-    stopped first; ReplayError if it refuses us (config mismatch, our CURVE key denied)."""
-    from replay.server import ReplayClient, ReplayError
-
-    tries = 0
-    while not stop.set:
-        try:
-            return ReplayClient(addr, role, config_hash, run_id,
-                                hello_timeout_ms=hello_timeout_ms, security=security)
-        except ReplayError as e:
-            if e.code != "timeout":
-                raise
-            tries += 1
-            if tries == 1 or tries % 12 == 0:
-                log(f"[{role}] waiting for the replay at {addr} ({e})")
-    return None
-
 
 # ----------------------------------------------------------------------------------------------
 # The unacked-segment window
@@ -315,7 +227,7 @@ class ActorService:
         snap = self.weights.poll()
         if snap is None or snap.version < 1:
             return
-        from learner.weights import load_snapshot
+        from shared.weights import load_snapshot
 
         load_snapshot(self.model, snap)
         self.model.eval()
@@ -502,10 +414,9 @@ def run(args: argparse.Namespace) -> int:
     cap_threads()
     stop = StopFlag().install()
     cfg = resolve_config(args)
-    from learner.weights import WeightsClient, WeightsManifest
-    from replay.server import ReplayError
     from shared.envs import make_spec
     from shared.models import build_model
+    from shared.weights import WeightsClient, WeightsManifest
 
     if not args.learner and not args.weights_shm:
         print("lucidzero actor: give --learner ADDR and/or --weights-shm NAME", file=sys.stderr)

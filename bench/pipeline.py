@@ -148,7 +148,7 @@ def bench_ingest(cfg, spec, n_segments: int = 2000, window: int = 16) -> dict[st
     # there, too short to time: the ratio swung from 0.37 to 0.62 between runs.
     import zmq
 
-    from replay.server import ReplayClient
+    from replay.client import ReplayClient
     from shared import wire
 
     cfg = _ratio_off(cfg)  # before any frame carries its hash
@@ -212,7 +212,7 @@ def bench_ingest(cfg, spec, n_segments: int = 2000, window: int = 16) -> dict[st
 
 def _weights_follower(addr: str, shm: str, config_hash: str, state_shapes, versions: int,
                       out_q) -> None:
-    from learner.weights import WeightsClient, WeightsManifest
+    from shared.weights import WeightsClient, WeightsManifest
 
     man = WeightsManifest.from_state_dict({k: np.zeros(s, np.float32) for k, s in state_shapes})
     tcp = WeightsClient(addr, config_hash, "bench-tcp", man, poll_s=3.0, log=lambda s: None)
@@ -232,8 +232,8 @@ def _weights_follower(addr: str, shm: str, config_hash: str, state_shapes, versi
 
 def bench_weights_latency(cfg, spec, versions: int = 15, interval_s: float = 0.3
                           ) -> dict[str, float]:
-    from learner.weights import ShmWeightsWriter, WeightsManifest, WeightsServer
     from shared.models import build_model
+    from shared.weights import ShmWeightsWriter, WeightsManifest, WeightsServer
 
     model = build_model(spec, cfg.model, cfg.train.value_scale)
     sd = model.state_dict()
@@ -281,8 +281,8 @@ def bench_learner_synthetic(cfg, spec, updates: int = 40) -> dict[str, float]:
     import torch
 
     from actor.self_play import SelfPlay
-    from launch.inline import make_replay
     from learner.trainer import Learner
+    from replay.buffer import make_replay
 
     torch.set_num_threads(1)
     rb = make_replay(cfg, spec)
@@ -353,8 +353,8 @@ def bench_running_system(cfg, seconds: float = 45.0, actors: int = 2) -> dict[st
 
 def bench_actors(cfg, spec, actors: int, seconds: float = 30.0) -> float:
     """Env steps/s of `actors` processes together with weights v1 and no training."""
-    from learner.weights import ShmWeightsWriter, WeightsManifest
     from shared.models import build_model
+    from shared.weights import ShmWeightsWriter, WeightsManifest
 
     tmp = Path(tempfile.mkdtemp(prefix="lz-bench-actors-"))
     procs = _Procs(tmp)

@@ -133,7 +133,9 @@ def build_parser() -> argparse.ArgumentParser:
             r.set_defaults(func=lambda args, e=e, n=name: _missing(n, e))
             continue
         mod.add_arguments(r)
-        r.set_defaults(func=mod.run)
+        hooks = _ROLE_HOOKS.get(name)
+        r.set_defaults(func=mod.run if hooks is None else
+                       (lambda args, run=mod.run, hooks=hooks: run(args, **hooks())))
     return p
 
 
@@ -142,11 +144,25 @@ ROLE_COMMANDS = [
     ("learner", "learner.service", "the learner: trains, checkpoints, serves weights"),
     ("actor", "actor.service", "a self-play actor: N envs, batched MCTS, streams segments"),
     ("evaluator", "actor.evaluator", "greedy test episodes for each new weights version"),
-    ("reanalyse", "learner.reanalyse", "fresh search targets for stored rows (MuZero Reanalyse)"),
+    ("reanalyse", "actor.reanalyse", "fresh search targets for stored rows (MuZero Reanalyse)"),
     ("keys", "shared.keys", "make CURVE key pairs for cross-host sockets"),
     ("explain", "launch.explain", "pictures of what a checkpoint believes"),
     ("play", "launch.play", "greedy episodes with a checkpoint, as a video beside the model's view"),
 ]
+
+
+def _learner_hooks() -> dict:
+    from explain.common import tensorboard_images  # matplotlib: only for the roles that draw
+    return {"pictures": tensorboard_images}
+
+
+def _evaluator_hooks() -> dict:
+    from explain.play import write_eval_video
+    return {"eval_video": write_eval_video}
+
+
+# What the roles below explain/ are handed from above: the pictures they draw into TensorBoard
+_ROLE_HOOKS = {"learner": _learner_hooks, "evaluator": _evaluator_hooks}
 
 
 def _missing(name: str, err: Exception) -> int:

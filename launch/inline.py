@@ -26,20 +26,21 @@ import torch
 
 from actor.self_play import SelfPlay, evaluate
 from learner.loop import Stop, TrainingLoop
-from replay.buffer import ReplayBuffer, policy_entries_for
+from replay.buffer import make_replay
 from replay.limiter import limiter_for
 from shared.config import RunConfig
 from shared.envs import EnvSpec, make_spec
 from shared.metrics import Progress
 from shared.models import build_model
+from shared.process import StopFlag  # the roles' signal flag; inline installs it too
 from shared.types import Batch, Segment
 
 
-def make_replay(cfg: RunConfig, spec: EnvSpec) -> ReplayBuffer:
-    return ReplayBuffer(cfg.train.replay_capacity, spec.frame_shape, spec.frame_dtype,
-                        spec.policy_width,
-                        policy_entries=policy_entries_for(cfg, spec.policy_width),
-                        frame_stack=spec.frame_stack)
+def _eval_video(*args, **kwargs) -> None:
+    # explain/ (matplotlib, the drawing) is loaded only by runs that draw (eval.video_steps)
+    from explain.play import write_eval_video
+
+    write_eval_video(*args, **kwargs)
 
 
 class InlineReplaySource:
@@ -165,7 +166,6 @@ class ModelCopyPublisher:
 def inline_loop(cfg: RunConfig, run_dir: str | Path, *, log: Callable[[str], None] = print,
                 stop: Stop | None = None) -> TrainingLoop:
     """The training loop wired for one process (config.json and env_spec.json written first)."""
-    from actor.service import StopFlag  # the roles' signal flag; inline installs it too
 
     torch.set_num_threads(cfg.torch_threads)
     spec = make_spec(cfg.env)  # refuses unknown ids / impossible grids before anything
@@ -186,4 +186,5 @@ def inline_loop(cfg: RunConfig, run_dir: str | Path, *, log: Callable[[str], Non
     if stop is None:
         stop = StopFlag().install(log=log, role="inline", what="after this move")
     return TrainingLoop(cfg, spec, run_dir, source, ModelCopyPublisher(source), log=log,
-                        stop=stop, evaluate=run_evaluation, role="inline")
+                        stop=stop, evaluate=run_evaluation, role="inline",
+                        eval_video=_eval_video)

@@ -148,13 +148,14 @@ class TrainingLoop:
                  publisher: WeightsPublisher, *, log: Callable[[str], None], stop: Stop,
                  evaluate: Evaluate | None = None, pictures: Pictures | None = None,
                  pictures_every: int = 0, steps: int = 0, metrics_every_s: float = 10.0,
-                 role: str = "learner") -> None:
+                 role: str = "learner", eval_video: Callable[..., None] | None = None) -> None:
         self.cfg, self.spec = cfg, spec
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.source, self.publisher = source, publisher
         self.log, self.stop, self.role = log, stop, role
         self.evaluate, self.pictures = evaluate, pictures
+        self.eval_video = eval_video  # explain.play.write_eval_video, given by launch/inline.py
         self.pictures_every = max(0, pictures_every)
         self.steps = steps or cfg.train.training_steps
         self.metrics_every_s = metrics_every_s
@@ -258,9 +259,8 @@ class TrainingLoop:
         self.tb.write(rec.tensorboard_row())
         self.log(f"[eval] step {rec.learner_step} env_steps {rec.env_steps:.0f} wall "
                  f"{rec.wall_s / 60:.1f} min: mean {rec.return_mean:.1f} max {rec.return_max:.1f}")
-        if self.cfg.eval.video_steps:
-            from explain.play import write_eval_video
-            write_eval_video(self.tb, self.cfg, self.spec, self.learner.model, rec.learner_step,
+        if self.cfg.eval.video_steps and self.eval_video is not None:
+            self.eval_video(self.tb, self.cfg, self.spec, self.learner.model, rec.learner_step,
                              seed=10_000 + 97 * (len(self.evals) - 1), log=self.log)
         return rec
 

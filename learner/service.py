@@ -12,7 +12,7 @@ The phases, cadences, budgets and resume are the training loop's, the same as `t
   train step does not wait on a round trip while the replay has data (the time it does wait is
   the starvation fraction); the replay server's samples-per-insert limiter holds the ratio.
 - `ServedWeightsPublisher`: a version announce on PUB plus DEALER/ROUTER fetch (remote actors)
-  and a shared-memory slot (actors on this host), see learner/weights.py.
+  and a shared-memory slot (actors on this host), see shared/weights.py.
 
 Binding a non-loopback address needs CURVE keys (`--keys`, shared/security.py) or --insecure;
 with keys the learner's own replay connection speaks CURVE too. On SIGINT/SIGTERM, or at a
@@ -26,27 +26,24 @@ import queue
 import secrets
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from actor.service import (
-    StopFlag,
-    add_config_arguments,
-    cap_threads,
-    connect_replay,
-    resolve_config,
-)
-from explain.common import tensorboard_images
 from learner.loop import TrainingLoop
-from learner.weights import ShmWeightsWriter, WeightsManifest, WeightsServer, announce_address
-from replay.server import ReplayClient, ReplayError
+from replay.client import ReplayClient, ReplayError, connect_replay
 from shared.config import RunConfig
 from shared.envs import make_spec
 from shared.models import build_model
+from shared.process import StopFlag, add_config_arguments, cap_threads, resolve_config
 from shared.security import NO_SECURITY, SecurityConfig, add_security_arguments
 from shared.types import Batch
+from shared.weights import ShmWeightsWriter, WeightsManifest, WeightsServer, announce_address
+
+# (model, env spec, config, batch) -> named HWC images: explain.common.tensorboard_images
+RunPictures = Callable[[Any, Any, RunConfig, Batch], dict[str, Any]]
 
 
 def _stat(stats: dict[str, Any], *names: str, default: float = 0.0) -> float:
@@ -271,11 +268,12 @@ def learner_loop(cfg: RunConfig, run_dir: str | Path, replay_addr: str, *,
                  bind: str | None = "tcp://127.0.0.1:5557", announce_bind: str | None = None,
                  shm_name: str | None = None, steps: int = 0,
                  metrics_every_s: float = 10.0, log=print, stop: StopFlag | None = None,
-                 security: SecurityConfig | None = None, tb_images_every: int = 1000
-                 ) -> TrainingLoop | None:
+                 security: SecurityConfig | None = None, tb_images_every: int = 1000,
+                 pictures: RunPictures | None = None) -> TrainingLoop | None:
     """The training loop wired to the replay server and the weights sockets; None if stopped
     before the replay answered. SecurityError (before anything starts) for a bind that needs
-    keys; ReplayError if the replay refuses us."""
+    keys; ReplayError if the replay refuses us. `pictures` draws the TensorBoard pictures
+    every `tb_images_every` updates (launch/ passes explain's; none without it)."""
     security = security or NO_SECURITY
     if bind:
         for addr in (bind, announce_bind or announce_address(bind)):
@@ -301,8 +299,8 @@ def learner_loop(cfg: RunConfig, run_dir: str | Path, replay_addr: str, *,
     shm = ShmWeightsWriter(shm_name, manifest) if shm_name else None
     try:
         return TrainingLoop(cfg, spec, run_dir, source, ServedWeightsPublisher(server, shm),
-                            log=log, stop=stop, pictures=lambda m, b: tensorboard_images(
-                                m, spec, cfg, b),
+                            log=log, stop=stop, pictures=None if pictures is None else (
+                                lambda m, b: pictures(m, spec, cfg, b)),
                             pictures_every=tb_images_every, steps=steps,
                             metrics_every_s=metrics_every_s, role="learner")
     except BaseException:
@@ -334,7 +332,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_security_arguments(p)
 
 
-def run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace, pictures: RunPictures | None = None) -> int:
+    """The role's entry point; `pictures`: see `learner_loop` (launch/cli.py passes them)."""
     cap_threads()
     cfg = resolve_config(args)
 
@@ -348,7 +347,8 @@ def run(args: argparse.Namespace) -> int:
                             announce_bind=args.announce_bind, shm_name=args.weights_shm,
                             steps=args.steps,
                             metrics_every_s=args.metrics_every_s, log=log, stop=stop,
-                            security=security, tb_images_every=args.tb_images_every)
+                            security=security, tb_images_every=args.tb_images_every,
+                            pictures=pictures)
     except ReplayError as e:
         log(f"[learner] the replay refused us: {e}")
         return 2

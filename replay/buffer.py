@@ -16,7 +16,7 @@ import hashlib
 
 import numpy as np
 
-from learner.targets import nstep_value_parts
+from replay.targets import nstep_value_parts
 from shared.types import Batch, Segment
 
 
@@ -385,3 +385,11 @@ class ReplayBuffer:
                      weights_version=self.version[rows].astype(np.int64), indices=rows,
                      value_reward_sum=reward_sum, bootstrap_discount=boot_disc,
                      bootstrap_mask=boot_mask, bootstrap_obs=boot_obs)
+
+
+def make_replay(cfg, spec) -> ReplayBuffer:
+    """The ring of a run (cfg: shared.config.RunConfig, spec: shared.envs.EnvSpec)."""
+    return ReplayBuffer(cfg.train.replay_capacity, spec.frame_shape, spec.frame_dtype,
+                        spec.policy_width,
+                        policy_entries=policy_entries_for(cfg, spec.policy_width),
+                        frame_stack=spec.frame_stack)

@@ -392,7 +392,7 @@ def test_shm_reader_reattaches_to_a_restarted_learners_slot():
     learner's writer); a follower still mapping it must notice and attach to the new one."""
     import numpy as np
 
-    from learner.weights import ShmWeightsWriter, WeightsClient, WeightsManifest
+    from shared.weights import ShmWeightsWriter, WeightsClient, WeightsManifest
 
     state = {"w": np.zeros(3, np.float32)}
     man = WeightsManifest.from_state_dict(state)

@@ -123,7 +123,8 @@ def _split(frames) -> tuple[dict, list[bytes]]:
 
 
 def test_replay_router_survives_malformed_messages(tmp_path):
-    from replay.server import ReplayClient, ReplayServer
+    from replay.client import ReplayClient
+    from replay.server import ReplayServer
 
     cfg = apply_overrides(load_config("smoke"), {"train.replay_capacity": 200})
     spec = make_spec(cfg.env)
@@ -170,7 +171,7 @@ def test_replay_router_survives_malformed_messages(tmp_path):
 
 
 def test_weights_router_survives_malformed_messages():
-    from learner.weights import WeightsServer
+    from shared.weights import WeightsServer
 
     h = "fuzz-config"
     port = free_port_pair()

@@ -22,9 +22,10 @@ import numpy as np
 import pytest
 import zmq
 
+from replay.client import ReplayClient, ReplayError
 from replay.limiter import RateLimiter, limiter_for
 from replay.log import SegmentLog
-from replay.server import ReplayClient, ReplayError, ReplayServer, SeqDedupe
+from replay.server import ReplayServer, SeqDedupe
 from shared import wire
 from shared.config import apply_overrides, load_config, preset
 from shared.envs import make_spec

@@ -20,15 +20,16 @@ import pytest
 import zmq
 from ports import free_port, free_port_pair
 
-from actor.service import ActorOptions, ActorService, SegmentWindow, StopFlag
-from learner.weights import (
+from actor.service import ActorOptions, ActorService, SegmentWindow
+from shared.config import preset
+from shared.process import StopFlag
+from shared.weights import (
     ShmWeightsReader,
     ShmWeightsWriter,
     WeightsClient,
     WeightsManifest,
     WeightsServer,
 )
-from shared.config import preset
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -340,7 +341,7 @@ def _wait_for(cond, timeout_s: float, what: str) -> None:
 def _actor_against(port: int, cfg, **window) -> tuple[ActorService, StopFlag, threading.Thread]:
     """An ActorService running in a thread (built there: an EGL context belongs to the thread
     that made it), with a real ReplayClient; `window`: actor.* fields (the unacked window)."""
-    from replay.server import ReplayClient
+    from replay.client import ReplayClient
 
     cfg = replace(cfg, actor=replace(cfg.actor, **window))
     stop, made = StopFlag(), []

@@ -24,7 +24,8 @@ import zmq.auth
 from netns_util import NetnsPair, skip_reason
 
 from launch.cli import main as cli_main
-from replay.server import ReplayClient, ReplayServer
+from replay.client import ReplayClient
+from replay.server import ReplayServer
 from shared.config import preset
 from shared.envs import make_spec
 from shared.keys import write_key_file
@@ -131,7 +132,7 @@ def test_keys_mean_curve_even_on_loopback_and_a_wrong_server_key_is_named(tmp_pa
     file to check."""
     from test_replay_server import acks_for, make_segment, serving
 
-    from replay.server import ReplayError
+    from replay.client import ReplayError
 
     keys = tmp_path / "keys"
     _make_keys(keys, "--name", "a")
@@ -196,8 +197,8 @@ CLIENT = r'''
 import json, sys, time
 from pathlib import Path
 import numpy as np
-from learner.weights import WeightsClient, WeightsManifest
-from replay.server import ReplayClient, ReplayError
+from shared.weights import WeightsClient, WeightsManifest
+from replay.client import ReplayClient, ReplayError
 from shared.config import load_config
 from shared.envs import make_spec
 from shared.security import SecurityConfig
@@ -246,7 +247,7 @@ WEIGHTS = r'''
 import signal, sys, time
 from pathlib import Path
 import numpy as np
-from learner.weights import WeightsServer
+from shared.weights import WeightsServer
 from shared.config import load_config
 from shared.security import SecurityConfig
 

@@ -1,4 +1,4 @@
-"""replay.buffer and learner.targets: the ring, its links, frame stacks, K-step unrolls and n-step
+"""replay.buffer and replay.targets: the ring, its links, frame stacks, K-step unrolls and n-step
 value targets, checked against the plain per-episode loop (nstep_value_targets_loop).
 
 Episodes are written as shared.types.Segment pieces of random lengths, interleaved in the ring
@@ -12,8 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from learner.targets import nstep_value_targets, nstep_value_targets_loop
 from replay.buffer import ReplayBuffer
+from replay.targets import nstep_value_targets, nstep_value_targets_loop
 from shared.envs import FrameStacker
 from shared.types import Segment
 

@@ -47,8 +47,10 @@ def test_inline_run_writes_scalars_to_tensorboard(tmp_path):
 
 def test_learner_service_writes_scalars_eval_returns_and_pictures(tmp_path):
     from actor.self_play import SelfPlay
+    from explain.common import tensorboard_images
     from learner.service import learner_loop
-    from replay.server import ReplayClient, ReplayServer
+    from replay.client import ReplayClient
+    from replay.server import ReplayServer
     from shared.envs import make_spec
     from shared.metrics import EvalRecord, EvalWriter
 
@@ -81,6 +83,7 @@ def test_learner_service_writes_scalars_eval_returns_and_pictures(tmp_path):
         ev.close()
         loop = learner_loop(cfg, run_dir, srv.address, bind=None, steps=12,
                             metrics_every_s=0.2, tb_images_every=10, log=lambda s: None,
+                            pictures=tensorboard_images,
                             stop=NoStop())
         assert loop.run()["learner_step"] == 12
     finally:

@@ -31,15 +31,9 @@ import torch
 
 from actor.mcts import BatchedMCTS
 from actor.self_play import search_grid
-from actor.service import (
-    StopFlag,
-    add_config_arguments,
-    cap_threads,
-    connect_replay,
-    resolve_config,
-)
-from replay.server import ReplayError
+from replay.client import ReplayError, connect_replay
 from shared.metrics import MetricsWriter
+from shared.process import StopFlag, add_config_arguments, cap_threads, resolve_config
 from shared.security import SecurityConfig, add_security_arguments
 
 
@@ -69,9 +63,9 @@ def reanalyse_batch(model, mcts: BatchedMCTS, spec, obs0: np.ndarray, seed: int
 def run(args: argparse.Namespace) -> int:
     cap_threads()
     cfg = resolve_config(args)
-    from learner.weights import WeightsClient, WeightsManifest, load_snapshot
     from shared.envs import make_spec
     from shared.models import build_model
+    from shared.weights import WeightsClient, WeightsManifest, load_snapshot
 
     def log(line: str) -> None:
         print(line, flush=True)

@@ -1,0 +1,106 @@
+"""The import direction of the packages, read from the source (docs/DESIGN.md Sec. 8).
+
+shared/ at the bottom; replay/, learner/ and actor/ beside one another, never importing one
+another, except `replay.client` (the replay's client, itself importing only shared/); explain/
+above them, bench/ above that, launch/ on top. Every import counts, inside functions too.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+LAYER = {"shared": 0, "replay": 1, "learner": 1, "actor": 1, "explain": 2, "bench": 3,
+         "launch": 4}
+ROLES = {"replay", "learner", "actor"}
+CLIENT = "replay.client"  # the one module of a role that the other roles may import
+
+
+def _modules() -> list[Path]:
+    return sorted(p for pkg in LAYER for p in (ROOT / pkg).rglob("*.py"))
+
+
+def _imports(path: Path) -> list[tuple[int, str]]:
+    """(line, dotted module) of every absolute import of one of our packages in `path`."""
+    out = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            # `from replay import client` imports replay.client
+            names = [node.module] + [f"{node.module}.{a.name}" for a in node.names
+                                     if (ROOT / node.module.replace(".", "/") / f"{a.name}.py")
+                                     .exists()]
+        else:
+            continue
+        out += [(node.lineno, n) for n in names if n.split(".")[0] in LAYER]
+    return out
+
+
+def _package(path: Path) -> str:
+    return path.relative_to(ROOT).parts[0]
+
+
+def _violations() -> list[str]:
+    bad = []
+    for path in _modules():
+        own = _package(path)
+        me = ".".join(path.relative_to(ROOT).with_suffix("").parts)
+        for line, mod in _imports(path):
+            target = mod.split(".")[0]
+            if target == own:
+                continue
+            ok = LAYER[target] < LAYER[own]
+            if own in ROLES and target in ROLES:
+                ok = mod == CLIENT
+            if me == CLIENT:
+                ok = target == "shared"
+            if not ok:
+                bad.append(f"{path.relative_to(ROOT)}:{line}: {own}/ imports {mod}")
+    return bad
+
+
+def test_every_import_goes_down_the_layers():
+    assert _violations() == []
+
+
+def test_no_import_cycles_between_packages():
+    graph: dict[str, set[str]] = {pkg: set() for pkg in LAYER}
+    for path in _modules():
+        for _, mod in _imports(path):
+            if mod.split(".")[0] != _package(path):
+                graph[_package(path)].add(mod.split(".")[0])
+    # replay.client is imported by actor/ and learner/, and imports shared/ only: the edge
+    # actor -> replay is no way back to actor unless replay imports actor, which is checked
+    state: dict[str, int] = {}
+
+    def visit(n: str, stack: list[str]) -> None:
+        state[n] = 1
+        for m in graph[n]:
+            if state.get(m) == 1:
+                raise AssertionError("import cycle: " + " -> ".join([*stack, n, m]))
+            if m not in state:
+                visit(m, [*stack, n])
+        state[n] = 2
+
+    for n in graph:
+        if n not in state:
+            visit(n, [])
+
+
+@pytest.mark.parametrize("role", sorted(ROLES))
+def test_roles_import_no_other_role_but_the_replay_client(role):
+    for path in (ROOT / role).rglob("*.py"):
+        for line, mod in _imports(path):
+            target = mod.split(".")[0]
+            assert target == role or target not in ROLES or mod == CLIENT, \
+                f"{path.relative_to(ROOT)}:{line} imports {mod}"
+
+
+def test_the_checker_sees_imports_inside_functions(tmp_path):
+    src = tmp_path / "m.py"
+    src.write_text("def f():\n    from actor.mcts import BatchedMCTS\n    import learner.loop\n")
+    assert [m for _, m in _imports(src)] == ["actor.mcts", "learner.loop"]

@@ -140,7 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 ROLE_COMMANDS = [
-    ("replay", "replay.server", "the replay server: ingests segments, serves batches"),
+    ("replay", "replay.cli", "the replay server: ingests segments, serves batches"),
     ("learner", "learner.service", "the learner: trains, checkpoints, serves weights"),
     ("actor", "actor.service", "a self-play actor: N envs, batched MCTS, streams segments"),
     ("evaluator", "actor.evaluator", "greedy test episodes for each new weights version"),

@@ -40,17 +40,13 @@ On start the ring is rebuilt from the log (FIFO eviction applies), dedupe state 
 
 from __future__ import annotations
 
-import argparse
 import collections
 import csv
 import dataclasses
 import errno
-import json
 import logging
 import math
 import os
-import signal
-import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -58,7 +54,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import msgpack
 import numpy as np
 import zmq
 
@@ -71,15 +66,15 @@ from replay.client import (
     HWM,
     LINGER_MS,
 )
+from replay.dedupe import SeqDedupe
 from replay.limiter import limiter_for
 from replay.log import SegmentLog
 from shared import wire
-from shared.config import ConfigError, RunConfig, config_from_dict, load_config
-from shared.envs import EnvSpec, make_spec
+from shared.config import RunConfig
+from shared.envs import EnvSpec
 from shared.security import (
     NO_SECURITY,
     SecurityConfig,
-    add_security_arguments,
     auth_denials,
 )
 from shared.types import Batch, Segment
@@ -127,86 +122,6 @@ def segment_limits(cfg: RunConfig, spec: EnvSpec) -> tuple[wire.Limits, int]:
                          max_frame_bytes=int(largest * 1.25) + 64 * 1024,
                          max_total_bytes=int(total * 1.25) + 256 * 1024)
     return limits, 2 * limits.max_frame_bytes + (1 << 20)
-
-
-# ----------------------------------------------------------------------------------------------
-# Dedupe of (actor run id, seq)
-# ----------------------------------------------------------------------------------------------
-
-
-class SeqDedupe:
-    """Which (run id, seq) are stored: per run id a low-water mark (every seq below it is
-    stored) plus the set of stored seqs above it. Bounded: a gap that stays open while more than
-    `max_above` later seqs arrive (a refused segment is never stored) is closed by moving the
-    mark past it; and only the `max_runs` most recently active run ids are kept."""
-
-    def __init__(self, max_above: int = 4096, max_runs: int = 100_000) -> None:
-        self.max_above, self.max_runs = max_above, max_runs
-        self.low: dict[str, int] = {}
-        self.above: dict[str, set[int]] = {}
-
-    def __contains__(self, key: tuple[str, int]) -> bool:
-        run, seq = key
-        if run not in self.low:
-            return False
-        return seq < self.low[run] or seq in self.above[run]
-
-    def add(self, run: str, seq: int) -> None:
-        if run not in self.low:
-            self.low[run], self.above[run] = 0, set()
-            if len(self.low) > self.max_runs:  # forget the least recently added run id
-                oldest = next(iter(self.low))
-                del self.low[oldest], self.above[oldest]
-        else:  # keep recently active run ids last, for the pruning above
-            self.low[run] = self.low.pop(run)
-            self.above[run] = self.above.pop(run)
-        if (run, seq) in self:
-            return
-        above = self.above[run]
-        above.add(seq)
-        self._advance(run)
-        if len(above) > self.max_above:
-            self.low[run] = min(above)
-            self._advance(run)
-
-    def _advance(self, run: str) -> None:
-        above, low = self.above[run], self.low[run]
-        while low in above:
-            above.discard(low)
-            low += 1
-        self.low[run] = low
-
-    def merge(self, other: SeqDedupe) -> None:
-        """Union with another dedupe state (a snapshot of log files since deleted)."""
-        for run, low in other.low.items():
-            if run not in self.low:
-                self.low[run], self.above[run] = low, set(other.above[run])
-            else:
-                merged = self.above[run] | other.above[run]
-                self.low[run] = max(self.low[run], low)
-                self.above[run] = {s for s in merged if s >= self.low[run]}
-            self._advance(run)
-
-    def to_bytes(self) -> bytes:
-        return msgpack.packb({"v": 1, "runs": {r: [self.low[r], sorted(self.above[r])]
-                                               for r in self.low}}, use_bin_type=True)
-
-    @classmethod
-    def from_bytes(cls, data: bytes) -> SeqDedupe:
-        """Parse `to_bytes` output; ValueError if it is not that."""
-        try:
-            obj = msgpack.unpackb(data, raw=False, strict_map_key=True, max_bin_len=0,
-                                  ext_hook=lambda code, _: (_ for _ in ()).throw(ValueError()))
-            runs = obj["runs"]
-            out = cls()
-            for run, (low, above) in runs.items():
-                if not isinstance(run, str) or not isinstance(low, int) or low < 0:
-                    raise ValueError("bad entry")
-                out.low[run] = low
-                out.above[run] = {int(s) for s in above if int(s) >= low}
-        except Exception as e:  # msgpack and shape errors alike
-            raise ValueError(f"not a dedupe snapshot: {type(e).__name__}: {e}") from None
-        return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -890,84 +805,3 @@ class ReplayServer:
         except OSError as e:
             _log.warning("could not write replay stats: %s", e)
         self.sock.close(LINGER_MS)
-
-
-# ----------------------------------------------------------------------------------------------
-# Command line
-# ----------------------------------------------------------------------------------------------
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--bind", default=DEFAULT_BIND, help=f"endpoint to bind (default {DEFAULT_BIND})")
-    p.add_argument("--run-dir", required=True,
-                   help="run directory: config.json is read from it, the log goes to replay/")
-    p.add_argument("--preset", default=None,
-                   help="config preset (default: read <run-dir>/config.json); then written there "
-                        "if absent")
-    p.add_argument("--config", help="TOML file of overrides (with --preset)")
-    p.add_argument("--set", dest="sets", action="append", default=[],
-                   metavar="SECTION.FIELD=VALUE", help="override one field (with --preset)")
-    p.add_argument("--fsync", choices=["always", "none"], default="always",
-                   help="fsync the log before each ack (always) or leave it to the OS (none)")
-    p.add_argument("--log-file-mb", type=float, default=64.0, help="rotate log files at this size")
-    p.add_argument("--stats-every", type=float, default=10.0,
-                   help="seconds between rows of <run-dir>/replay_stats.csv")
-    add_security_arguments(p)
-
-
-def _resolve_config(args: argparse.Namespace) -> RunConfig:
-    run_dir = Path(args.run_dir)
-    path = run_dir / "config.json"
-    stored = None
-    if path.exists():
-        try:
-            stored = config_from_dict(json.loads(path.read_text())["config"])
-        except (ValueError, KeyError, TypeError) as e:
-            raise ConfigError(f"{path} is not a LucidZero config.json: {e}") from None
-    if args.preset is None:
-        if args.config or args.sets:
-            raise ConfigError("--config and --set change a preset: give --preset too (without "
-                              "it the run's config.json is used as it is)")
-        if stored is None:
-            raise ConfigError(f"{path} does not exist; give --preset (and --config/--set) or "
-                              f"start the run with a command that writes it")
-        return stored
-    cfg = load_config(args.preset, args.config, args.sets)
-    if stored is None:
-        cfg.write(run_dir)
-    elif stored.config_hash() != cfg.config_hash():
-        raise ConfigError(f"{path} holds config {stored.config_hash()}, the flags give "
-                          f"{cfg.config_hash()}; drop the flags or use another run directory")
-    return cfg
-
-
-def run(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    security = SecurityConfig.from_args(args)
-    security.check_bind(args.bind)  # before the config is written or the log is read
-    cfg = _resolve_config(args)
-    spec = make_spec(cfg.env)
-    server = ReplayServer(cfg, spec, args.bind, args.run_dir, fsync=args.fsync,
-                          log_file_bytes=max(1, int(args.log_file_mb * (1 << 20))),
-                          stats_every_s=args.stats_every, security=security)
-
-    def on_signal(signum, frame):  # noqa: ARG001
-        server.stop()
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, on_signal)
-    lim = server.limiter
-    print(f"[replay] listening on {server.address} (config {server.config_hash}, capacity "
-          f"{server.buffer.capacity} transitions, limiter {lim.samples_per_insert:g} samples/"
-          f"insert, min size {lim.min_size_to_sample}, error buffer {lim.error_buffer:g}; "
-          f"{server.security_mode}: {security.describe()})", flush=True)
-    try:
-        server.serve_forever()
-    finally:
-        server.close()
-    s = server.stats()
-    print(f"[replay] stopped: {s['replay/segments_stored']} segments stored, "
-          f"{s['replay/transitions']} transitions held, {s['replay/rejected/total']} refused",
-          flush=True)
-    return 0

@@ -23,9 +23,10 @@ import pytest
 import zmq
 
 from replay.client import ReplayClient, ReplayError
+from replay.dedupe import SeqDedupe
 from replay.limiter import RateLimiter, limiter_for
 from replay.log import SegmentLog
-from replay.server import ReplayServer, SeqDedupe
+from replay.server import ReplayServer
 from shared import wire
 from shared.config import apply_overrides, load_config, preset
 from shared.envs import make_spec

@@ -14,7 +14,7 @@ between moves, from the learner's shared-memory slot when on its host, else over
 
 Delivery (docs/DESIGN.md Sec. 2): every segment carries this process's random run id and a sequence
 number; the actor keeps it in a bounded window (count and bytes) until the replay acks it, resends
-it when no ack came within `--ack-timeout-s` (which also covers a reconnect: messages queued to a
+it when no ack came within `actor.ack_timeout_s` (which also covers a reconnect: messages queued to a
 vanished peer are gone), and stops stepping while the window is full. It waits; it never drops.
 
 Metrics go to <run_dir>/actors/actor-K/metrics.csv, a summary to summary.json beside it.
@@ -25,9 +25,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import os
 import secrets
-import signal
 import sys
 import time
 from collections import OrderedDict, deque
@@ -38,97 +36,11 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from shared.config import PRESETS, RunConfig, config_from_dict, load_config
+from replay.client import ReplayError, connect_replay
+from shared.config import RunConfig
+from shared.process import StopFlag, add_config_arguments, cap_threads, resolve_config
 from shared.security import SecurityConfig, add_security_arguments
 from shared.types import Segment
-
-# ----------------------------------------------------------------------------------------------
-# Config for every role: the resolved config.json written once by the launcher, or a preset
-# ----------------------------------------------------------------------------------------------
-
-
-def add_config_arguments(p: argparse.ArgumentParser) -> None:
-    """--config-json (what launchers pass: every role then runs the same config and hash), or
-    --preset / --config / --set as for `lucidzero train`."""
-    p.add_argument("--config-json", help="resolved config.json of the run (written by the "
-                                         "launcher or `RunConfig.write`); overrides --preset")
-    p.add_argument("--preset", default="inverted-pendulum",
-                   help=", ".join(PRESETS))
-    p.add_argument("--config", help="TOML file of overrides")
-    p.add_argument("--set", dest="sets", action="append", default=[],
-                   metavar="SECTION.FIELD=VALUE", help="override one field (repeatable)")
-
-
-def resolve_config(args: argparse.Namespace) -> RunConfig:
-    if getattr(args, "config_json", None):
-        body = json.loads(Path(args.config_json).read_text())
-        cfg = config_from_dict(body["config"])
-        stored = body.get("config_hash")
-        if stored and stored != cfg.config_hash():
-            raise SystemExit(f"{args.config_json}: stored hash {stored} != recomputed "
-                             f"{cfg.config_hash()} (edited by hand, or another version)")
-        return cfg
-    return load_config(args.preset, args.config, args.sets)
-
-
-def cap_threads() -> None:
-    """Several processes share the cores: one torch and one llvmpipe thread each."""
-    os.environ.setdefault("LP_NUM_THREADS", "1")
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    import torch
-
-    torch.set_num_threads(1)
-
-
-class StopFlag:
-    """SIGINT / SIGTERM set it; loops check it between units of work.
-
-    Installed with a `log`, it says so when the first signal comes, and a second signal aborts
-    at once (exit 130) instead of waiting for the unit of work to finish."""
-
-    def __init__(self) -> None:
-        self.set = False
-        self.signum = 0
-        self._log: Callable[[str], None] | None = None
-        self._what = ""
-
-    def install(self, log: Callable[[str], None] | None = None, role: str = "",
-                what: str = "after this step") -> StopFlag:
-        self._log, self._what = log, f"[{role}] " if role else ""
-        self._what += f"{{}}: stopping {what} (again to abort)"
-        for s in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(s, self._on_signal)
-        return self
-
-    def _on_signal(self, signum: int, frame: Any) -> None:
-        if self.set and self._log is not None:
-            sys.exit(130)
-        self.set, self.signum = True, signum
-        if self._log is not None:
-            self._log(self._what.format(signal.Signals(signum).name))
-
-
-def connect_replay(addr: str, role: str, config_hash: str, run_id: str, stop: StopFlag,
-                   log: Callable[[str], None] = print, hello_timeout_ms: int = 5000,
-                   security: SecurityConfig | None = None):
-    """A `ReplayClient` once the replay answers HELLO; retries while it is not up yet. None if
-    stopped first; ReplayError if it refuses us (config mismatch, our CURVE key denied)."""
-    from replay.server import ReplayClient, ReplayError
-
-    tries = 0
-    while not stop.set:
-        try:
-            return ReplayClient(addr, role, config_hash, run_id,
-                                hello_timeout_ms=hello_timeout_ms, security=security)
-        except ReplayError as e:
-            if e.code != "timeout":
-                raise
-            tries += 1
-            if tries == 1 or tries % 12 == 0:
-                log(f"[{role}] waiting for the replay at {addr} ({e})")
-    return None
-
 
 # ----------------------------------------------------------------------------------------------
 # The unacked-segment window
@@ -246,14 +158,10 @@ ACTOR_COLUMNS = [
 
 @dataclass
 class ActorOptions:
+    """What differs between the actors of one run (the unacked window is the run's config:
+    `actor.window_segments`, `actor.window_mb`, `actor.ack_timeout_s`)."""
+
     actor_id: int = 0
-    window_segments: int = 0
-    """Unacked segments at most (backpressure beyond); 0: 2 per environment, at least 4. Kept
-    small: segments the replay's rate limiter holds are stale by the time they are stored."""
-    window_bytes: int = 64 << 20
-    """Unacked bytes at most."""
-    ack_timeout_s: float = 10.0
-    """Resend a segment not acked after this long."""
     drain_s: float = 5.0
     """On stop, wait this long for the last acks."""
     metrics_every_s: float = 10.0
@@ -284,8 +192,9 @@ class ActorService:
             cfg.train.seed + 7919 * (opts.actor_id + 1) + int(self.run_id[:6], 16) % 100_000)
         self.sp = SelfPlay(cfg, self.spec, None, num_envs=cfg.actor.num_envs, seed=seed,
                            mode="random", actor_run_id=self.run_id)
-        window = opts.window_segments or max(4, 2 * cfg.actor.num_envs)
-        self.window = SegmentWindow(window, opts.window_bytes)
+        a = cfg.actor
+        self.window = SegmentWindow(a.window_segments or max(4, 2 * a.num_envs),
+                                    int(a.window_mb * 2**20))
         sock = getattr(sink, "sock", None)
         self.reconnect = ReconnectWatch(sock) if sock is not None else None
         self.reconnects = 0
@@ -318,7 +227,7 @@ class ActorService:
         snap = self.weights.poll()
         if snap is None or snap.version < 1:
             return
-        from learner.weights import load_snapshot
+        from shared.weights import load_snapshot
 
         load_snapshot(self.model, snap)
         self.model.eval()
@@ -372,7 +281,7 @@ class ActorService:
             self.log(f"[actor {self.opts.actor_id}] replay reconnected: resending "
                      f"{len(due)} unacked segments")
         else:
-            due = self.window.due(now, self.opts.ack_timeout_s)
+            due = self.window.due(now, self.cfg.actor.ack_timeout_s)
         for p in due:
             self.sink.send_segment(p.seg)
             p.sent_at, p.sends = now, p.sends + 1
@@ -491,10 +400,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weights-shm", default=None,
                    help="name of the learner's shared-memory weights slot (same host only)")
     p.add_argument("--run-dir", default=None, help="where actors/actor-K/ metrics go")
-    p.add_argument("--window-segments", type=int, default=ActorOptions.window_segments,
-                   help="unacked segments at most (0: 2 per env, at least 4)")
-    p.add_argument("--window-mb", type=float, default=ActorOptions.window_bytes / 2**20)
-    p.add_argument("--ack-timeout-s", type=float, default=ActorOptions.ack_timeout_s)
     p.add_argument("--metrics-every-s", type=float, default=ActorOptions.metrics_every_s)
     p.add_argument("--max-env-steps", type=int, default=0,
                    help="stop after this many env steps (0: until SIGINT/SIGTERM)")
@@ -509,10 +414,9 @@ def run(args: argparse.Namespace) -> int:
     cap_threads()
     stop = StopFlag().install()
     cfg = resolve_config(args)
-    from learner.weights import WeightsClient, WeightsManifest
-    from replay.server import ReplayError
     from shared.envs import make_spec
     from shared.models import build_model
+    from shared.weights import WeightsClient, WeightsManifest
 
     if not args.learner and not args.weights_shm:
         print("lucidzero actor: give --learner ADDR and/or --weights-shm NAME", file=sys.stderr)
@@ -536,9 +440,7 @@ def run(args: argparse.Namespace) -> int:
         weights.close()
         return 0
     sink.num_actions = spec.num_actions
-    opts = ActorOptions(actor_id=args.actor_id, window_segments=args.window_segments,
-                        window_bytes=int(args.window_mb * 2**20), ack_timeout_s=args.ack_timeout_s,
-                        metrics_every_s=args.metrics_every_s, max_env_steps=args.max_env_steps)
+    opts = ActorOptions(actor_id=args.actor_id, metrics_every_s=args.metrics_every_s, max_env_steps=args.max_env_steps)
     _log(f"[actor {args.actor_id}] run id {run_id}, config {cfg.config_hash()} ({cfg.preset}), "
          f"{cfg.actor.num_envs} envs, replay {args.replay}, weights "
          f"{'shm ' + args.weights_shm if args.weights_shm else 'tcp ' + str(args.learner)}, "

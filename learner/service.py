@@ -12,7 +12,7 @@ The phases, cadences, budgets and resume are the training loop's, the same as `t
   train step does not wait on a round trip while the replay has data (the time it does wait is
   the starvation fraction); the replay server's samples-per-insert limiter holds the ratio.
 - `ServedWeightsPublisher`: a version announce on PUB plus DEALER/ROUTER fetch (remote actors)
-  and a shared-memory slot (actors on this host), see learner/weights.py.
+  and a shared-memory slot (actors on this host), see shared/weights.py.
 
 Binding a non-loopback address needs CURVE keys (`--keys`, shared/security.py) or --insecure;
 with keys the learner's own replay connection speaks CURVE too. On SIGINT/SIGTERM, or at a
@@ -26,25 +26,24 @@ import queue
 import secrets
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from actor.service import (
-    StopFlag,
-    add_config_arguments,
-    cap_threads,
-    connect_replay,
-    resolve_config,
-)
-from explain.common import tensorboard_images
+import numpy as np
+
 from learner.loop import TrainingLoop
-from learner.weights import ShmWeightsWriter, WeightsManifest, WeightsServer, announce_address
-from replay.server import ReplayClient, ReplayError
+from replay.client import ReplayClient, ReplayError, connect_replay
 from shared.config import RunConfig
 from shared.envs import make_spec
 from shared.models import build_model
+from shared.process import StopFlag, add_config_arguments, cap_threads, resolve_config
 from shared.security import NO_SECURITY, SecurityConfig, add_security_arguments
 from shared.types import Batch
+from shared.weights import ShmWeightsWriter, WeightsManifest, WeightsServer, announce_address
+
+# (model, env spec, config, batch) -> named HWC images: explain.common.tensorboard_images
+RunPictures = Callable[[Any, Any, RunConfig, Batch], dict[str, Any]]
 
 
 def _stat(stats: dict[str, Any], *names: str, default: float = 0.0) -> float:
@@ -92,7 +91,8 @@ class BatchPrefetcher:
     def __init__(self, make_client, batch_size: int, depth: int = 4,
                  request_timeout_ms: int = 1000) -> None:
         self.batch_size, self.request_timeout_ms = batch_size, request_timeout_ms
-        self.q: queue.Queue[Batch] = queue.Queue(maxsize=depth)
+        # (batch, the replay's rows_written when it was drawn: what PRIORITIES echo)
+        self.q: queue.Queue[tuple[Batch, int]] = queue.Queue(maxsize=depth)
         self._make_client = make_client
         self._stop = threading.Event()
         self.error: BaseException | None = None
@@ -121,9 +121,10 @@ class BatchPrefetcher:
                 if batch is None:
                     self.empty_replies += 1
                     continue
+                drawn_at = int(client.last_batch_meta.get("rows_written", 0))
                 while not self._stop.is_set():
                     try:
-                        self.q.put(batch, timeout=0.2)
+                        self.q.put((batch, drawn_at), timeout=0.2)
                         break
                     except queue.Full:
                         continue
@@ -132,7 +133,8 @@ class BatchPrefetcher:
         finally:
             client.close()
 
-    def get(self, timeout_s: float) -> Batch | None:
+    def get(self, timeout_s: float) -> tuple[Batch, int] | None:
+        """(batch, rows_written when drawn), or None if none came within timeout_s."""
         if self.error is not None:
             raise RuntimeError(f"batch prefetcher failed: {self.error!r}") from self.error
         try:
@@ -156,6 +158,8 @@ class ReplayBatchSource:
         self.prefetch_depth = prefetch
         self.prefetcher: BatchPrefetcher | None = None
         self.counter = EnvStepCounter()
+        self._drawn_at = 0  # rows_written of the replay when the last batch was drawn
+        self.priorities_sent = 0
         self.stats: dict[str, Any] = {}
         self.stats_every_s = stats_every_s
         self._stats_t = -1e9
@@ -200,10 +204,27 @@ class ReplayBatchSource:
         if self.prefetcher is None:
             self.prefetcher = BatchPrefetcher(self._make_client, self.cfg.train.batch_size,
                                               self.prefetch_depth)
-        batch = None
-        while batch is None and not stop.set:
-            batch = self.prefetcher.get(0.2)
+        got = None
+        while got is None and not stop.set:
+            got = self.prefetcher.get(0.2)
+        if got is None:
+            return None
+        batch, self._drawn_at = got
         return batch
+
+    def update_priorities(self, batch: Batch, priorities) -> None:
+        """PRIORITIES for the batch just handed out (rows without a value target keep theirs),
+        on the main client; the replay skips rows overwritten since the batch was drawn."""
+        keep = np.isfinite(priorities)
+        if not keep.any():
+            return
+        try:
+            self.replay.update_priorities(batch.indices[keep],
+                                          np.maximum(priorities[keep], 1e-6).astype(np.float32),
+                                          sampled_at=self._drawn_at)
+            self.priorities_sent += int(keep.sum())
+        except TimeoutError:
+            pass  # the replay is gone or busy: the next batch's priorities will try again
 
     def env_steps(self) -> float:
         self.refresh_stats()
@@ -245,13 +266,14 @@ class ServedWeightsPublisher:
 
 def learner_loop(cfg: RunConfig, run_dir: str | Path, replay_addr: str, *,
                  bind: str | None = "tcp://127.0.0.1:5557", announce_bind: str | None = None,
-                 shm_name: str | None = None, steps: int = 0, prefetch: int = 4,
+                 shm_name: str | None = None, steps: int = 0,
                  metrics_every_s: float = 10.0, log=print, stop: StopFlag | None = None,
-                 security: SecurityConfig | None = None, tb_images_every: int = 1000
-                 ) -> TrainingLoop | None:
+                 security: SecurityConfig | None = None, tb_images_every: int = 1000,
+                 pictures: RunPictures | None = None) -> TrainingLoop | None:
     """The training loop wired to the replay server and the weights sockets; None if stopped
     before the replay answered. SecurityError (before anything starts) for a bind that needs
-    keys; ReplayError if the replay refuses us."""
+    keys; ReplayError if the replay refuses us. `pictures` draws the TensorBoard pictures
+    every `tb_images_every` updates (launch/ passes explain's; none without it)."""
     security = security or NO_SECURITY
     if bind:
         for addr in (bind, announce_bind or announce_address(bind)):
@@ -270,15 +292,15 @@ def learner_loop(cfg: RunConfig, run_dir: str | Path, replay_addr: str, *,
         rid = run_id + "-prefetch-" + secrets.token_hex(2)
         return ReplayClient(replay_addr, "learner", config_hash, rid, security=security)
 
-    source = ReplayBatchSource(cfg, replay, make_client, prefetch)
+    source = ReplayBatchSource(cfg, replay, make_client, cfg.replay.prefetch)
     manifest = WeightsManifest.from_state_dict(build_model(spec, cfg.model,
                                                            cfg.train.value_scale).state_dict())
     server = WeightsServer(bind, config_hash, announce_bind, security=security) if bind else None
     shm = ShmWeightsWriter(shm_name, manifest) if shm_name else None
     try:
         return TrainingLoop(cfg, spec, run_dir, source, ServedWeightsPublisher(server, shm),
-                            log=log, stop=stop, pictures=lambda m, b: tensorboard_images(
-                                m, spec, cfg, b),
+                            log=log, stop=stop, pictures=None if pictures is None else (
+                                lambda m, b: pictures(m, spec, cfg, b)),
                             pictures_every=tb_images_every, steps=steps,
                             metrics_every_s=metrics_every_s, role="learner")
     except BaseException:
@@ -304,14 +326,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="also publish into this shared-memory slot (actors on this host)")
     p.add_argument("--steps", type=int, default=0,
                    help="stop after this many learner steps in all (0: train.training_steps)")
-    p.add_argument("--prefetch", type=int, default=4, help="batches kept ready")
     p.add_argument("--metrics-every-s", type=float, default=10.0)
     p.add_argument("--tb-images-every", type=int, default=1000,
                    help="learner steps between TensorBoard latent/imagination pictures (0: none)")
     add_security_arguments(p)
 
 
-def run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace, pictures: RunPictures | None = None) -> int:
+    """The role's entry point; `pictures`: see `learner_loop` (launch/cli.py passes them)."""
     cap_threads()
     cfg = resolve_config(args)
 
@@ -323,9 +345,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         loop = learner_loop(cfg, args.run_dir, args.replay, bind=args.bind,
                             announce_bind=args.announce_bind, shm_name=args.weights_shm,
-                            steps=args.steps, prefetch=args.prefetch,
+                            steps=args.steps,
                             metrics_every_s=args.metrics_every_s, log=log, stop=stop,
-                            security=security, tb_images_every=args.tb_images_every)
+                            security=security, tb_images_every=args.tb_images_every,
+                            pictures=pictures)
     except ReplayError as e:
         log(f"[learner] the replay refused us: {e}")
         return 2

@@ -63,6 +63,9 @@ class Learner:
                                     weight_decay=cfg.train.weight_decay,
                                     **({} if plain else {"fused": True}))
         self.step = 0  # learner updates done
+        # |value error| per sample of the last update's batch when it came by priority (the
+        # replay's new priorities for its rows, NaN: no value target); None otherwise
+        self.priorities: np.ndarray | None = None
         self.weights_version = 0
         self.update_seconds = 0.0
         # the network reanalysed value targets come from, refreshed every target_update_every
@@ -92,6 +95,8 @@ class Learner:
         self.model.train()
         terms = compute_losses(self.model, tb, self.cfg.train, pretrain, clock,
                                batched_heads=not self.plain)
+        self.priorities = None if terms.value_error is None else \
+            terms.value_error.detach().cpu().numpy()
         self.opt.zero_grad(set_to_none=True)
         terms.total.backward()
         if clock is not None:

@@ -1,7 +1,7 @@
-"""The replay server (`lucidzero replay`) and the small socket client actors and learners use.
+"""The replay server (`lucidzero replay`); its client is replay/client.py.
 
     lucidzero replay --run-dir runs/R [--bind tcp://127.0.0.1:5555] [--fsync always|none]
-                     [--log-file-mb 64] [--prioritized] [--preset P --config F --set k=v]
+                     [--log-file-mb 64] [--preset P --config F --set k=v]
                      [--keys DIR | --insecure]
 
 A non-loopback --bind needs CURVE keys (`--keys`, shared/security.py) or an explicit --insecure.
@@ -40,39 +40,41 @@ On start the ring is rebuilt from the log (FIFO eviction applies), dedupe state 
 
 from __future__ import annotations
 
-import argparse
 import collections
 import csv
+import dataclasses
 import errno
-import json
 import logging
 import math
 import os
-import secrets
-import signal
-import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import msgpack
 import numpy as np
 import zmq
 
 from replay.buffer import ReplayBuffer, policy_entries_for
+from replay.client import (
+    BATCH_FIELDS,
+    HEARTBEAT_IVL_MS,
+    HEARTBEAT_TIMEOUT_MS,
+    HEARTBEAT_TTL_MS,
+    HWM,
+    LINGER_MS,
+)
+from replay.dedupe import SeqDedupe
 from replay.limiter import limiter_for
 from replay.log import SegmentLog
 from shared import wire
-from shared.config import ConfigError, RunConfig, config_from_dict, load_config
-from shared.envs import EnvSpec, make_spec
+from shared.config import RunConfig
+from shared.envs import EnvSpec
 from shared.security import (
     NO_SECURITY,
-    HandshakeWatch,
     SecurityConfig,
-    add_security_arguments,
     auth_denials,
 )
 from shared.types import Batch, Segment
@@ -92,17 +94,15 @@ _ROLE_KINDS: dict[str, frozenset[Kind]] = {
 _ANY_ROLE_KINDS = frozenset({Kind.HELLO, Kind.STATS_REQUEST, Kind.HEARTBEAT})
 SERVER_KINDS = frozenset({Kind.HELLO, Kind.SEGMENT, Kind.SAMPLE, Kind.PRIORITIES,
                           Kind.TARGETS, Kind.STATS_REQUEST, Kind.HEARTBEAT})
-CLIENT_KINDS = frozenset({Kind.HELLO_OK, Kind.ACK, Kind.BATCH, Kind.STATS, Kind.HEARTBEAT,
-                          Kind.ERROR})
 MAX_BATCH_SIZE = 65536
-BATCH_FIELDS = tuple(f.name for f in fields(Batch))
 
-# Socket settings (docs/DESIGN.md Sec. 2): explicit HWMs, finite linger, ZMTP heartbeats.
-HWM = 256
-LINGER_MS = 1000
-HEARTBEAT_IVL_MS = 2000
-HEARTBEAT_TIMEOUT_MS = 10000
-HEARTBEAT_TTL_MS = 10000
+
+def importance_weights(probs: np.ndarray, n: int, beta: float) -> np.ndarray:
+    """Prioritized replay's importance-sampling weights (Schaul et al. 2016, Sec. 3.4):
+    w_i = (n P(i))^-beta for samples drawn with probabilities `probs` from `n` rows, divided by
+    the batch's largest, so they only ever scale a loss down. float32 [B]."""
+    w = (n * probs.astype(np.float64)) ** -beta
+    return (w / w.max()).astype(np.float32)
 
 
 def segment_limits(cfg: RunConfig, spec: EnvSpec) -> tuple[wire.Limits, int]:
@@ -122,86 +122,6 @@ def segment_limits(cfg: RunConfig, spec: EnvSpec) -> tuple[wire.Limits, int]:
                          max_frame_bytes=int(largest * 1.25) + 64 * 1024,
                          max_total_bytes=int(total * 1.25) + 256 * 1024)
     return limits, 2 * limits.max_frame_bytes + (1 << 20)
-
-
-# ----------------------------------------------------------------------------------------------
-# Dedupe of (actor run id, seq)
-# ----------------------------------------------------------------------------------------------
-
-
-class SeqDedupe:
-    """Which (run id, seq) are stored: per run id a low-water mark (every seq below it is
-    stored) plus the set of stored seqs above it. Bounded: a gap that stays open while more than
-    `max_above` later seqs arrive (a refused segment is never stored) is closed by moving the
-    mark past it; and only the `max_runs` most recently active run ids are kept."""
-
-    def __init__(self, max_above: int = 4096, max_runs: int = 100_000) -> None:
-        self.max_above, self.max_runs = max_above, max_runs
-        self.low: dict[str, int] = {}
-        self.above: dict[str, set[int]] = {}
-
-    def __contains__(self, key: tuple[str, int]) -> bool:
-        run, seq = key
-        if run not in self.low:
-            return False
-        return seq < self.low[run] or seq in self.above[run]
-
-    def add(self, run: str, seq: int) -> None:
-        if run not in self.low:
-            self.low[run], self.above[run] = 0, set()
-            if len(self.low) > self.max_runs:  # forget the least recently added run id
-                oldest = next(iter(self.low))
-                del self.low[oldest], self.above[oldest]
-        else:  # keep recently active run ids last, for the pruning above
-            self.low[run] = self.low.pop(run)
-            self.above[run] = self.above.pop(run)
-        if (run, seq) in self:
-            return
-        above = self.above[run]
-        above.add(seq)
-        self._advance(run)
-        if len(above) > self.max_above:
-            self.low[run] = min(above)
-            self._advance(run)
-
-    def _advance(self, run: str) -> None:
-        above, low = self.above[run], self.low[run]
-        while low in above:
-            above.discard(low)
-            low += 1
-        self.low[run] = low
-
-    def merge(self, other: SeqDedupe) -> None:
-        """Union with another dedupe state (a snapshot of log files since deleted)."""
-        for run, low in other.low.items():
-            if run not in self.low:
-                self.low[run], self.above[run] = low, set(other.above[run])
-            else:
-                merged = self.above[run] | other.above[run]
-                self.low[run] = max(self.low[run], low)
-                self.above[run] = {s for s in merged if s >= self.low[run]}
-            self._advance(run)
-
-    def to_bytes(self) -> bytes:
-        return msgpack.packb({"v": 1, "runs": {r: [self.low[r], sorted(self.above[r])]
-                                               for r in self.low}}, use_bin_type=True)
-
-    @classmethod
-    def from_bytes(cls, data: bytes) -> SeqDedupe:
-        """Parse `to_bytes` output; ValueError if it is not that."""
-        try:
-            obj = msgpack.unpackb(data, raw=False, strict_map_key=True, max_bin_len=0,
-                                  ext_hook=lambda code, _: (_ for _ in ()).throw(ValueError()))
-            runs = obj["runs"]
-            out = cls()
-            for run, (low, above) in runs.items():
-                if not isinstance(run, str) or not isinstance(low, int) or low < 0:
-                    raise ValueError("bad entry")
-                out.low[run] = low
-                out.above[run] = {int(s) for s in above if int(s) >= low}
-        except Exception as e:  # msgpack and shape errors alike
-            raise ValueError(f"not a dedupe snapshot: {type(e).__name__}: {e}") from None
-        return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -246,7 +166,7 @@ class ReplayServer:
 
     def __init__(self, cfg: RunConfig, spec: EnvSpec, bind: str = DEFAULT_BIND,
                  run_dir: str | Path = "runs/replay", *, fsync: str = "always",
-                 log_file_bytes: int = 64 << 20, prioritized: bool = False,
+                 log_file_bytes: int = 64 << 20, prioritized: bool | None = None,
                  samples_per_insert: float | None = None, min_size_to_sample: int | None = None,
                  error_buffer: float | None = None, sample_credit: float | None = None,
                  max_held_segments: int = 256,
@@ -261,7 +181,9 @@ class ReplayServer:
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self._print = log or (lambda s: print(s, flush=True))
-        self.prioritized = bool(prioritized)
+        # the limiter and sampling come from cfg.replay; the keyword arguments override it for
+        # in-process servers (tests), the command line passes none
+        self.prioritized = cfg.replay.prioritized if prioritized is None else bool(prioritized)
         self.rng = np.random.default_rng(seed)
         t = cfg.train
         self.buffer = ReplayBuffer(t.replay_capacity, spec.frame_shape, spec.frame_dtype,
@@ -722,17 +644,24 @@ class ReplayServer:
         return served
 
     def sample(self, batch_size: int) -> Batch:
-        """A batch drawn now (uniformly, or proportionally to priority with `prioritized`)."""
+        """A batch drawn now: uniformly, or with `prioritized` row i with probability
+        P(i) = p_i^alpha / sum_k p_k^alpha and the importance weights of `importance_weights`."""
         t = self.cfg.train
-        rows = None
+        rows, weights = None, None
         if self.prioritized:
             cand = self.buffer.decision_rows()
-            w = self.priority[cand]
-            total = w.sum()
+            r = self.cfg.replay
+            p = self.priority[cand] ** r.priority_alpha
+            total = p.sum()
             if cand.size and total > 0:
-                rows = cand[self.rng.choice(cand.size, size=batch_size, p=w / total)]
-        return self.buffer.sample(batch_size, t.unroll_steps, t.td_steps, t.discount, self.rng,
-                                  rows=rows, bootstrap_obs=t.reanalyse_fraction > 0)
+                chosen = self.rng.choice(cand.size, size=batch_size, p=p / total)
+                rows = cand[chosen]
+                weights = importance_weights(p[chosen] / total, cand.size, r.priority_beta)
+        batch = self.buffer.sample(batch_size, t.unroll_steps, t.td_steps, t.discount, self.rng,
+                                   rows=rows, bootstrap_obs=t.reanalyse_fraction > 0)
+        if weights is not None:
+            batch = dataclasses.replace(batch, importance_weights=weights)
+        return batch
 
     def _evict_files(self) -> None:
         """Delete log files whose rows the ring has all overwritten (never the current one)."""
@@ -876,307 +805,3 @@ class ReplayServer:
         except OSError as e:
             _log.warning("could not write replay stats: %s", e)
         self.sock.close(LINGER_MS)
-
-
-# ----------------------------------------------------------------------------------------------
-# The client
-# ----------------------------------------------------------------------------------------------
-
-
-class ReplayError(RuntimeError):
-    """The replay server refused the handshake (config mismatch, bad role) or did not answer.
-    `code` is the server's ERROR code ("timeout" when it did not answer)."""
-
-    def __init__(self, code: str, text: str) -> None:
-        super().__init__(text)
-        self.code = code
-
-
-_CLIENT_LIMITS = wire.Limits(max_frames=64, max_frame_bytes=1 << 31, max_total_bytes=1 << 33)
-
-
-class ReplayClient:
-    """A DEALER speaking the replay conversation; socket-level, no retry windows (the actor keeps
-    its unacked window on top of `send_segment` / `recv_acks`).
-
-    The constructor says HELLO and waits for HELLO_OK (ReplayError otherwise). The client keeps
-    one routing id across reconnects, and answers an ERROR unknown_peer (the server restarted)
-    by saying HELLO again, so the next resend goes through (the segment itself is not resent
-    here: the actor's window resends on timeout). Segments refused for good (bad shape, NaN,
-    ...) are listed in `refused` as (seq, code, text); other ERRORs (unknown_peer included) go
-    to `errors` as (code, text). Not thread-safe.
-    """
-
-    def __init__(self, addr: str, role: str, config_hash: str, run_id: str = "", *,
-                 hello_timeout_ms: int = 10_000, send_timeout_ms: int = 10_000,
-                 context: zmq.Context | None = None,
-                 security: SecurityConfig | None = None) -> None:
-        self.addr, self.role, self.config_hash = addr, role, config_hash
-        # the env's action count where it differs from the policy width (a sampled grid): the
-        # segments sent are checked against it (the actor sets it)
-        self.num_actions: int | None = None
-        self.run_id = run_id or secrets.token_hex(8)
-        self._ctx = context or zmq.Context.instance()
-        s = self.sock = self._ctx.socket(zmq.DEALER)
-        s.setsockopt(zmq.ROUTING_ID, f"{role}-{self.run_id}-{secrets.token_hex(4)}".encode()[:200])
-        s.setsockopt(zmq.SNDHWM, HWM)
-        s.setsockopt(zmq.RCVHWM, HWM)
-        s.setsockopt(zmq.LINGER, LINGER_MS)
-        s.setsockopt(zmq.SNDTIMEO, send_timeout_ms)
-        s.setsockopt(zmq.RECONNECT_IVL, 100)
-        s.setsockopt(zmq.RECONNECT_IVL_MAX, 5000)  # exponential backoff up to 5 s
-        s.setsockopt(zmq.HEARTBEAT_IVL, HEARTBEAT_IVL_MS)
-        s.setsockopt(zmq.HEARTBEAT_TIMEOUT, HEARTBEAT_TIMEOUT_MS)
-        s.setsockopt(zmq.HEARTBEAT_TTL, HEARTBEAT_TTL_MS)
-        security = security or NO_SECURITY
-        try:
-            security.configure_client(s)
-        except BaseException:
-            s.close(0)
-            raise
-        # Watched only during HELLO: a ZAP denial of our key is told apart from a slow server.
-        handshake = HandshakeWatch(s, f"the replay at {addr}", security)
-        s.connect(addr)
-        self.refused: collections.deque[tuple[int, str, str]] = collections.deque(maxlen=1000)
-        self.errors: collections.deque[tuple[str, str]] = collections.deque(maxlen=100)
-        self.server_info: dict[str, Any] = {}
-        self.last_batch_meta: dict[str, Any] = {}
-        self._acks: list[tuple[int, bool]] = []
-        self._batches: collections.deque[Batch] = collections.deque()
-        self._stats: dict[str, float] | None = None
-        self._hello_ok = False
-        self._sample_seq = 0
-        denied: list[str] = []
-
-        def hello_or_denied() -> bool:
-            fatal = handshake.poll()
-            if fatal:
-                denied.append(fatal)
-            return self._hello_ok or bool(denied)
-
-        try:
-            self._send(wire.hello_frames(role, self.run_id, config_hash))
-            ok = self._wait(hello_or_denied, hello_timeout_ms, step_ms=100)
-            hint = "" if ok else handshake.timeout_hint()
-        except BaseException:
-            handshake.close()
-            self.close()
-            raise
-        handshake.close()
-        if denied:
-            self.close()
-            raise ReplayError("auth_denied", denied[0])
-        if not ok:
-            self.close()
-            raise ReplayError("timeout", f"no HELLO_OK from the replay at {addr} within "
-                                         f"{hello_timeout_ms} ms{hint}")
-
-    # ------------------------------------------------------------------------------------------
-    def _send(self, frames: Sequence[Any]) -> None:
-        try:
-            self.sock.send_multipart(frames, copy=False)
-        except zmq.Again:
-            raise TimeoutError(f"the replay at {self.addr} takes no more messages "
-                               f"(send queue full)") from None
-
-    def _dispatch(self, frames: list[Any]) -> None:
-        try:
-            msg = wire.decode(frames, _CLIENT_LIMITS, CLIENT_KINDS)
-        except WireError as e:
-            self.errors.append((e.code, f"refused a reply from the replay: {e}"))
-            return
-        if msg.kind is Kind.HELLO_OK:
-            self._hello_ok = True
-            self.server_info = dict(msg.meta)
-        elif msg.kind is Kind.ACK:
-            acked, dup = wire.ack_from_message(msg)
-            self._acks.extend((s, dup) for s in acked)
-        elif msg.kind is Kind.BATCH:
-            arrays, meta = wire.batch_from_message(msg)
-            if set(arrays) != set(BATCH_FIELDS):
-                self.errors.append(("bad_payload", f"BATCH arrays {sorted(arrays)}"))
-                return
-            self._batches.append(Batch(**{k: np.array(v) for k, v in arrays.items()}))
-            self.last_batch_meta = meta
-        elif msg.kind is Kind.STATS:
-            self._stats = dict(msg.meta)
-        elif msg.kind is Kind.ERROR:
-            code, text = msg.meta["code"], msg.meta["text"]
-            if code == "config_mismatch" or (code == "bad_meta" and not self._hello_ok):
-                raise ReplayError(code, text)
-            if code == "unknown_peer":  # the server restarted: introduce ourselves again
-                self._hello_ok = False
-                self._send(wire.hello_frames(self.role, self.run_id, self.config_hash))
-                self.errors.append((code, text))
-            elif self.role == "actor" and code != "unexpected_kind":
-                self.refused.append((msg.seq, code, text))  # a SEGMENT of this seq refused
-            else:
-                self.errors.append((code, text))
-
-    def _pump(self, timeout_ms: int) -> int:
-        """Receive and dispatch what arrives within timeout_ms (then whatever is queued)."""
-        n = 0
-        if self.sock.poll(max(0, timeout_ms), zmq.POLLIN):
-            while True:
-                try:
-                    frames = self.sock.recv_multipart(zmq.NOBLOCK, copy=False)
-                except zmq.Again:
-                    break
-                self._dispatch(frames)
-                n += 1
-        return n
-
-    def _wait(self, done: Callable[[], bool], timeout_ms: int,
-              step_ms: int | None = None) -> bool:
-        """Pump until done() or timeout_ms; `step_ms` bounds each wait (done() then also
-        watches something other than this socket)."""
-        deadline = time.monotonic() + timeout_ms / 1000
-        while not done():
-            left = deadline - time.monotonic()
-            wait_ms = max(0, math.ceil(left * 1000))  # at least one look, even at timeout 0
-            self._pump(wait_ms if step_ms is None else min(wait_ms, step_ms))
-            if left <= 0:
-                return done()
-        return True
-
-    # ------------------------------------------------------------------------------------------
-    def send_segment(self, seg: Segment) -> None:
-        """Queue one segment for the replay (TimeoutError if the send queue stays full)."""
-        self._send(wire.segment_to_frames(seg, self.config_hash, self.num_actions))
-
-    def recv_acks(self, timeout_ms: int = 0) -> list[tuple[int, bool]]:
-        """(seq, duplicate) for every ACK that arrived, waiting up to timeout_ms for the first."""
-        if not self._acks:
-            self._wait(lambda: bool(self._acks), timeout_ms)
-        else:
-            self._pump(0)
-        out, self._acks = self._acks, []
-        return out
-
-    def sample(self, batch_size: int, timeout_ms: int = 10_000) -> Batch | None:
-        """One batch, or None if none came within timeout_ms (the request stays with the
-        server, which answers it once the limiter allows; a later call takes that answer)."""
-        self._pump(0)
-        if not self._batches:
-            self._sample_seq += 1
-            self._send(wire.sample_frames(batch_size, seq=self._sample_seq,
-                                          config_hash=self.config_hash))
-            self._wait(lambda: bool(self._batches), timeout_ms)
-        return self._batches.popleft() if self._batches else None
-
-    def update_priorities(self, indices: np.ndarray, priorities: np.ndarray,
-                          sampled_at: int | None = None) -> None:
-        """Send new priorities for a batch's `indices`. `sampled_at`: the batch's
-        `rows_written` meta (default: the last batch's), so overwritten rows are skipped."""
-        if sampled_at is None:
-            sampled_at = int(self.last_batch_meta.get("rows_written", 0))
-        self._send(wire.priorities_to_frames(indices, priorities, seq=max(0, sampled_at),
-                                             config_hash=self.config_hash))
-
-    def send_targets(self, indices: np.ndarray, root_values: np.ndarray, policies: np.ndarray,
-                     sampled_at: int) -> None:
-        """Reanalysed targets for rows of a batch drawn at `rows_written` = sampled_at."""
-        self._send(wire.targets_to_frames(indices, root_values, policies, seq=max(0, sampled_at),
-                                          config_hash=self.config_hash))
-
-    def stats(self, timeout_ms: int = 5000) -> dict[str, float]:
-        """The server's STATS; TimeoutError if none came within timeout_ms."""
-        self._stats = None
-        self._send(wire.encode(Kind.STATS_REQUEST, run_id=self.run_id,
-                               config_hash=self.config_hash))
-        if not self._wait(lambda: self._stats is not None, timeout_ms):
-            raise TimeoutError(f"no STATS from the replay at {self.addr} in {timeout_ms} ms")
-        return dict(self._stats or {})
-
-    def close(self) -> None:
-        self.sock.close()
-
-
-# ----------------------------------------------------------------------------------------------
-# Command line
-# ----------------------------------------------------------------------------------------------
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--bind", default=DEFAULT_BIND, help=f"endpoint to bind (default {DEFAULT_BIND})")
-    p.add_argument("--run-dir", required=True,
-                   help="run directory: config.json is read from it, the log goes to replay/")
-    p.add_argument("--preset", default=None,
-                   help="config preset (default: read <run-dir>/config.json); then written there "
-                        "if absent")
-    p.add_argument("--config", help="TOML file of overrides (with --preset)")
-    p.add_argument("--set", dest="sets", action="append", default=[],
-                   metavar="SECTION.FIELD=VALUE", help="override one field (with --preset)")
-    p.add_argument("--fsync", choices=["always", "none"], default="always",
-                   help="fsync the log before each ack (always) or leave it to the OS (none)")
-    p.add_argument("--log-file-mb", type=float, default=64.0, help="rotate log files at this size")
-    p.add_argument("--prioritized", action="store_true",
-                   help="sample proportionally to learner priorities (alpha 1)")
-    p.add_argument("--samples-per-insert", type=float, default=None,
-                   help="limiter ratio in unrolls per transition (default: train.batch_size x "
-                        "train.updates_per_env_step; 0 turns the ratio off)")
-    p.add_argument("--min-size", type=int, default=None,
-                   help="transitions held before sampling starts (default train.bootstrap_samples)")
-    p.add_argument("--error-buffer", type=float, default=None,
-                   help="limiter slack in samples (default: one segment plus two batches)")
-    p.add_argument("--stats-every", type=float, default=10.0,
-                   help="seconds between rows of <run-dir>/replay_stats.csv")
-    add_security_arguments(p)
-
-
-def _resolve_config(args: argparse.Namespace) -> RunConfig:
-    run_dir = Path(args.run_dir)
-    path = run_dir / "config.json"
-    stored = None
-    if path.exists():
-        try:
-            stored = config_from_dict(json.loads(path.read_text())["config"])
-        except (ValueError, KeyError, TypeError) as e:
-            raise ConfigError(f"{path} is not a LucidZero config.json: {e}") from None
-    if args.preset is None:
-        if stored is None:
-            raise ConfigError(f"{path} does not exist; give --preset (and --config/--set) or "
-                              f"start the run with a command that writes it")
-        return stored
-    cfg = load_config(args.preset, args.config, args.sets)
-    if stored is None:
-        cfg.write(run_dir)
-    elif stored.config_hash() != cfg.config_hash():
-        raise ConfigError(f"{path} holds config {stored.config_hash()}, the flags give "
-                          f"{cfg.config_hash()}; drop the flags or use another run directory")
-    return cfg
-
-
-def run(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    security = SecurityConfig.from_args(args)
-    security.check_bind(args.bind)  # before the config is written or the log is read
-    cfg = _resolve_config(args)
-    spec = make_spec(cfg.env)
-    server = ReplayServer(cfg, spec, args.bind, args.run_dir, fsync=args.fsync,
-                          log_file_bytes=max(1, int(args.log_file_mb * (1 << 20))),
-                          prioritized=args.prioritized,
-                          samples_per_insert=args.samples_per_insert,
-                          min_size_to_sample=args.min_size, error_buffer=args.error_buffer,
-                          stats_every_s=args.stats_every, security=security)
-
-    def on_signal(signum, frame):  # noqa: ARG001
-        server.stop()
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, on_signal)
-    lim = server.limiter
-    print(f"[replay] listening on {server.address} (config {server.config_hash}, capacity "
-          f"{server.buffer.capacity} transitions, limiter {lim.samples_per_insert:g} samples/"
-          f"insert, min size {lim.min_size_to_sample}, error buffer {lim.error_buffer:g}; "
-          f"{server.security_mode}: {security.describe()})", flush=True)
-    try:
-        server.serve_forever()
-    finally:
-        server.close()
-    s = server.stats()
-    print(f"[replay] stopped: {s['replay/segments_stored']} segments stored, "
-          f"{s['replay/transitions']} transitions held, {s['replay/rejected/total']} refused",
-          flush=True)
-    return 0

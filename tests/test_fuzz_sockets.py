@@ -52,7 +52,7 @@ def _mutations(rng: np.random.Generator, header: dict, arrays: list[bytes], conf
     elif what == "version":
         h["v"] = int(rng.choice([0, 2, 99, -1, 2**40]))
     elif what == "kind":
-        h["k"] = int(rng.choice([0, 15, 99, -3, int(Kind.BATCH), int(Kind.ACK)]))
+        h["k"] = int(rng.choice([0, 16, 99, -3, int(Kind.BATCH), int(Kind.ACK)]))
     elif what == "dtype" and specs:
         specs[i][1] = str(rng.choice(["|O", "<U8", "<c8", ">f4", "float32", "", "<f3"]))
         h["arrays"] = specs
@@ -123,7 +123,8 @@ def _split(frames) -> tuple[dict, list[bytes]]:
 
 
 def test_replay_router_survives_malformed_messages(tmp_path):
-    from replay.server import ReplayClient, ReplayServer
+    from replay.client import ReplayClient
+    from replay.server import ReplayServer
 
     cfg = apply_overrides(load_config("smoke"), {"train.replay_capacity": 200})
     spec = make_spec(cfg.env)
@@ -170,7 +171,7 @@ def test_replay_router_survives_malformed_messages(tmp_path):
 
 
 def test_weights_router_survives_malformed_messages():
-    from learner.weights import WeightsServer
+    from shared.weights import WeightsServer
 
     h = "fuzz-config"
     port = free_port_pair()

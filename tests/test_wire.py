@@ -102,6 +102,8 @@ def all_kind_examples() -> dict[Kind, list]:
                                           "mask": np.array([True, False])},
                                          {"sampled_at": 12.5}, seq=4),
         Kind.PRIORITIES: wire.priorities_to_frames(np.array([1, 5, 9]), np.array([0.5, 1, 2])),
+        Kind.TARGETS: wire.targets_to_frames(np.array([1, 5]), np.array([0.5, 2.0]),
+                                             np.array([[0.25, 0.75], [1.0, 0.0]]), seq=9),
         Kind.WEIGHTS_ANNOUNCE: wire.weights_announce_frames(11, CFG),
         Kind.WEIGHTS_REQUEST: wire.weights_request_frames(-1, "a1b2c3", CFG),
         Kind.WEIGHTS: wire.weights_to_frames(11, {"enc.w": np.ones((3, 2), np.float32),
@@ -205,7 +207,7 @@ def test_wrong_version_names_both_versions():
     assert f"version {PROTOCOL_VERSION}" in str(err) and f"version {PROTOCOL_VERSION + 1}" in str(err)
 
 
-@pytest.mark.parametrize("kind", [0, 15, 99, -1, "SEGMENT", 3.0, True, None])
+@pytest.mark.parametrize("kind", [0, 16, 99, -1, "SEGMENT", 3.0, True, None])
 def test_unknown_kind(kind):
     refused(with_header(simple(), k=kind), "bad_kind")
 
@@ -697,3 +699,22 @@ def test_fuzz_decode_raises_only_wire_errors(frames):
 @given(forged_headers())
 def test_fuzz_forged_headers_raise_only_wire_errors(frames):
     check_only_wire_errors(frames)
+
+
+@pytest.mark.parametrize("arrays,text", [
+    ({"indices": np.array([1, 2]), "root_values": np.zeros(2, np.float32)}, "needs arrays"),
+    ({"indices": np.array([1, 2]), "root_values": np.zeros(3, np.float32),
+      "policies": np.full((2, 2), 0.5, np.float32)}, "do not match"),
+    ({"indices": np.array([-1, 2]), "root_values": np.zeros(2, np.float32),
+      "policies": np.full((2, 2), 0.5, np.float32)}, "negative index"),
+    ({"indices": np.array([1, 2]), "root_values": np.array([0, np.nan], np.float32),
+      "policies": np.full((2, 2), 0.5, np.float32)}, "finite"),
+    ({"indices": np.array([1, 2]), "root_values": np.zeros(2, np.float32),
+      "policies": np.full((2, 2), 0.3, np.float32)}, "sum to 1"),
+])
+def test_targets_refuses_malformed_payloads(arrays, text):
+    frames = encode(Kind.TARGETS, config_hash=CFG, arrays=arrays)
+    msg = wire.decode(frames, expect={Kind.TARGETS}, allow_nan=wire.SEGMENT_ALLOW_NAN)
+    with pytest.raises(WireError, match=text) as e:
+        wire.targets_from_message(msg)
+    assert e.value.code == "bad_payload"

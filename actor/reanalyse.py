@@ -23,6 +23,7 @@ target network inside each batch. This role also renews the policy targets, on i
 from __future__ import annotations
 
 import argparse
+import math
 import secrets
 import time
 
@@ -31,15 +32,9 @@ import torch
 
 from actor.mcts import BatchedMCTS
 from actor.self_play import search_grid
-from actor.service import (
-    StopFlag,
-    add_config_arguments,
-    cap_threads,
-    connect_replay,
-    resolve_config,
-)
-from replay.server import ReplayError
+from replay.client import ReplayError, connect_replay
 from shared.metrics import MetricsWriter
+from shared.process import StopFlag, add_config_arguments, cap_threads, resolve_config
 from shared.security import SecurityConfig, add_security_arguments
 
 
@@ -69,9 +64,9 @@ def reanalyse_batch(model, mcts: BatchedMCTS, spec, obs0: np.ndarray, seed: int
 def run(args: argparse.Namespace) -> int:
     cap_threads()
     cfg = resolve_config(args)
-    from learner.weights import WeightsClient, WeightsManifest, load_snapshot
     from shared.envs import make_spec
     from shared.models import build_model
+    from shared.weights import WeightsClient, WeightsManifest, load_snapshot
 
     def log(line: str) -> None:
         print(line, flush=True)
@@ -112,6 +107,14 @@ def run(args: argparse.Namespace) -> int:
     rows_at_last, deltas = 0, []
     log(f"[reanalyse] config {cfg.config_hash()} ({cfg.preset}), batches of {args.batch_size} "
         f"rows, {cfg.search.simulations} simulations each")
+    def rate(now: float) -> float:
+        return (rows_done - rows_at_last) / max(now - last, 1e-9)
+
+    def write_row(now: float) -> None:
+        out.write({"wall_s": now - t0, "reanalyse/rows": rows_done,
+                   "reanalyse/rows_per_s": rate(now), "reanalyse/weights_version": version,
+                   "reanalyse/mean_root_value": float(np.mean(deltas)) if deltas else math.nan})
+
     try:
         while not stop.set:
             if weights.fatal:
@@ -142,15 +145,13 @@ def run(args: argparse.Namespace) -> int:
             batches += 1
             now = time.monotonic()
             if now - last >= args.metrics_every_s:
-                rate = (rows_done - rows_at_last) / (now - last)
-                out.write({"wall_s": now - t0, "reanalyse/rows": rows_done,
-                                      "reanalyse/rows_per_s": rate,
-                                      "reanalyse/weights_version": version,
-                                      "reanalyse/mean_root_value": float(np.mean(deltas))})
-                log(f"[reanalyse] {rows_done} rows ({rate:.1f}/s) with weights v{version}")
+                write_row(now)
+                log(f"[reanalyse] {rows_done} rows ({rate(now):.1f}/s) with weights v{version}")
                 last, rows_at_last, deltas = now, rows_done, []
             if args.max_rows and rows_done >= args.max_rows:
                 break
+        if rows_done > rows_at_last:  # the rows since the last metrics row
+            write_row(time.monotonic())
         log(f"[reanalyse] stopped: {rows_done} rows in {time.monotonic() - t0:.0f} s")
         return 0
     finally:

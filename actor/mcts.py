@@ -117,6 +117,23 @@ def sample_candidates(logp: np.ndarray, u: np.ndarray, bins: int, mode_first: bo
     return cand, np.where(counts > 0, counts / K, -np.inf)
 
 
+def sample_distinct(logp: np.ndarray, rng: np.random.Generator, m: int, act_dim: int, bins: int,
+                    mode_first: bool = False) -> np.ndarray:
+    """The m distinct root actions of a Gumbel root over a sampled grid, int64 [m] ascending:
+    m draws from the factorized policy logp [act_dim * bins] (`sample_candidates`), and where
+    they repeat, uniformly random joint actions not drawn yet until there are m (EfficientZero V2
+    widens part of its root samples for exploration the same way). Needs m <= bins**act_dim."""
+    cand, _ = sample_candidates(logp[None], rng.random((1, m, act_dim)), bins, mode_first)
+    got = [int(a) for a in cand[0] if a >= 0]
+    seen, A = set(got), bins**act_dim
+    while len(got) < m:
+        a = int(rng.integers(A))
+        if a not in seen:
+            seen.add(a)
+            got.append(a)
+    return np.array(sorted(got), dtype=np.int64)
+
+
 def noise_sampled_root(prior: np.ndarray, cand: np.ndarray, rng: np.random.Generator,
                        cfg: SearchConfig) -> np.ndarray:
     """One sampled root's slot priors [K] mixed with Dirichlet noise over its distinct
@@ -202,9 +219,11 @@ class SearchResult:
 
     def marginal_policy(self, act_dim: int, bins: int) -> np.ndarray:
         """The policy target of a sampled grid [T, act_dim * bins]: the per-actuator marginals
-        of the root's visit distribution, each actuator's `bins` columns summing to 1 / act_dim
-        (so a row sums to 1 like any policy row; the loss renormalises per actuator)."""
-        return grid_marginals(self.root_actions, self.root_visits, act_dim, bins)
+        of the root's visit distribution (a Gumbel root: of its improved policy over its sampled
+        actions), each actuator's `bins` columns summing to 1 / act_dim (so a row sums to 1 like
+        any policy row; the loss renormalises per actuator)."""
+        w = self.root_visits if self.improved_policy is None else self.improved_policy
+        return grid_marginals(self.root_actions, w, act_dim, bins)
 
 
 def grid_marginals(actions: np.ndarray, visits: np.ndarray, act_dim: int, bins: int
@@ -320,10 +339,10 @@ class BatchedMCTS:
         self.discount = discount
         self.grid = grid
         self.C = cfg.sampled_actions if grid else min(num_actions, cfg.simulations + 1)
-        if grid and cfg.root != "puct":
-            raise ValueError("a sampled grid is searched with a pUCT root (search.root=puct)")
         self.gumbel = cfg.root == "gumbel"
-        self.m = min(cfg.gumbel_considered, num_actions) if self.gumbel else 0
+        # a Gumbel root over a sampled grid considers all of its m distinct sampled actions
+        m_cap = min(num_actions, cfg.sampled_actions) if grid else num_actions
+        self.m = min(cfg.gumbel_considered, m_cap) if self.gumbel else 0
         self.schedule = considered_visits(self.m, cfg.simulations) if self.gumbel else ()
         # pUCT's exploration factor depends only on the parent's visit count (<= simulations),
         # so it is a table lookup. A node's count includes the evaluation that expanded it, so
@@ -365,7 +384,20 @@ class BatchedMCTS:
             num_nodes=np.ones(T, dtype=np.int32),
             qmin=np.full(T, np.inf), qmax=np.full(T, -np.inf))
         tr.v[base] = root_value
-        if self.gumbel:
+        if self.gumbel and self.grid:
+            # the root's action set is m distinct sampled actions with a uniform prior (they
+            # are the sample of the policy: beta-hat); Gumbel MuZero over them, in slot space
+            act_dim, bins = self.grid
+            rcand = cand_f[M * C:].reshape(T, m)
+            rchild = child_f[M * C:].reshape(T, m)
+            rcand[:] = np.stack([sample_distinct(root_logits[t], rngs[t], m, act_dim, bins,
+                                                 cfg.sampled_mode_first) for t in range(T)])
+            logits64 = np.zeros((T, m))
+            full_root_prior = np.full((T, m), 1.0 / m)
+            gl = np.stack([draw_gumbel(r, m, add_noise) for r in rngs]) + logits64
+            prior_f[M * C:] = 1.0 / m
+            root_slot0 = M * C + trees * m
+        elif self.gumbel:
             full_root_prior = softmax(root_logits)  # no Dirichlet noise: g is the exploration
             logits64 = np.asarray(root_logits, dtype=np.float64)
             gl_full = np.stack([draw_gumbel(r, self.A, add_noise) for r in rngs]) + logits64
@@ -508,6 +540,12 @@ class BatchedMCTS:
             tr.visits.put(roots, vn)
             tr.v.put(roots, vs / vn)
 
+        if self.gumbel and self.grid:  # the Gumbel arithmetic in slot space, then the actions
+            local = np.broadcast_to(np.arange(m), (T, m))
+            improved, slot = self._gumbel_final(tr, local, rchild, gl, logits64,
+                                                full_root_prior, root_value, base, A=m)
+            return self._result(tr, None, rcand, rchild,
+                                (improved, rcand[np.arange(T), slot]))
         if self.gumbel:
             return self._result(tr, full_root_prior, rcand, rchild,
                                 self._gumbel_final(tr, rcand, rchild, gl, logits64,
@@ -533,8 +571,10 @@ class BatchedMCTS:
 
     def _gumbel_final(self, tr: _Trees, rcand: np.ndarray, rchild: np.ndarray, gl: np.ndarray,
                       logits64: np.ndarray, prior: np.ndarray, net_value: np.ndarray,
-                      base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(improved policy [T, A], action [T]) of the Gumbel roots after the search."""
+                      base: np.ndarray, A: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(improved policy [T, A], action [T]) of the Gumbel roots after the search. A: the
+        size of the action space rcand indexes (a sampled root: its m slots)."""
+        A = self.A if A is None else A
         T, m, cfg = rcand.shape[0], rcand.shape[1], self.cfg
         cv = tr.visits.take(rchild).astype(np.float64)  # [T, m]
         vis = cv > 0
@@ -554,7 +594,7 @@ class BatchedMCTS:
         hi = np.maximum(np.maximum(tr.qmax, root_v), v_mix)
         span = hi - lo
         den = (span + (span == 0))[:, None]
-        completed = np.repeat(v_mix[:, None], self.A, axis=1)
+        completed = np.repeat(v_mix[:, None], A, axis=1)
         r, k = np.nonzero(vis)
         completed[r, rcand[r, k]] = q[r, k]
         sig = ((cfg.gumbel_c_visit + cv.max(1)) * cfg.gumbel_c_scale)[:, None]

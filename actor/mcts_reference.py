@@ -21,6 +21,7 @@ from actor.mcts import (
     noise_sampled_root,
     root_prior,
     sample_candidates,
+    sample_distinct,
     softmax,
 )
 from shared.config import SearchConfig
@@ -70,7 +71,19 @@ def search_one(model: SearchModel, root_state: torch.Tensor, root_logits: np.nda
     A = root_logits.shape[-1]
     root = Node(1.0, 0, float(root_value))
     gumbel = cfg.root == "gumbel"
-    if grid:
+    acts: list[int] | range = range(A)  # a Gumbel root's action of each of its slots
+    if grid and gumbel:
+        # m distinct sampled actions with a uniform prior; Gumbel MuZero over their slots
+        m = min(cfg.gumbel_considered, cfg.sampled_actions, grid[1] ** grid[0])
+        acts = [int(a) for a in sample_distinct(root_logits, rng, m, grid[0], grid[1],
+                                                cfg.sampled_mode_first)]
+        root.cands, root.cand_priors = list(acts), [1.0 / m] * m
+        root.child_priors = np.full(m, 1.0 / m)
+        logits64 = np.zeros(m)
+        gl = draw_gumbel(rng, m, add_noise) + logits64
+        considered = list(range(m))
+        schedule = considered_visits(m, cfg.simulations)
+    elif grid:
         _sample(root, root_logits, rng, cfg, grid)
         if add_noise and cfg.exploration_fraction > 0:
             pr = np.full(cfg.sampled_actions, -np.inf)
@@ -94,8 +107,8 @@ def search_one(model: SearchModel, root_state: torch.Tensor, root_logits: np.nda
         leaf_parent: Node | None = None
         while True:
             if gumbel and node is root:
-                best_a = _gumbel_root_step(root, considered, gl, schedule[sim], qmin, qmax,
-                                           cfg, discount)
+                best_a = acts[_gumbel_root_step(root, considered, gl, schedule[sim], qmin, qmax,
+                                                cfg, discount, acts)]
             else:
                 pv = float(max(node.visits, 1))
                 pb = (math.log((pv + cfg.pb_c_base + 1) / cfg.pb_c_base) + cfg.pb_c_init) \
@@ -164,7 +177,8 @@ def search_one(model: SearchModel, root_state: torch.Tensor, root_logits: np.nda
     visits = np.array([root.children[a].visits if a in root.children else 0
                        for a in (root.cands if grid else range(A))], dtype=np.float64)
     if gumbel:
-        _gumbel_final(root, considered, gl, logits64, float(root_value), qmin, qmax, cfg, discount)
+        _gumbel_final(root, considered, gl, logits64, float(root_value), qmin, qmax, cfg, discount,
+                      acts)
     return visits, root.value_sum / max(root.visits, 1), root
 
 
@@ -175,15 +189,16 @@ def _sigma_scale(root: Node, cfg: SearchConfig) -> float:
 
 
 def _gumbel_root_step(root: Node, considered: list[int], gl: np.ndarray, target: int,
-                      qmin: float, qmax: float, cfg: SearchConfig, discount: float) -> int:
-    """Sequential Halving at the root: among the considered actions with `target` visits, the
-    highest g + logits + sigma(q_hat) (the lowest action on ties)."""
+                      qmin: float, qmax: float, cfg: SearchConfig, discount: float,
+                      acts) -> int:
+    """Sequential Halving at the root: among the considered slots with `target` visits, the
+    highest g + logits + sigma(q_hat) (the lowest slot on ties). Slot a plays acts[a]."""
     parent_v = root.value_sum / root.visits if root.visits > 0 else root.net_value
     lo, hi = min(qmin, parent_v), max(qmax, parent_v)
     sig = _sigma_scale(root, cfg)
     best, best_a = -math.inf, considered[0]
     for a in considered:
-        child = root.children.get(a)
+        child = root.children.get(acts[a])
         cv = child.visits if child else 0
         if cv != target:
             continue
@@ -197,11 +212,13 @@ def _gumbel_root_step(root: Node, considered: list[int], gl: np.ndarray, target:
 
 def _gumbel_final(root: Node, considered: list[int], gl: np.ndarray, logits: np.ndarray,
                   net_value: float, qmin: float, qmax: float, cfg: SearchConfig,
-                  discount: float) -> None:
-    """Completed Q, the improved policy and the action of a Gumbel root, left on the root."""
+                  discount: float, acts) -> None:
+    """Completed Q, the improved policy (over the slots) and the action of a Gumbel root, left
+    on the root; slot a plays acts[a]."""
     A = len(logits)
     prior = root.child_priors
-    visited = [a for a in considered if a in root.children and root.children[a].visits > 0]
+    kids = {a: root.children[acts[a]] for a in considered if acts[a] in root.children}
+    visited = [a for a in considered if a in kids and kids[a].visits > 0]
     # mctx _compute_mixed_value, with priors floored at the smallest normal float
     tiny = np.finfo(np.float64).tiny
     sum_p = 0.0
@@ -209,25 +226,25 @@ def _gumbel_final(root: Node, considered: list[int], gl: np.ndarray, logits: np.
         sum_p += max(float(prior[a]), tiny)
     wq = 0.0
     for a in visited:
-        wq += max(float(prior[a]), tiny) * root.children[a].q(discount) / sum_p
-    sum_n = float(sum(root.children[a].visits for a in visited))
+        wq += max(float(prior[a]), tiny) * kids[a].q(discount) / sum_p
+    sum_n = float(sum(kids[a].visits for a in visited))
     v_mix = (net_value + sum_n * wq) / (sum_n + 1)
     root_v = root.value_sum / root.visits if root.visits > 0 else root.net_value
     lo, hi = min(qmin, root_v, v_mix), max(qmax, root_v, v_mix)
     sig = _sigma_scale(root, cfg)
 
     def q_hat(a: int) -> float:
-        q = root.children[a].q(discount) if a in visited else v_mix
+        q = kids[a].q(discount) if a in visited else v_mix
         return (q - lo) / (hi - lo) if hi > lo else 0.0
 
     root.improved_policy = softmax(np.array([logits[a] + sig * q_hat(a) for a in range(A)]))
-    most = max(root.children[a].visits if a in root.children else 0 for a in considered)
+    most = max(kids[a].visits if a in kids else 0 for a in considered)
     best, best_a = -math.inf, considered[0]
     for a in considered:
-        if (root.children[a].visits if a in root.children else 0) != most:
+        if (kids[a].visits if a in kids else 0) != most:
             continue
         score = gl[a] + sig * q_hat(a)
         if score > best:
             best, best_a = score, a
-    root.action = best_a
-    root.considered = considered
+    root.action = acts[best_a]
+    root.considered = [acts[a] for a in considered]

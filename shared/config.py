@@ -661,8 +661,6 @@ def validate(cfg: RunConfig) -> RunConfig:
         need(m.policy_head == "factorized",
              f"env.action_mode=sampled samples joint actions from one softmax per actuator: it "
              f"needs model.policy_head=factorized (got {m.policy_head!r})")
-        need(s.root == "puct", "env.action_mode=sampled searches with a pUCT root; "
-                               "search.root=gumbel needs an enumerated action set (grid, codebook)")
     need(t.lr > 0, "train.lr must be positive")
     need(t.batch_size >= 1, "train.batch_size must be at least 1")
     need(t.publish_every >= 1, f"train.publish_every: {t.publish_every} must be at least 1")

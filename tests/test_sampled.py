@@ -175,6 +175,57 @@ def _count(node) -> int:
     return 1 + sum(_count(c) for c in node.children.values())
 
 
+@pytest.mark.parametrize("add_noise", [False, True])
+@pytest.mark.parametrize("max_depth,k,m,simulations", [(50, 8, 8, 20), (3, 16, 6, 32),
+                                                       (50, 4, 16, 10)])
+def test_sampled_gumbel_batched_equals_reference(add_noise, max_depth, k, m, simulations):
+    D, bins, T = 3, 5, 3
+    model = GridToy(D, bins, seed=k + m)
+    cfg = _scfg(simulations, k, max_depth=max_depth, root="gumbel", gumbel_considered=m)
+    g = torch.Generator().manual_seed(11)
+    root_state = torch.randn(T, 4, generator=g, dtype=torch.float64)
+    root_logits, root_value = (t.numpy() for t in model.prediction_inference(root_state))
+    seeds = [7, 8, 9]
+    res = BatchedMCTS(cfg, bins**D, GAMMA, grid=(D, bins)).run(
+        model, root_state, root_logits, root_value,
+        [np.random.default_rng(s) for s in seeds], add_noise)
+    n = min(k, m)
+    assert res.root_actions.shape == (T, n) and res.improved_policy.shape == (T, n)
+    for t, s in enumerate(seeds):
+        visits, value, root = search_one(model, root_state[t:t + 1], root_logits[t],
+                                         float(root_value[t]), cfg, GAMMA,
+                                         np.random.default_rng(s), add_noise, grid=(D, bins))
+        np.testing.assert_array_equal(res.root_actions[t], root.cands)
+        assert len(set(root.cands)) == n  # distinct, filled up where the draws repeat
+        np.testing.assert_array_equal(res.root_visits[t], visits)
+        np.testing.assert_allclose(res.root_value[t], value, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(res.improved_policy[t], root.improved_policy, atol=1e-12)
+        assert int(res.action[t]) == root.action
+        assert int(res.num_nodes[t]) == _count(root)
+    pol = res.marginal_policy(D, bins)
+    np.testing.assert_allclose(pol.sum(1), 1.0)
+
+
+def test_sampled_gumbel_and_marginal_targets_find_a_continuous_optimum():
+    """As the pUCT version below, with a Gumbel root over 8 sampled actions and 16 simulations:
+    its improved policy moves the factorized policy to the grid bins nearest the optimum."""
+    bins = 11
+    model = ContinuousTarget([0.33, -0.71, 0.05], bins)
+    T, D = 4, 3
+    mcts = BatchedMCTS(_scfg(16, 8, root="gumbel", gumbel_considered=8), bins**D, GAMMA,
+                       grid=(D, bins))
+    rngs = [np.random.default_rng(s) for s in range(T)]
+    root = torch.zeros(T, 1, dtype=torch.float64)
+    for _ in range(30):
+        logits = model.prediction_inference(root)[0].numpy()
+        res = mcts.run(model, root, logits, np.zeros(T), rngs, add_noise=True)
+        target = res.marginal_policy(D, bins).mean(0).reshape(D, bins) * D
+        p = 0.5 * np.exp(model.logp.numpy().reshape(D, bins)) + 0.5 * target
+        model.logp = torch.as_tensor(np.log(np.maximum(p, 1e-9)).ravel())
+    best = np.exp(model.logp.numpy().reshape(D, bins)).argmax(1)
+    np.testing.assert_allclose(np.linspace(-1, 1, bins)[best], [0.4, -0.8, 0.0], atol=1e-9)
+
+
 # ----------------------------------------------------------------------------------------------
 # Known best actions
 # ----------------------------------------------------------------------------------------------
@@ -291,11 +342,9 @@ def test_humanoid_runs_sampled_with_no_joint_cap_and_refuses_a_grid_too_big_to_i
         make_spec(replace(cfg.env, bins=4))
 
 
-def test_sampled_needs_a_factorized_head_and_a_puct_root():
+def test_sampled_needs_a_factorized_head():
     with pytest.raises(ConfigError, match="policy_head=factorized"):
         load_config("humanoid-state", None, ["model.policy_head=joint"])
-    with pytest.raises(ConfigError, match="pUCT root"):
-        load_config("hopper-state", None, ["env.action_mode=sampled", "search.root=gumbel"])
 
 
 def test_wire_takes_marginal_policies_and_joint_actions_beyond_the_width():

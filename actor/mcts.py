@@ -117,6 +117,44 @@ def sample_candidates(logp: np.ndarray, u: np.ndarray, bins: int, mode_first: bo
     return cand, np.where(counts > 0, counts / K, -np.inf)
 
 
+def top_joint(logp: np.ndarray, c: int, bins: int) -> tuple[np.ndarray, np.ndarray]:
+    """The c joint actions of highest probability under factorized policies, found without
+    enumerating them: a beam over the actuators keeping the c best prefixes (exact: a prefix
+    outside the c best cannot be completed into one of the c best joints, since the c better
+    prefixes completed the same way beat it). logp [n, act_dim * bins] per-actuator
+    log-probabilities. Returns (cand [n, c] int64 ascending, prior [n, c] float64: the joint
+    probabilities, as the enumerated search's top-prior candidates carry them). Ties go to the
+    lower joint index at every step. Needs c <= bins**act_dim."""
+    n = logp.shape[0]
+    lp = np.asarray(logp, dtype=np.float64).reshape(n, -1, bins)
+    D = lp.shape[1]
+    score, idx = lp[:, 0], np.broadcast_to(np.arange(bins, dtype=np.int64), (n, bins))
+    for j in range(1, D + 1):
+        if score.shape[1] > c:  # keep the c best prefixes (score down, index up)
+            order = np.lexsort((idx, -score), axis=-1)[:, :c]
+            score, idx = np.take_along_axis(score, order, 1), np.take_along_axis(idx, order, 1)
+        if j == D:
+            break
+        score = (score[:, :, None] + lp[:, j, None, :]).reshape(n, -1)
+        idx = (idx[:, :, None] * bins + np.arange(bins)).reshape(n, -1)
+    order = np.argsort(idx, axis=1)
+    return np.take_along_axis(idx, order, 1), np.exp(np.take_along_axis(score, order, 1))
+
+
+def node_candidates(logp: np.ndarray, rngs: list[np.random.Generator], cfg: SearchConfig,
+                    grid: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The candidate slots of n nodes of a sampled grid ([n, K] actions, -1 unused, and their
+    priors): `search.sampled_rule` "sample" draws K from each node's policy with its tree's
+    generator rngs[i] (`sample_candidates`), "top" takes the K most probable (`top_joint`,
+    no draws)."""
+    act_dim, bins = grid
+    K = min(cfg.sampled_actions, bins**act_dim)
+    if cfg.sampled_rule == "top":
+        return top_joint(logp, K, bins)
+    u = np.stack([r.random((K, act_dim)) for r in rngs])
+    return sample_candidates(logp, u, bins, cfg.sampled_mode_first)
+
+
 def sample_distinct(logp: np.ndarray, rng: np.random.Generator, m: int, act_dim: int, bins: int,
                     mode_first: bool = False) -> np.ndarray:
     """The m distinct root actions of a Gumbel root over a sampled grid, int64 [m] ascending:
@@ -137,9 +175,10 @@ def sample_distinct(logp: np.ndarray, rng: np.random.Generator, m: int, act_dim:
 def noise_sampled_root(prior: np.ndarray, cand: np.ndarray, rng: np.random.Generator,
                        cfg: SearchConfig) -> np.ndarray:
     """One sampled root's slot priors [K] mixed with Dirichlet noise over its distinct
-    candidates (cand >= 0), in place and returned."""
+    candidates (cand >= 0), in place and returned; the noise carries the candidates' total
+    prior (1 for sampled ones, their joint probability for the top ones)."""
     ok = cand >= 0
-    noise = rng.dirichlet(np.full(int(ok.sum()), cfg.dirichlet_alpha))
+    noise = rng.dirichlet(np.full(int(ok.sum()), cfg.dirichlet_alpha)) * prior[ok].sum()
     prior[ok] = (1 - cfg.exploration_fraction) * prior[ok] + cfg.exploration_fraction * noise
     return prior
 
@@ -338,7 +377,8 @@ class BatchedMCTS:
         self.A = num_actions
         self.discount = discount
         self.grid = grid
-        self.C = cfg.sampled_actions if grid else min(num_actions, cfg.simulations + 1)
+        self.C = min(cfg.sampled_actions, num_actions) if grid else \
+            min(num_actions, cfg.simulations + 1)
         self.gumbel = cfg.root == "gumbel"
         # a Gumbel root over a sampled grid considers all of its m distinct sampled actions
         m_cap = min(num_actions, cfg.sampled_actions) if grid else num_actions
@@ -409,10 +449,7 @@ class BatchedMCTS:
             root_slot0 = M * C + trees * m
         elif self.grid:
             full_root_prior = None
-            act_dim, bins = self.grid
-            u = np.stack([r.random((C, act_dim)) for r in rngs])
-            tr.cand[base], tr.cand_prior[base] = sample_candidates(root_logits, u, bins,
-                                                                   cfg.sampled_mode_first)
+            tr.cand[base], tr.cand_prior[base] = node_candidates(root_logits, rngs, cfg, self.grid)
             if add_noise and cfg.exploration_fraction > 0:
                 for t in range(T):
                     noise_sampled_root(tr.cand_prior[base[t]], tr.cand[base[t]], rngs[t], cfg)
@@ -494,9 +531,8 @@ class BatchedMCTS:
             if new_t.size:
                 logits = leaf_logits if new_t.size == T else leaf_logits[torch.from_numpy(new_t)]
                 if self.grid:
-                    u = np.stack([rngs[t].random((C, self.grid[0])) for t in new_t])
-                    lc, lprior = sample_candidates(logits.numpy(), u, self.grid[1],
-                                                   cfg.sampled_mode_first)
+                    lc, lprior = node_candidates(logits.numpy(), [rngs[t] for t in new_t],
+                                                 cfg, self.grid)
                 else:
                     lp = torch.softmax(logits.float().contiguous(), -1)  # = softmax(), float32
                     lc = top_candidates(lp, C)

@@ -18,9 +18,9 @@ from actor.mcts import (
     considered_visits,
     draw_gumbel,
     draw_noise,
+    node_candidates,
     noise_sampled_root,
     root_prior,
-    sample_candidates,
     sample_distinct,
     softmax,
 )
@@ -54,9 +54,9 @@ class Node:
 
 def _sample(node: Node, logits: np.ndarray, rng: np.random.Generator, cfg: SearchConfig,
             grid: tuple[int, int]) -> None:
-    """A sampled grid's node: K draws from its factorized policy, the distinct ones kept."""
-    cand, prior = sample_candidates(logits[None], rng.random((1, cfg.sampled_actions, grid[0])),
-                                    grid[1], cfg.sampled_mode_first)
+    """A sampled grid's node: its candidates (K draws from its factorized policy, the distinct
+    ones kept; or the K most probable), and their priors."""
+    cand, prior = node_candidates(logits[None], [rng], cfg, grid)
     node.cands = [int(a) for a in cand[0] if a >= 0]
     node.cand_priors = [float(p) for a, p in zip(cand[0], prior[0], strict=True) if a >= 0]
 
@@ -86,8 +86,8 @@ def search_one(model: SearchModel, root_state: torch.Tensor, root_logits: np.nda
     elif grid:
         _sample(root, root_logits, rng, cfg, grid)
         if add_noise and cfg.exploration_fraction > 0:
-            pr = np.full(cfg.sampled_actions, -np.inf)
-            cd = np.full(cfg.sampled_actions, -1)
+            K = min(cfg.sampled_actions, grid[1] ** grid[0])
+            pr, cd = np.full(K, -np.inf), np.full(K, -1)
             pr[:len(root.cands)], cd[:len(root.cands)] = root.cand_priors, root.cands
             root.cand_priors = noise_sampled_root(pr, cd, rng, cfg)[:len(root.cands)].tolist()
     elif gumbel:

@@ -142,6 +142,11 @@ class SearchConfig:
     """`env.action_mode = sampled` only: K, the joint actions drawn per expanded node from the
     factorized policy (Sampled MuZero, Hubert et al. 2021); duplicates merge, and a candidate's
     prior is its share of the K draws (beta-hat / beta * pi with beta = pi)."""
+    sampled_rule: Literal["sample", "top"] = "sample"
+    """`sampled` only: how a node's K candidates are chosen. `sample`: drawn from the factorized
+    policy (Sampled MuZero); `top`: the K most probable joint actions, found by a beam over the
+    actuators without enumerating them: the candidates and priors of the enumerated grid's
+    pUCT search (its top `simulations + 1` by prior) at any action count."""
     sampled_mode_first: bool = False
     """`sampled` only: the first of the K draws of every node is the policy's mode (each
     actuator's most likely bin), so the greedy action is always among the candidates."""
@@ -657,6 +662,8 @@ def validate(cfg: RunConfig) -> RunConfig:
     need(s.gumbel_c_scale >= 0, f"search.gumbel_c_scale: {s.gumbel_c_scale} must be >= 0")
     need(s.sampled_actions >= 1,
          f"search.sampled_actions: {s.sampled_actions} must be at least 1")
+    need(s.sampled_rule in ("sample", "top"),
+         f"search.sampled_rule: {s.sampled_rule!r} is not 'sample' or 'top'")
     if e.action_mode == "sampled":
         need(m.policy_head == "factorized",
              f"env.action_mode=sampled samples joint actions from one softmax per actuator: it "

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from actor.mcts import BatchedMCTS, grid_marginals, sample_candidates
+from actor.mcts import BatchedMCTS, grid_marginals, sample_candidates, top_joint
 from actor.mcts_reference import search_one
 from shared.config import ConfigError, EnvConfig, SearchConfig, load_config
 from shared.envs import EnvError, make_spec
@@ -125,6 +125,54 @@ def test_sample_candidates_follow_the_factorized_policy():
     np.testing.assert_allclose(prior[0, ok], want, atol=0.006)
 
 
+@pytest.mark.parametrize("D,bins,c", [(3, 4, 10), (6, 4, 21), (2, 7, 49), (5, 3, 1)])
+def test_top_joint_is_the_top_of_the_enumerated_joint(D, bins, c):
+    rng = np.random.default_rng(D * bins + c)
+    logp = np.log(rng.dirichlet(np.ones(bins), size=(2, D))).reshape(2, -1)
+    cand, prior = top_joint(logp, c, bins)
+    radix = bins ** np.arange(D - 1, -1, -1)
+    every = np.arange(bins**D)
+    b = (every[:, None] // radix) % bins
+    for i in range(2):
+        joint = np.exp(logp[i].reshape(D, bins)[np.arange(D), b].sum(1))
+        want = np.sort(np.argsort(-joint, kind="stable")[:c])
+        np.testing.assert_array_equal(cand[i], want)
+        np.testing.assert_allclose(prior[i], joint[want], rtol=1e-12)
+
+
+def test_top_rule_searches_as_the_enumerated_grid_does():
+    """The top rule's candidates and priors are the enumerated search's (its top
+    simulations + 1 by prior): on a factorized model the visits agree action for action."""
+    D, bins, T, S = 3, 4, 3, 30
+    model = GridToy(D, bins, seed=5)
+
+    class Joint:  # the same model with the joint log-probability table the grid search reads
+        noise_dim = model.noise_dim
+
+        def dynamics_inference(self, state, action, noise):
+            return model.dynamics_inference(state, action, noise)
+
+        def prediction_inference(self, state):
+            lp, v = model.prediction_inference(state)
+            per = lp.view(state.shape[0], D, bins)
+            b = _digits(torch.arange(bins**D), D, bins)
+            return per[:, torch.arange(D), b].sum(-1), v
+
+    g = torch.Generator().manual_seed(2)
+    root = torch.randn(T, 4, generator=g, dtype=torch.float64)
+    lp, value = (t.numpy() for t in model.prediction_inference(root))
+    grid_res = BatchedMCTS(_scfg(S, S + 1, sampled_rule="top"), bins**D, GAMMA,
+                           grid=(D, bins)).run(model, root, lp, value,
+                                               [np.random.default_rng(s) for s in range(T)],
+                                               add_noise=False)
+    jl = Joint().prediction_inference(root)[0].numpy()
+    enum_res = BatchedMCTS(_scfg(S, 16), bins**D, GAMMA).run(
+        Joint(), root, jl, value, [np.random.default_rng(s) for s in range(T)], add_noise=False)
+    for t in range(T):
+        np.testing.assert_array_equal(grid_res.root_actions[t], enum_res.root_actions[t])
+        np.testing.assert_array_equal(grid_res.root_visits[t], enum_res.root_visits[t])
+
+
 def test_grid_marginals_are_the_visit_distributions_per_actuator():
     bins, D = 3, 2
     actions = np.array([[0, 4, 8, -1]])  # (0,0), (1,1), (2,2), unused
@@ -139,13 +187,16 @@ def test_grid_marginals_are_the_visit_distributions_per_actuator():
 
 
 @pytest.mark.parametrize("add_noise", [False, True])
-@pytest.mark.parametrize("max_depth,k,simulations,mode_first",
-                         [(50, 8, 40, False), (3, 4, 25, False), (50, 16, 10, False),
-                          (50, 8, 30, True)])
-def test_sampled_batched_equals_reference(add_noise, max_depth, k, simulations, mode_first):
+@pytest.mark.parametrize("max_depth,k,simulations,mode_first,rule",
+                         [(50, 8, 40, False, "sample"), (3, 4, 25, False, "sample"),
+                          (50, 16, 10, False, "sample"), (50, 8, 30, True, "sample"),
+                          (50, 8, 30, False, "top"), (4, 21, 20, False, "top")])
+def test_sampled_batched_equals_reference(add_noise, max_depth, k, simulations, mode_first,
+                                          rule):
     D, bins, T = 3, 5, 3
     model = GridToy(D, bins, seed=k)
-    cfg = _scfg(simulations, k, max_depth=max_depth, sampled_mode_first=mode_first)
+    cfg = _scfg(simulations, k, max_depth=max_depth, sampled_mode_first=mode_first,
+                sampled_rule=rule)
     g = torch.Generator().manual_seed(7)
     root_state = torch.randn(T, 4, generator=g, dtype=torch.float64)
     root_logits, root_value = (t.numpy() for t in model.prediction_inference(root_state))

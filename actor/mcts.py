@@ -12,7 +12,11 @@ MuZero (Danihelka et al., ICLR 2022; mctx `gumbel_muzero_policy`): see `BatchedM
 al. 2021) no node enumerates the joint actions: each expanded node draws K =
 `search.sampled_actions` joint actions from the factorized policy (`sample_candidates`),
 duplicates merged, and pUCT runs over those with the prior beta-hat / beta * pi = beta-hat, each
-candidate's share of the K draws. Many trees (one per environment of an actor) are searched together:
+candidate's share of the K draws; or (`search.sampled_rule = "top"`) takes the K most probable
+joint actions (`top_joint`, a beam over the actuators) with their probabilities as priors. A
+Gumbel root over a sampled grid considers m distinct sampled actions with a uniform prior
+(`sample_distinct`; EfficientZero V2). Many trees (one per environment of an actor) are searched
+together:
 each simulation descends every tree, then runs the dynamics level by level with one network call
 per depth level across all trees, then backs up every tree.
 

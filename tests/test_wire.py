@@ -592,9 +592,10 @@ def test_segment_arrays_missing_or_extra():
 
 
 def test_module_imports_neither_pickle_nor_zmq():
-    tree = ast.parse(Path(wire.__file__).read_text())
     imported = set()
-    for node in ast.walk(tree):
+    nodes = [n for path in sorted(Path(wire.__file__).parent.glob("*.py"))
+             for n in ast.walk(ast.parse(path.read_text()))]
+    for node in nodes:
         if isinstance(node, ast.Import):
             imported |= {a.name.split(".")[0] for a in node.names}
         elif isinstance(node, ast.ImportFrom) and node.module:

@@ -1,7 +1,7 @@
 """The `lucidzero` command: one entry point, a subcommand per role or tool.
 
     lucidzero train --inline --preset P [--run-dir D] [--config F.toml] [--set k=v ...]
-    lucidzero bench render|search|pipeline|learner [--json]
+    lucidzero bench render|search|pipeline|learner|replay-restart [--json]
     lucidzero codebook --trajectories F --k 64 --out codebook.npy
     lucidzero play --run-dir D [--checkpoint F] [--episodes N] [--video out.mp4]
 
@@ -76,6 +76,9 @@ def cmd_bench(args) -> int:
         from bench.learner import bench_learner
         out = bench_learner(preset=args.preset or "hopper", sets=args.sets, rounds=args.rounds,
                             threads=args.threads)
+    elif args.what == "replay-restart":
+        from bench.replay_restart import bench_replay_restart
+        out = bench_replay_restart(preset=args.preset or "hopper", sets=args.sets)
     elif args.what == "pipeline":
         from bench.pipeline import bench_pipeline
         out = bench_pipeline(preset=args.preset or "smoke", sets=args.sets)
@@ -107,7 +110,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.set_defaults(func=cmd_train)
 
     b = sub.add_parser("bench", help="benchmarks that print JSON")
-    b.add_argument("what", choices=["render", "search", "pipeline", "learner"])
+    b.add_argument("what", choices=["render", "search", "pipeline", "learner",
+                                          "replay-restart"])
     b.add_argument("--env", default=None, help="gymnasium MuJoCo id (default HalfCheetah-v5)")
     b.add_argument("--size", type=int, default=64, help="render: frame side")
     b.add_argument("--steps", type=int, default=300, help="render: steps per path")
@@ -116,7 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--moves", type=int, default=30, help="search: moves timed per variant")
     b.add_argument("--preset", default=None,
                    help="preset of the model and env (search: halfcheetah, pipeline: smoke, "
-                        "learner: hopper)")
+                        "learner and replay-restart: hopper)")
     b.add_argument("--set", dest="sets", action="append", default=[], help="search, learner: overrides")
     b.add_argument("--rounds", type=int, default=7,
                    help="learner: interleaved rounds (plain, fast) of 3 updates each")

@@ -22,9 +22,6 @@ import json
 import multiprocessing as mp
 import os
 import shutil
-import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -34,50 +31,7 @@ from typing import Any
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _free_port(pair: bool = False) -> int:
-    for _ in range(100):
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
-        if not pair:
-            return port
-        try:
-            with socket.socket() as s:
-                s.bind(("127.0.0.1", port + 1))
-            return port
-        except OSError:
-            continue
-    raise RuntimeError("no free port")
-
-
-class _Procs:
-    def __init__(self, run_dir: Path) -> None:
-        self.run_dir = run_dir
-        (run_dir / "logs").mkdir(parents=True, exist_ok=True)
-        self.procs: list[subprocess.Popen] = []
-        self.env = {**os.environ, "MUJOCO_GL": "egl", "LP_NUM_THREADS": "1",
-                    "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
-
-    def start(self, name: str, *args: str) -> subprocess.Popen:
-        with open(self.run_dir / "logs" / f"{name}.log", "ab") as log:
-            p = subprocess.Popen([sys.executable, "-m", "launch.cli", *args], cwd=ROOT,
-                                 env=self.env, stdout=log, stderr=subprocess.STDOUT)
-        self.procs.append(p)
-        return p
-
-    def stop_all(self) -> None:
-        for p in reversed(self.procs):  # actors first, the replay last
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-                try:
-                    p.wait(30)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait(10)
-        self.procs.clear()
+from bench.procs import Procs, free_port, free_port_pair
 
 
 def _config(preset: str, sets: list[str] | None):
@@ -159,7 +113,7 @@ def bench_ingest(cfg, spec, n_segments: int = 2000, window: int = 16) -> dict[st
     # Raw DEALER -> ROUTER, an ack per message, in another process.
     ctx = mp.get_context("spawn")
     ready = ctx.Event()
-    port = _free_port()
+    port = free_port()
     proc = ctx.Process(target=_raw_router, args=(port, ready), daemon=True)
     proc.start()
     ready.wait(30)
@@ -184,8 +138,8 @@ def bench_ingest(cfg, spec, n_segments: int = 2000, window: int = 16) -> dict[st
     tmp = Path(tempfile.mkdtemp(prefix="lz-bench-ingest-"))
     try:
         cfg.write(tmp)  # capacity must hold the segments: the preset's own is used as it is
-        procs = _Procs(tmp)
-        rport = _free_port()
+        procs = Procs(tmp)
+        rport = free_port()
         procs.start("replay", "replay", "--run-dir", str(tmp), "--bind",
                     f"tcp://127.0.0.1:{rport}", "--fsync", "none")
         client = ReplayClient(f"tcp://127.0.0.1:{rport}", "actor", cfg.config_hash(), "bench",
@@ -238,7 +192,7 @@ def bench_weights_latency(cfg, spec, versions: int = 15, interval_s: float = 0.3
     model = build_model(spec, cfg.model, cfg.train.value_scale)
     sd = model.state_dict()
     man = WeightsManifest.from_state_dict(sd)
-    port = _free_port(pair=True)
+    port = free_port_pair()
     addr = f"tcp://127.0.0.1:{port}"
     shm_name = f"lz-bench-{os.getpid()}"
     server = WeightsServer(addr, cfg.config_hash())
@@ -312,11 +266,11 @@ def _rows(path: Path) -> list[dict[str, str]]:
 
 def bench_running_system(cfg, seconds: float = 45.0, actors: int = 2) -> dict[str, float]:
     tmp = Path(tempfile.mkdtemp(prefix="lz-bench-system-"))
-    procs = _Procs(tmp)
+    procs = Procs(tmp)
     try:
         cfg.write(tmp)
         cj = str(tmp / "config.json")
-        rport, lport = _free_port(), _free_port(pair=True)
+        rport, lport = free_port(), free_port_pair()
         replay, learner = f"tcp://127.0.0.1:{rport}", f"tcp://127.0.0.1:{lport}"
         shm = f"lz-bench-sys-{os.getpid()}"
         procs.start("replay", "replay", "--run-dir", str(tmp), "--bind", replay, "--fsync", "none")
@@ -357,7 +311,7 @@ def bench_actors(cfg, spec, actors: int, seconds: float = 30.0) -> float:
     from shared.weights import ShmWeightsWriter, WeightsManifest
 
     tmp = Path(tempfile.mkdtemp(prefix="lz-bench-actors-"))
-    procs = _Procs(tmp)
+    procs = Procs(tmp)
     model = build_model(spec, cfg.model, cfg.train.value_scale)
     shm = f"lz-bench-act-{os.getpid()}-{actors}"
     writer = ShmWeightsWriter(shm, WeightsManifest.from_state_dict(model.state_dict()))
@@ -366,7 +320,7 @@ def bench_actors(cfg, spec, actors: int, seconds: float = 30.0) -> float:
         cfg = _ratio_off(cfg)
         cfg.write(tmp)
         cj = str(tmp / "config.json")
-        rport = _free_port()
+        rport = free_port()
         replay = f"tcp://127.0.0.1:{rport}"
         procs.start("replay", "replay", "--run-dir", str(tmp), "--bind", replay, "--fsync", "none")
         for k in range(actors):

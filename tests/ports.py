@@ -1,25 +1,8 @@
-"""Free TCP ports on 127.0.0.1 for the tests that start real servers."""
+"""Free TCP ports on 127.0.0.1 for the tests that start real servers (bench/procs.py has them,
+with the role-process harness the benches share)."""
 
 from __future__ import annotations
 
-import socket
+from bench.procs import free_port, free_port_pair
 
-
-def free_port() -> int:
-    """A port nothing listens on right now (another process may take it before we bind)."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def free_port_pair() -> int:
-    """A port p with p and p + 1 free (the weights server binds its ROUTER on p, its PUB on p+1)."""
-    for _ in range(100):
-        p = free_port()
-        try:
-            with socket.socket() as s:
-                s.bind(("127.0.0.1", p + 1))
-            return p
-        except OSError:
-            continue
-    raise RuntimeError("no free port pair on 127.0.0.1")
+__all__ = ["free_port", "free_port_pair"]

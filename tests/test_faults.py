@@ -21,75 +21,14 @@ import collections
 import json
 import os
 import re
-import signal
-import subprocess
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
-from ports import free_port, free_port_pair
-
+from bench.procs import Procs, free_port, free_port_pair, wait_for
 from learner.loop import read_published_version
 from shared.config import preset
 from shared.metrics import EvalRecord
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-
-
-class Procs:
-    """Role processes through the real CLI; a restarted role appends to the same log."""
-
-    def __init__(self, run_dir: Path) -> None:
-        self.run_dir = run_dir
-        (run_dir / "logs").mkdir(parents=True, exist_ok=True)
-        self.procs: dict[str, subprocess.Popen] = {}
-        self.args: dict[str, tuple[str, ...]] = {}
-        self.env = {**os.environ, "MUJOCO_GL": "egl", "LP_NUM_THREADS": "1",
-                    "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
-
-    def start(self, name: str, *args: str) -> None:
-        args = args or self.args[name]  # a restart: the same command
-        self.args[name] = args
-        with open(self.run_dir / "logs" / f"{name}.log", "ab") as log:
-            self.procs[name] = subprocess.Popen([sys.executable, "-m", "launch.cli", *args],
-                                                cwd=ROOT, env=self.env, stdout=log,
-                                                stderr=subprocess.STDOUT)
-
-    def kill9(self, name: str) -> None:
-        p = self.procs[name]
-        assert p.poll() is None, f"{name} exited early:\n{self.log(name)[-3000:]}"
-        p.send_signal(signal.SIGKILL)
-        p.wait(10)
-
-    def log(self, name: str) -> str:
-        return (self.run_dir / "logs" / f"{name}.log").read_text(errors="replace")
-
-    def check_alive(self) -> None:
-        for name, p in self.procs.items():
-            if p.poll() is not None:
-                raise AssertionError(f"{name} exited with {p.returncode}:\n"
-                                     f"{self.log(name)[-3000:]}")
-
-    def stop(self, names: list[str], timeout_s: float = 30) -> dict[str, int | None]:
-        for n in names:
-            if self.procs[n].poll() is None:
-                self.procs[n].send_signal(signal.SIGTERM)
-        codes: dict[str, int | None] = {}
-        for n in names:
-            try:
-                codes[n] = self.procs[n].wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                codes[n] = None
-        return codes
-
-    def kill_all(self) -> None:
-        for p in self.procs.values():
-            if p.poll() is None:
-                p.kill()
-                p.wait(10)
 
 
 def _eval_rows(run_dir: Path) -> int:
@@ -99,16 +38,6 @@ def _eval_rows(run_dir: Path) -> int:
         return 0
     text = path.read_text()
     return max(0, text.count("\n") - 1)
-
-
-def _wait_for(cond, timeout_s: float, what: str, procs: Procs) -> None:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        procs.check_alive()
-        if cond():
-            return
-        time.sleep(0.25)
-    raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}")
 
 
 def _read_json(path: Path) -> dict:
@@ -244,45 +173,45 @@ def test_sigkill_each_role_and_restart_keeps_every_acked_segment_once(tmp_path):
         for rnd, k in ((1, 1), (2, 0)):
             # an actor (tcp weights in round 1, shm in round 2) once it has acked segments
             run_id = book.read(k).get("run_id")
-            _wait_for(lambda k=k, r=run_id: book.read(k).get("run_id") not in (None,)
+            wait_for(lambda k=k, r=run_id: book.read(k).get("run_id") not in (None,)
                       and book.read(k).get("acked_count", 0) >= 3, 60,
                       f"actor-{k} to have 3 acked segments", procs)
             old = book.read(k)["run_id"]
             kill_and_restart(f"actor-{k}", f"round {rnd}, learner {status().get('phase', 'starting')} "
                                            f"step {learner_step()}")
-            _wait_for(lambda k=k, o=old: book.read(k).get("run_id", o) != o
+            wait_for(lambda k=k, o=old: book.read(k).get("run_id", o) != o
                       and book.read(k).get("acked_count", 0) >= 2, 60,
                       f"the restarted actor-{k} to have acked segments", procs)
 
             # the replay, with the learner training (round 1) or just resumed (round 2)
-            _wait_for(lambda: status().get("phase") == "train", 90, "the learner to train",
+            wait_for(lambda: status().get("phase") == "train", 90, "the learner to train",
                       procs)
             reconnects = {k2: book.read(k2).get("reconnects", 0) for k2 in (0, 1)}
             step_at_kill = learner_step()
             kill_and_restart("replay", f"round {rnd}, learner step {step_at_kill}")
             t_restart = time.monotonic()
-            _wait_for(lambda r=reconnects: all(book.read(k2).get("reconnects", 0) > r[k2]
+            wait_for(lambda r=reconnects: all(book.read(k2).get("reconnects", 0) > r[k2]
                                                for k2 in (0, 1)), 60,
                       "both actors to reconnect to the restarted replay", procs)
-            _wait_for(lambda rnd=rnd: procs.log("replay").count("restored") >= rnd + 1, 30,
+            wait_for(lambda rnd=rnd: procs.log("replay").count("restored") >= rnd + 1, 30,
                       "the restarted replay's restore", procs)
             # the learner (its batch prefetcher and stats client) trains on by itself
-            _wait_for(lambda s0=step_at_kill: learner_step() >= s0 + 5, 90,
+            wait_for(lambda s0=step_at_kill: learner_step() >= s0 + 5, 90,
                       "the learner to train on after the replay restart", procs)
             events[-1]["when"] += (f"; learner trained on {time.monotonic() - t_restart:.1f} s "
                                    f"after the restart")
 
             # the learner, past a (new) checkpoint and training on
-            _wait_for(past_a_new_checkpoint(learner_kills[-1]["checkpoint"][0]
+            wait_for(past_a_new_checkpoint(learner_kills[-1]["checkpoint"][0]
                                             if learner_kills else -1), 120,
                       "a new checkpoint and steps past it", procs)
             kill_and_restart("learner", f"round {rnd}, step {learner_step()} (checkpoint "
                                         f"{_checkpoints(run_dir)[-1][0]})")
-            _wait_for(lambda rnd=rnd: procs.log("learner").count("resumed from") >= rnd, 60,
+            wait_for(lambda rnd=rnd: procs.log("learner").count("resumed from") >= rnd, 60,
                       "the learner to resume", procs)
             info = learner_kills[-1]
             # status.json still holds the killed learner's step: read the new metrics rows
-            _wait_for(lambda c=info["checkpoint"][0], r=info["rows"]: any(
+            wait_for(lambda c=info["checkpoint"][0], r=info["rows"]: any(
                 int(float(row["learner/step"])) >= c + 10
                 for row in read_metrics(run_dir / "metrics.csv")[r:]), 90,
                 "the resumed learner to train 10 steps", procs)
@@ -294,7 +223,7 @@ def test_sigkill_each_role_and_restart_keeps_every_acked_segment_once(tmp_path):
                                 procs.log("learner"))
             assert len(served) == rnd, procs.log("learner")[-3000:]
             info["first_served_after"] = int(served[rnd - 1])
-            _wait_for(lambda v=info["first_served_after"]: all(
+            wait_for(lambda v=info["first_served_after"]: all(
                 max(versions(k2) or [0]) >= v for k2 in (0, 1)),
                 90, "actors to take weights from the restarted learner", procs)
             info["first_taken_after"] = [next(v for v in versions(k2)
@@ -303,10 +232,10 @@ def test_sigkill_each_role_and_restart_keeps_every_acked_segment_once(tmp_path):
 
             # the evaluator, once it has evaluated: restarted, it evaluates on (from the shm
             # slot of the restarted learner) and appends to the same eval.csv
-            _wait_for(lambda: _eval_rows(run_dir) >= 1, 90, "an evaluation", procs)
+            wait_for(lambda: _eval_rows(run_dir) >= 1, 90, "an evaluation", procs)
             eval_rows_at_kill.append(_eval_rows(run_dir))
             kill_and_restart("evaluator", f"round {rnd}, {eval_rows_at_kill[-1]} evaluations")
-            _wait_for(lambda n=eval_rows_at_kill[-1]: _eval_rows(run_dir) > n, 120,
+            wait_for(lambda n=eval_rows_at_kill[-1]: _eval_rows(run_dir) > n, 120,
                       "the restarted evaluator to evaluate", procs)
 
         codes = procs.stop(["actor-0", "actor-1", "evaluator"])

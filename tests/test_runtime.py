@@ -7,9 +7,7 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import os
-import signal
 import subprocess
-import sys
 import threading
 import time
 from dataclasses import replace
@@ -18,9 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zmq
-from ports import free_port, free_port_pair
 
 from actor.service import ActorOptions, ActorService, SegmentWindow
+from bench.procs import Procs, free_port, free_port_pair, last_row, num, wait_for
 from shared.config import preset
 from shared.process import StopFlag
 from shared.weights import (
@@ -30,8 +28,6 @@ from shared.weights import (
     WeightsManifest,
     WeightsServer,
 )
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _state(version: float, sizes=((3, 4), (7,), (2, 2, 5))) -> dict[str, np.ndarray]:
@@ -329,15 +325,6 @@ class FakeReplay:
         self._thread.join(5)
 
 
-def _wait_for(cond, timeout_s: float, what: str) -> None:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if cond():
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
 def _actor_against(port: int, cfg, **window) -> tuple[ActorService, StopFlag, threading.Thread]:
     """An ActorService running in a thread (built there: an EGL context belongs to the thread
     that made it), with a real ReplayClient; `window`: actor.* fields (the unacked window)."""
@@ -358,7 +345,7 @@ def _actor_against(port: int, cfg, **window) -> tuple[ActorService, StopFlag, th
 
     thread = threading.Thread(target=main, daemon=True)
     thread.start()
-    _wait_for(lambda: made or not thread.is_alive(), 30, "the actor to start")
+    wait_for(lambda: made or not thread.is_alive(), 30, "the actor to start")
     assert made, "the actor failed to start"
     return made[0], stop, thread
 
@@ -375,14 +362,14 @@ def test_actor_backpressure_stops_stepping_and_sends_everything_once_acked():
     fake = FakeReplay(port, cfg.config_hash())
     actor, stop, thread = _actor_against(port, cfg, window_segments=4, ack_timeout_s=0.3)
     try:
-        _wait_for(lambda: len(set(fake.received)) >= 4 and actor.outbox, 30, "a full window")
+        wait_for(lambda: len(set(fake.received)) >= 4 and actor.outbox, 30, "a full window")
         steps = actor.env_steps
         time.sleep(1.0)
         assert actor.env_steps == steps, "the actor kept stepping with a full window"
         assert len(actor.window) == 4 and set(fake.received) == {0, 1, 2, 3}
         assert actor.resends > 0 and len(fake.received) > 4  # resent until acked
         fake.acking.set()
-        _wait_for(lambda: actor.segments_acked >= 20, 60, "acks to drain the window")
+        wait_for(lambda: actor.segments_acked >= 20, 60, "acks to drain the window")
         assert actor.env_steps > steps
     finally:
         stop.set = True
@@ -400,15 +387,15 @@ def test_actor_resends_unacked_segments_after_the_replay_restarts():
     fake = FakeReplay(port, cfg.config_hash())
     actor, stop, thread = _actor_against(port, cfg, window_segments=4, ack_timeout_s=600)
     try:
-        _wait_for(lambda: len(set(fake.received)) >= 4 and actor.outbox, 30, "a full window")
+        wait_for(lambda: len(set(fake.received)) >= 4 and actor.outbox, 30, "a full window")
         first = set(fake.received)
         fake.close()  # the replay dies with 4 segments unacked ...
         fake = FakeReplay(port, cfg.config_hash())  # ... and comes back empty
         fake.acking.set()
         # No timeout resend can happen (600 s): only the reconnect makes them come again.
-        _wait_for(lambda: first <= set(fake.received), 30, "resends after the reconnect")
+        wait_for(lambda: first <= set(fake.received), 30, "resends after the reconnect")
         assert actor.reconnects >= 1 and fake.hellos >= 1
-        _wait_for(lambda: actor.segments_acked >= 8, 30, "acks from the new replay")
+        wait_for(lambda: actor.segments_acked >= 8, 30, "acks from the new replay")
     finally:
         stop.set = True
         thread.join(30)
@@ -419,65 +406,6 @@ def test_actor_resends_unacked_segments_after_the_replay_restarts():
 # ----------------------------------------------------------------------------------------------
 # Integration: the design card's 2-actor run, then a resumed learner
 # ----------------------------------------------------------------------------------------------
-
-
-class Procs:
-    """Role processes started through the real CLI, logs in <run_dir>/logs/<role>.log."""
-
-    def __init__(self, run_dir: Path) -> None:
-        self.run_dir = run_dir
-        (run_dir / "logs").mkdir(parents=True, exist_ok=True)
-        self.procs: dict[str, subprocess.Popen] = {}
-        self.env = {**os.environ, "MUJOCO_GL": "egl", "LP_NUM_THREADS": "1",
-                    "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
-
-    def start(self, name: str, *args: str) -> subprocess.Popen:
-        log = open(self.run_dir / "logs" / f"{name}.log", "ab")
-        p = subprocess.Popen([sys.executable, "-m", "launch.cli", *args], cwd=ROOT, env=self.env,
-                             stdout=log, stderr=subprocess.STDOUT)
-        log.close()
-        self.procs[name] = p
-        return p
-
-    def log(self, name: str) -> str:
-        return (self.run_dir / "logs" / f"{name}.log").read_text(errors="replace")
-
-    def check_alive(self) -> None:
-        for name, p in self.procs.items():
-            if p.poll() is not None and name != "learner-resumed":
-                raise AssertionError(f"{name} exited with {p.returncode}:\n{self.log(name)[-3000:]}")
-
-    def stop(self, names: list[str], timeout_s: float = 30) -> dict[str, int | None]:
-        for n in names:
-            if self.procs[n].poll() is None:
-                self.procs[n].send_signal(signal.SIGTERM)
-        codes = {}
-        for n in names:
-            try:
-                codes[n] = self.procs[n].wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                codes[n] = None
-        return codes
-
-    def kill_all(self) -> None:
-        for p in self.procs.values():
-            if p.poll() is None:
-                p.kill()
-                p.wait(10)
-
-
-def _last_row(path: Path) -> dict[str, str]:
-    from shared.metrics import read_metrics
-
-    if not path.exists():
-        return {}
-    rows = read_metrics(path)
-    return rows[-1] if rows else {}
-
-
-def _num(row: dict[str, str], key: str) -> float:
-    v = row.get(key, "")
-    return float(v) if v not in ("", None) else 0.0
 
 
 def test_two_actors_replay_learner_evaluator_end_to_end(tmp_path):
@@ -492,7 +420,7 @@ def test_two_actors_replay_learner_evaluator_end_to_end(tmp_path):
     replay_port, learner_port = free_port(), free_port_pair()
     replay, learner = f"tcp://127.0.0.1:{replay_port}", f"tcp://127.0.0.1:{learner_port}"
     shm = f"lz-it-{os.getpid()}"
-    procs = Procs(run_dir)
+    procs = Procs(run_dir, may_exit={"learner-resumed"})
     t0 = time.monotonic()
     try:
         procs.start("replay", "replay", "--run-dir", str(run_dir), "--bind", replay,
@@ -509,11 +437,11 @@ def test_two_actors_replay_learner_evaluator_end_to_end(tmp_path):
 
         def ready() -> bool:
             procs.check_alive()
-            rows = [_last_row(run_dir / "actors" / f"actor-{k}" / "metrics.csv") for k in (0, 1)]
+            rows = [last_row(run_dir / "actors" / f"actor-{k}" / "metrics.csv") for k in (0, 1)]
             ckpts = list((run_dir / "checkpoints").glob("ckpt-*.pt"))
-            return bool(ckpts) and all(_num(r, "actor/acked_versions") >= 2 for r in rows)
+            return bool(ckpts) and all(num(r, "actor/acked_versions") >= 2 for r in rows)
 
-        _wait_for(ready, 110, "both actors' segments played with 2+ weights versions to be "
+        wait_for(ready, 110, "both actors' segments played with 2+ weights versions to be "
                               "acked, and a checkpoint")
         codes = procs.stop(["actor-0", "actor-1", "evaluator"])
         codes.update(procs.stop(["learner"]))
@@ -533,9 +461,9 @@ def test_two_actors_replay_learner_evaluator_end_to_end(tmp_path):
             assert len(summary["versions_received"]) >= 2
             assert len([v for v in summary["acked_versions"] if int(v) >= 1]) >= 2, summary
             assert f"via {via}" in procs.log(f"actor-{k}")
-        stats_rows = _last_row(run_dir / "replay_stats.csv")
-        assert _num(stats_rows, "replay/segments_stored") > 0
-        assert _num(stats_rows, "replay/batches_served") > 0
+        stats_rows = last_row(run_dir / "replay_stats.csv")
+        assert num(stats_rows, "replay/segments_stored") > 0
+        assert num(stats_rows, "replay/batches_served") > 0
         assert "[evaluator] weights v" in procs.log("evaluator")
         assert (run_dir / "eval.csv").read_text().count("\n") >= 2  # header + a row
         assert not Path(f"/dev/shm/{shm}").exists()  # the learner removed its slot
@@ -585,15 +513,15 @@ def test_reanalyse_role_renews_stored_targets_with_the_learners_weights(tmp_path
 
         def renewed() -> bool:
             procs.check_alive()
-            return _num(_last_row(run_dir / "replay_stats.csv"), "replay/targets_updated") >= 50
+            return num(last_row(run_dir / "replay_stats.csv"), "replay/targets_updated") >= 50
 
-        _wait_for(renewed, 120, "50 stored rows with reanalysed targets")
+        wait_for(renewed, 120, "50 stored rows with reanalysed targets")
         codes = procs.stop(["actor-0", "reanalyse"])
         codes.update(procs.stop(["learner"]))
         codes.update(procs.stop(["replay"]))
         assert codes == dict.fromkeys(codes, 0), codes
-        rows = _last_row(run_dir / "reanalyse" / "reanalyse-0" / "metrics.csv")
-        assert _num(rows, "reanalyse/rows") >= 50 and _num(rows, "reanalyse/weights_version") >= 1
+        rows = last_row(run_dir / "reanalyse" / "reanalyse-0" / "metrics.csv")
+        assert num(rows, "reanalyse/rows") >= 50 and num(rows, "reanalyse/weights_version") >= 1
         assert "[reanalyse] stopped:" in procs.log("reanalyse")
     finally:
         procs.kill_all()

@@ -38,6 +38,7 @@ import numpy as np
 
 from replay.client import ReplayError, connect_replay
 from shared.config import RunConfig
+from shared.files import atomic_write_text
 from shared.process import StopFlag, add_config_arguments, cap_threads, resolve_config
 from shared.security import SecurityConfig, add_security_arguments
 from shared.types import Segment
@@ -366,9 +367,9 @@ class ActorService:
                 "wall_s": time.monotonic() - self.t0}
 
     def _write_summary(self) -> None:
-        tmp = self.out_dir / ".summary.json.tmp"  # atomic: a reader never sees half a file
-        tmp.write_text(json.dumps(self.summary(), indent=1) + "\n")
-        tmp.replace(self.out_dir / "summary.json")
+        # not durable: rewritten at every window change; the kill test reads it after SIGKILL
+        atomic_write_text(self.out_dir / "summary.json", json.dumps(self.summary(), indent=1)
+                          + "\n", durable=False)
 
     def _finish(self) -> None:
         deadline = time.monotonic() + self.opts.drain_s

@@ -8,13 +8,14 @@ A torn or corrupt file is skipped with a warning and the next newest is used.
 from __future__ import annotations
 
 import json
-import os
 import re
 import sys
 from pathlib import Path
 from typing import Any
 
 import torch
+
+from shared.files import atomic_write
 
 _NAME = re.compile(r"^ckpt-(\d{9})\.pt$")
 
@@ -28,17 +29,8 @@ def save_checkpoint(run_dir: str | Path, step: int, payload: dict[str, Any], kee
     d = checkpoint_dir(run_dir)
     d.mkdir(parents=True, exist_ok=True)
     path = d / f"ckpt-{step:09d}.pt"
-    tmp = d / f".{path.name}.tmp"
-    with open(tmp, "wb") as f:
-        torch.save(payload, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    dfd = os.open(d, os.O_RDONLY)
-    try:
-        os.fsync(dfd)
-    finally:
-        os.close(dfd)
+    # durable: a resumed run starts from it, and older ones are deleted next
+    atomic_write(path, lambda f: torch.save(payload, f), durable=True)
     for old in list_checkpoints(run_dir)[:-keep] if keep > 0 else []:
         old.unlink(missing_ok=True)
     return path

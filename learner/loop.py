@@ -40,6 +40,7 @@ import numpy as np
 from learner.checkpoint import learner_payload, load_latest, restore_learner, save_checkpoint
 from learner.trainer import Learner
 from shared.config import ConfigError, RunConfig, config_from_dict
+from shared.files import atomic_write_text
 from shared.metrics import (
     CSV_COLUMNS,
     EvalRecord,
@@ -107,9 +108,8 @@ def write_published_version(run_dir: Path, version: int) -> None:
     """Record the newest weights version handed out (atomic rename), so a learner resumed from
     an older checkpoint numbers on above it: actors would take a reused number for weights they
     already have."""
-    tmp = run_dir / f".{PUBLISHED_VERSION_FILE}.tmp"
-    tmp.write_text(f"{version}\n")
-    tmp.replace(run_dir / PUBLISHED_VERSION_FILE)
+    # durable: a host crash must not bring back a lower number than the actors have seen
+    atomic_write_text(run_dir / PUBLISHED_VERSION_FILE, f"{version}\n", durable=True)
 
 
 def read_published_version(run_dir: Path) -> int:
@@ -383,9 +383,8 @@ class TrainingLoop:
                   "starvation_frac_total": self.wait_s / max(self.train_s or
                                                              (time.monotonic() - self.t0), 1e-9),
                   **{k: float(v) for k, v in self.source.row().items()}, **self._perf}
-        tmp = self.run_dir / ".status.json.tmp"
-        tmp.write_text(json.dumps(status) + "\n")
-        tmp.replace(self.run_dir / "status.json")
+        # not durable: rewritten every few seconds, read by status lines only
+        atomic_write_text(self.run_dir / "status.json", json.dumps(status) + "\n", durable=False)
 
     # ------------------------------------------------------------------------------------------
     def run(self) -> dict[str, Any]:
@@ -434,4 +433,5 @@ class TrainingLoop:
         if self.eval_writer is not None:
             self.eval_writer.close()
         self.publisher.close()
-        (self.run_dir / "summary.json").write_text(json.dumps(self.summary(), indent=2) + "\n")
+        atomic_write_text(self.run_dir / "summary.json",
+                          json.dumps(self.summary(), indent=2) + "\n", durable=False)

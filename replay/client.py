@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import zmq
 
-from shared import wire
+from shared import sockets, wire
 from shared.process import StopFlag
 from shared.security import NO_SECURITY, HandshakeWatch, SecurityConfig
 from shared.types import Batch, Segment
@@ -27,13 +27,6 @@ CLIENT_KINDS = frozenset({Kind.HELLO_OK, Kind.ACK, Kind.BATCH, Kind.STATS, Kind.
                           Kind.ERROR})
 BATCH_FIELDS = tuple(f.name for f in fields(Batch))
 
-# Socket settings (docs/DESIGN.md Sec. 2): explicit HWMs, finite linger, ZMTP heartbeats; the
-# server's socket uses the same.
-HWM = 256
-LINGER_MS = 1000
-HEARTBEAT_IVL_MS = 2000
-HEARTBEAT_TIMEOUT_MS = 10000
-HEARTBEAT_TTL_MS = 10000
 
 
 
@@ -74,15 +67,8 @@ class ReplayClient:
         self._ctx = context or zmq.Context.instance()
         s = self.sock = self._ctx.socket(zmq.DEALER)
         s.setsockopt(zmq.ROUTING_ID, f"{role}-{self.run_id}-{secrets.token_hex(4)}".encode()[:200])
-        s.setsockopt(zmq.SNDHWM, HWM)
-        s.setsockopt(zmq.RCVHWM, HWM)
-        s.setsockopt(zmq.LINGER, LINGER_MS)
+        sockets.configure(s, "replay")  # HWMs, linger, heartbeats, reconnect backoff
         s.setsockopt(zmq.SNDTIMEO, send_timeout_ms)
-        s.setsockopt(zmq.RECONNECT_IVL, 100)
-        s.setsockopt(zmq.RECONNECT_IVL_MAX, 5000)  # exponential backoff up to 5 s
-        s.setsockopt(zmq.HEARTBEAT_IVL, HEARTBEAT_IVL_MS)
-        s.setsockopt(zmq.HEARTBEAT_TIMEOUT, HEARTBEAT_TIMEOUT_MS)
-        s.setsockopt(zmq.HEARTBEAT_TTL, HEARTBEAT_TTL_MS)
         security = security or NO_SECURITY
         try:
             security.configure_client(s)

@@ -15,7 +15,6 @@ import csv
 import dataclasses
 import logging
 import math
-import os
 import time
 from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass
@@ -32,6 +31,7 @@ from replay.log import SegmentLog
 from shared import wire
 from shared.config import RunConfig
 from shared.envs import EnvSpec
+from shared.files import atomic_write
 from shared.types import Batch, Segment
 from shared.wire import WireError
 
@@ -441,13 +441,10 @@ class ReplayCore:
                                 else math.inf)
             return
         # The deleted files' seqs must stay known: snapshot the dedupe state first.
-        tmp = self._dedupe_path.with_suffix(".tmp")
-        with open(tmp, "wb") as f:
-            f.write(self.dedupe.to_bytes())
-            f.flush()
-            if self.log.fsync == "always":
-                os.fsync(f.fileno())
-        tmp.replace(self._dedupe_path)
+        # durable under --fsync always: on disk before the log files it covers are deleted
+        data = self.dedupe.to_bytes()
+        atomic_write(self._dedupe_path, lambda f: f.write(data),
+                     durable=self.log.fsync == "always")
         for n in self.log.delete_files_before(first_kept):
             self._file_end.pop(n, None)
             self.counters["log_files_deleted"] += 1

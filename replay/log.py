@@ -31,6 +31,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+from shared.files import fsync_dir
+
 MAGIC = b"LZS1"
 _HEAD = struct.Struct("<4sII")  # magic, payload length, crc32
 _U32 = struct.Struct("<I")
@@ -65,13 +67,6 @@ class TornRecord:
 def _file_name(n: int) -> str:
     return f"seg-{n:08d}.log"
 
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def encode_record(frames: Sequence[Any]) -> list[memoryview | bytes]:
@@ -277,7 +272,7 @@ class SegmentLog:
         self._file_no = n
         self._size = os.fstat(self._fd).st_size
         if new and self.fsync == "always":
-            _fsync_dir(self.dir)  # the new name must survive a crash too
+            fsync_dir(self.dir)  # the new name must survive a crash too
 
     def _rotate(self) -> None:
         self.sync()
@@ -293,7 +288,7 @@ class SegmentLog:
             self.path(n).unlink(missing_ok=True)
             gone.append(n)
         if gone and self.fsync == "always":
-            _fsync_dir(self.dir)
+            fsync_dir(self.dir)
         return gone
 
     def _close_fd(self) -> None:

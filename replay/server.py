@@ -58,18 +58,11 @@ import numpy as np
 import zmq
 
 from replay.buffer import ReplayBuffer
-from replay.client import (
-    HEARTBEAT_IVL_MS,
-    HEARTBEAT_TIMEOUT_MS,
-    HEARTBEAT_TTL_MS,
-    HWM,
-    LINGER_MS,
-)
 from replay.core import MAX_BATCH_SIZE, ReplayCore, RestoreReport, importance_weights
 from replay.dedupe import SeqDedupe
 from replay.limiter import RateLimiter
 from replay.log import SegmentLog
-from shared import wire
+from shared import sockets, wire
 from shared.config import RunConfig
 from shared.envs import EnvSpec
 from shared.security import (
@@ -174,15 +167,9 @@ class ReplayServer:
         self._ctx = context or zmq.Context.instance()
         self.sock = self._ctx.socket(zmq.ROUTER)
         s = self.sock
-        s.setsockopt(zmq.MAXMSGSIZE, self.max_msg_size)
-        s.setsockopt(zmq.SNDHWM, HWM)
-        s.setsockopt(zmq.RCVHWM, HWM)
-        s.setsockopt(zmq.LINGER, LINGER_MS)
+        sockets.configure(s, "replay", max_msg=self.max_msg_size)
         s.setsockopt(zmq.ROUTER_MANDATORY, 1)  # an unroutable reply raises instead of vanishing
         s.setsockopt(zmq.ROUTER_HANDOVER, 1)  # a reconnecting client keeps its identity
-        s.setsockopt(zmq.HEARTBEAT_IVL, HEARTBEAT_IVL_MS)
-        s.setsockopt(zmq.HEARTBEAT_TIMEOUT, HEARTBEAT_TIMEOUT_MS)
-        s.setsockopt(zmq.HEARTBEAT_TTL, HEARTBEAT_TTL_MS)
         self.security_mode = self.security.configure_server(s, bind)
         s.bind(bind)
         self.address: str = s.getsockopt_string(zmq.LAST_ENDPOINT)
@@ -421,4 +408,4 @@ class ReplayServer:
             return
         self._closed = True
         self.core.close(self.stats)
-        self.sock.close(LINGER_MS)
+        self.sock.close(sockets.OPTIONS["replay"].linger_ms)

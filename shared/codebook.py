@@ -13,6 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from shared.files import atomic_write
+
 __all__ = ["CodebookError", "build_codebook_file", "kmeans", "kmeans_inertia", "load_actions"]
 
 
@@ -154,10 +156,8 @@ def build_codebook_file(trajectories_path: str, k: int, out_path: str, seed: int
     actions = load_actions(trajectories_path)
     centres = kmeans(actions, k, seed=seed)
     out.parent.mkdir(parents=True, exist_ok=True)
-    # Write then rename, so a reader never sees half a file.
-    tmp = out.with_name(out.name + ".tmp.npy")
-    np.save(tmp, centres, allow_pickle=False)
-    tmp.replace(out)
+    # not durable: a lost codebook is rebuilt by running the command again
+    atomic_write(out, lambda f: np.save(f, centres, allow_pickle=False), durable=False)
     return {
         "n_actions": int(actions.shape[0]),
         "act_dim": int(actions.shape[1]),

@@ -21,6 +21,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
+from shared.files import atomic_write_text
+
 
 class ConfigError(ValueError):
     """A configuration value is missing, unknown or out of range. The message names the field."""
@@ -333,9 +335,9 @@ class RunConfig:
         run_dir.mkdir(parents=True, exist_ok=True)
         path = run_dir / "config.json"
         body = {"config_hash": self.config_hash(), "config": self.to_dict()}
-        tmp = path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(body, sort_keys=True, indent=2) + "\n")
-        tmp.replace(path)
+        # not durable: written once before the run starts; every process rereads it
+        atomic_write_text(path, json.dumps(body, sort_keys=True, indent=2) + "\n",
+                          durable=False)
         return path
 
 

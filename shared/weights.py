@@ -37,7 +37,7 @@ from urllib.parse import urlsplit
 import numpy as np
 import zmq
 
-from shared import wire
+from shared import sockets, wire
 from shared.security import NO_SECURITY, HandshakeWatch, SecurityConfig
 from shared.wire import Kind, WireError
 
@@ -341,18 +341,10 @@ class ShmWeightsReader:
 _MAX_WEIGHTS_MSG = 256 * 1024 * 1024
 
 
-def configure_socket(sock: zmq.Socket, *, max_msg: int = _MAX_WEIGHTS_MSG, hwm: int = 100,
-                     linger_ms: int = 500) -> None:
-    """The hygiene every LucidZero socket gets (docs/DESIGN.md Sec. 2)."""
-    sock.setsockopt(zmq.MAXMSGSIZE, max_msg)
-    sock.setsockopt(zmq.SNDHWM, hwm)
-    sock.setsockopt(zmq.RCVHWM, hwm)
-    sock.setsockopt(zmq.LINGER, linger_ms)
-    sock.setsockopt(zmq.HEARTBEAT_IVL, 2000)
-    sock.setsockopt(zmq.HEARTBEAT_TIMEOUT, 6000)
-    sock.setsockopt(zmq.HEARTBEAT_TTL, 6000)
-    sock.setsockopt(zmq.RECONNECT_IVL, 100)
-    sock.setsockopt(zmq.RECONNECT_IVL_MAX, 2000)
+def configure_socket(sock: zmq.Socket, *, max_msg: int = _MAX_WEIGHTS_MSG,
+                     hwm: int | None = None) -> None:
+    """The weights link's row of shared.sockets.OPTIONS (docs/DESIGN.md Sec. 2)."""
+    sockets.configure(sock, "weights", max_msg=max_msg, hwm=hwm)
 
 
 def announce_address(addr: str) -> str:

@@ -104,3 +104,22 @@ def test_the_checker_sees_imports_inside_functions(tmp_path):
     src = tmp_path / "m.py"
     src.write_text("def f():\n    from actor.mcts import BatchedMCTS\n    import learner.loop\n")
     assert [m for _, m in _imports(src)] == ["actor.mcts", "learner.loop"]
+
+
+def test_atomic_writes_and_socket_options_live_in_one_place():
+    """Temp-file-then-rename and the socket hygiene are shared.files and shared.sockets only."""
+    import re
+
+    root = Path(__file__).resolve().parents[1]
+    rename = re.compile(r"os\.replace\(|\.replace\(\s*(self\.)?\w*(path|dir)\w*\s*/|tmp\.replace\(")
+    opts = re.compile(r"setsockopt\(zmq\.(SNDHWM|RCVHWM|LINGER|HEARTBEAT_\w+|RECONNECT_IVL\w*),")
+    for path in root.rglob("*.py"):
+        rel = path.relative_to(root).as_posix()
+        if rel.split("/")[0] in (".venv", "tests", "build") or rel.startswith("."):
+            continue
+        text = path.read_text()
+        if rel != "shared/files.py":
+            assert not rename.search(text), f"{rel}: an atomic write of its own (use shared.files)"
+        # bench/pipeline.py's raw ZeroMQ sockets are the bare baseline it measures against
+        if rel not in ("shared/sockets.py", "bench/pipeline.py"):
+            assert not opts.search(text), f"{rel}: socket options of its own (use shared.sockets)"

@@ -606,7 +606,9 @@ def test_limiter_window_too_small_for_a_segment_does_not_deadlock(tmp_path, cfg,
         actor.close()
 
 
-def test_client_says_hello_again_after_a_server_restart(tmp_path, cfg, spec):
+def test_client_says_hello_again_after_a_server_restart(tmp_path, cfg, spec, caplog):
+    import logging
+
     h = cfg.config_hash()
     srv = make_server(cfg, spec, tmp_path)
     with serving(srv):
@@ -620,6 +622,8 @@ def test_client_says_hello_again_after_a_server_restart(tmp_path, cfg, spec):
             break
         except zmq.ZMQError:
             time.sleep(0.1)
+    caplog.clear()
+    caplog.set_level(logging.INFO)
     with serving(srv2):
         a.send_segment(make_segment(spec, "r", 1))  # reaches a server that does not know us
         got: list[tuple[int, bool]] = []
@@ -633,6 +637,12 @@ def test_client_says_hello_again_after_a_server_restart(tmp_path, cfg, spec):
         assert got == [(1, False)]
         a.send_segment(make_segment(spec, "r", 0))
         assert acks_for(a, 1) == [(0, True)]
+        # the refusal that told it to say HELLO again is counted and logged, but as the
+        # protocol's own flow (INFO), not as a fault: no warning for a client that reconnects
+        assert srv2.stats()["replay/rejected/unknown_peer"] >= 1
+        refusals = [r for r in caplog.records if "unknown_peer" in r.getMessage()]
+        assert refusals and all(r.levelno == logging.INFO for r in refusals)
+        assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
         a.close()
 
 

@@ -435,8 +435,13 @@ class RejectCounter:
     """Counts refused messages per code and keeps the last few reasons, for "refuse, count, log".
 
     Logs the first `log_first` refusals of each code at WARNING, then one in every `log_every`,
-    so a hostile or broken peer cannot flood the log. Thread-safe.
+    so a hostile or broken peer cannot flood the log. Codes in EXPECTED are the protocol's own
+    flow, not faults (`unknown_peer`: a client from before a server restart, told to say HELLO
+    again, which it does; `not_ready`: a request that comes too early): counted alike, logged at
+    INFO. Thread-safe.
     """
+
+    EXPECTED = frozenset({"unknown_peer", "not_ready"})
 
     def __init__(self, name: str, keep: int = 20, log_first: int = 5, log_every: int = 1000,
                  logger: logging.Logger | None = None):
@@ -454,8 +459,9 @@ class RejectCounter:
             n = self.counts[err.code]
             self.recent.append((err.code, peer, str(err)[:500]))
         if n <= self._log_first or n % self._log_every == 0:
-            self._logger.warning("%s refused a message from %s (%s, #%d): %s",
-                                 self.name, peer or "?", err.code, n, err)
+            level = logging.INFO if err.code in self.EXPECTED else logging.WARNING
+            self._logger.log(level, "%s refused a message from %s (%s, #%d): %s",
+                             self.name, peer or "?", err.code, n, err)
 
     @property
     def total(self) -> int:

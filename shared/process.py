@@ -15,7 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from shared.config import PRESETS, RunConfig, config_from_dict, load_config
+from shared.config import PRESETS, ConfigError, RunConfig, config_from_dict, load_config
 
 
 def add_config_arguments(p: argparse.ArgumentParser) -> None:
@@ -36,8 +36,8 @@ def resolve_config(args: argparse.Namespace) -> RunConfig:
         cfg = config_from_dict(body["config"])
         stored = body.get("config_hash")
         if stored and stored != cfg.config_hash():
-            raise SystemExit(f"{args.config_json}: stored hash {stored} != recomputed "
-                             f"{cfg.config_hash()} (edited by hand, or another version)")
+            raise ConfigError(f"{args.config_json}: stored hash {stored} != recomputed "
+                              f"{cfg.config_hash()} (edited by hand, or another version)")
         return cfg
     return load_config(args.preset, args.config, args.sets)
 

@@ -8,6 +8,7 @@ import json
 import multiprocessing as mp
 import os
 import subprocess
+import sys
 import threading
 import time
 from dataclasses import replace
@@ -525,3 +526,24 @@ def test_reanalyse_role_renews_stored_targets_with_the_learners_weights(tmp_path
         assert "[reanalyse] stopped:" in procs.log("reanalyse")
     finally:
         procs.kill_all()
+
+
+@pytest.mark.parametrize("role", ["actor", "learner", "evaluator", "reanalyse"])
+def test_a_role_refuses_a_config_json_edited_by_hand(tmp_path, role):
+    """The hash in config.json is checked before anything connects: the role says which file
+    and both hashes, and exits 2 (a config error), not with a traceback."""
+    cfg = preset("smoke")
+    path = cfg.write(tmp_path)
+    body = json.loads(path.read_text())
+    body["config"]["train"]["lr"] = 0.5  # edited by hand: the stored hash no longer fits
+    path.write_text(json.dumps(body))
+    addr = "tcp://127.0.0.1:9"
+    links = {"actor": ["--replay", addr, "--learner", addr], "learner": ["--replay", addr],
+             "evaluator": ["--learner", addr], "reanalyse": ["--replay", addr, "--learner", addr]}
+    res = subprocess.run([sys.executable, "-m", "launch.cli", role, "--config-json", str(path),
+                          *links[role], "--run-dir", str(tmp_path / "r")],
+                         cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True,
+                         timeout=120)
+    assert res.returncode == 2, (res.stdout, res.stderr)
+    assert "stored hash" in res.stderr and str(path) in res.stderr
+    assert "Traceback" not in res.stderr

@@ -434,3 +434,77 @@ def test_wire_takes_marginal_policies_and_joint_actions_beyond_the_width():
                           "terminated": False},
                     arrays={"obs": bad.obs, "actions": bad.actions, "rewards": bad.rewards,
                             "policies": pol, "root_values": bad.root_values})) is None
+
+
+def test_replay_server_and_client_carry_a_sampled_grid(tmp_path):
+    """Through real sockets: an actor's segment of a sampled grid (joint actions beyond the
+    policy width, marginal policy rows) is validated against the env's action count and policy
+    width, stored, and sampled back with its marginals."""
+    from replay.client import ReplayClient
+    from replay.server import ReplayServer
+    from shared.types import Segment
+
+    cfg = load_config("halfcheetah-state", None, ["env.action_mode=sampled",
+                                                  "train.replay_capacity=1000"])
+    spec = make_spec(cfg.env)
+    srv = ReplayServer(cfg, spec, "tcp://127.0.0.1:*", tmp_path, samples_per_insert=0,
+                       min_size_to_sample=1, log=lambda s: None)
+    import threading
+
+    t = threading.Thread(target=srv.serve_forever, kwargs={"poll_ms": 20}, daemon=True)
+    t.start()
+    try:
+        R, W = 6, spec.policy_width
+        rng = np.random.default_rng(0)
+        actions = rng.integers(W, spec.num_actions, size=R).astype(np.int32)
+        res_visits = rng.random((R, 4))
+        res_actions = rng.integers(0, spec.num_actions, size=(R, 4))
+        pol = grid_marginals(res_actions, res_visits, spec.act_dim, spec.bins).astype(np.float32)
+        seg = Segment(actor_run_id="a", seq=0, episode_id=0, start_step=0, weights_version=1,
+                      obs=rng.standard_normal((R, *spec.frame_shape)).astype(np.float32),
+                      actions=actions, rewards=np.ones(R, np.float32), policies=pol,
+                      root_values=np.zeros(R, np.float32), ends_episode=False, terminated=False)
+        actor = ReplayClient(srv.address, "actor", cfg.config_hash(), "a")
+        actor.num_actions = spec.num_actions
+        actor.send_segment(seg)
+        acks = []
+        for _ in range(100):
+            acks += actor.recv_acks(100)
+            if acks:
+                break
+        assert acks == [(0, False)], actor.refused
+        learner = ReplayClient(srv.address, "learner", cfg.config_hash())
+        b = learner.sample(4)
+        assert b is not None and b.policy_target.shape[-1] == W
+        rows = b.indices
+        np.testing.assert_allclose(b.policy_target[:, 0], pol[rows], atol=1e-6)
+        actor.close()
+        learner.close()
+    finally:
+        srv.stop()
+        t.join(10)
+        srv.close()
+
+
+def test_inline_training_runs_on_a_sampled_grid(tmp_path):
+    """`lucidzero train --inline` end to end on Humanoid's 3^17 sampled grid: bootstrap,
+    pretraining, search, marginal targets, evaluation."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    run = tmp_path / "run"
+    sets = ["train.bootstrap_samples=100", "train.pretrain_steps=3", "max_env_steps=400",
+            "search.simulations=4", "actor.num_envs=2", "eval.every_updates=40",
+            "eval.episodes=1", "env.max_episode_steps=40", "train.batch_size=8"]
+    res = subprocess.run([sys.executable, "-m", "launch.cli", "train", "--inline", "--preset",
+                          "humanoid-state", *sum((["--set", s] for s in sets), []),
+                          "--run-dir", str(run)], cwd=Path(__file__).resolve().parents[1],
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["env_steps"] >= 400 and summary["learner_step"] > 3
+    assert (run / "eval.csv").read_text().count("\n") >= 2
+    spec = json.loads((run / "env_spec.json").read_text())
+    assert spec["action_table"] is None and spec["num_actions"] == 3**17

@@ -388,7 +388,7 @@ _HALFCHEETAH = EnvConfig(env_id="HalfCheetah-v5", bins=4)  # 4^6 = 4096, factori
 # grid of 3 bins per actuator (Sampled MuZero; 3^17 fits the 32-bit action index, 4^17 does
 # not). Run hum-sampled reached 367 at 43k env steps where the 64-action K-means codebook (paper
 # Sec. V; env.action_mode=codebook, model.policy_head=joint) stayed at 205, what standing still
-# scores (README, "Does it learn?").
+# scores (README, "Does it learn?"); the preset's Gumbel root over sampled actions, 440.5.
 _HUMANOID = EnvConfig(env_id="Humanoid-v5", action_mode="sampled", bins=3)
 
 
@@ -422,7 +422,11 @@ def _preset_halfcheetah_state() -> RunConfig:
 
 
 def _preset_humanoid_state() -> RunConfig:
-    return _state_locomotion("humanoid-state", _HUMANOID)
+    # A Gumbel root over 16 distinct sampled actions, one of them the policy's mode (run hum-gs:
+    # 440.5 at 99k env steps; pUCT over 16 sampled per node, run hum-sampled: 317.2)
+    cfg = _state_locomotion("humanoid-state", _HUMANOID)
+    return replace(cfg, search=replace(cfg.search, root="gumbel", sampled_actions=16,
+                                       gumbel_considered=16, sampled_mode_first=True))
 
 
 def _preset_inverted_pendulum() -> RunConfig:

@@ -23,6 +23,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from actor.self_play import evaluate
+from actor.service import open_links
 from shared.metrics import EvalRecord, EvalWriter
 from shared.process import StopFlag, add_config_arguments, cap_threads, resolve_config
 from shared.security import SecurityConfig, add_security_arguments
@@ -50,7 +51,7 @@ def run(args: argparse.Namespace, eval_video: EvalVideo | None = None) -> int:
     cfg = resolve_config(args)
     from shared.envs import make_spec
     from shared.models import build_model
-    from shared.weights import WeightsClient, WeightsManifest, load_snapshot
+    from shared.weights import load_snapshot
 
     def log(line: str) -> None:
         print(line, flush=True)
@@ -63,9 +64,8 @@ def run(args: argparse.Namespace, eval_video: EvalVideo | None = None) -> int:
     spec = make_spec(cfg.env)
     model = build_model(spec, cfg.model, cfg.train.value_scale)
     model.eval()
-    weights = WeightsClient(args.learner, cfg.config_hash(), "eval-" + secrets.token_hex(6),
-                            WeightsManifest.from_state_dict(model.state_dict()),
-                            shm_name=args.weights_shm, log=log, security=security)
+    weights = open_links(args, cfg, spec, model.state_dict(), "eval-" + secrets.token_hex(6),
+                         stop, log, security, None, "evaluator").weights
     gap = cfg.eval.every_updates if args.every_updates is None else args.every_updates
     out = EvalWriter(args.run_dir)
     t0 = time.monotonic()

@@ -32,7 +32,7 @@ import torch
 
 from actor.mcts import BatchedMCTS
 from actor.self_play import search_grid
-from replay.client import ReplayError, connect_replay
+from actor.service import open_links
 from shared.metrics import MetricsWriter
 from shared.process import StopFlag, add_config_arguments, cap_threads, resolve_config
 from shared.security import SecurityConfig, add_security_arguments
@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = resolve_config(args)
     from shared.envs import make_spec
     from shared.models import build_model
-    from shared.weights import WeightsClient, WeightsManifest, load_snapshot
+    from shared.weights import load_snapshot
 
     def log(line: str) -> None:
         print(line, flush=True)
@@ -84,19 +84,11 @@ def run(args: argparse.Namespace) -> int:
     model = build_model(spec, cfg.model, cfg.train.value_scale)
     model.eval()
     run_id = "reanalyse-" + secrets.token_hex(4)
-    weights = WeightsClient(args.learner, cfg.config_hash(), run_id,
-                            WeightsManifest.from_state_dict(model.state_dict()),
-                            shm_name=args.weights_shm, log=log, security=security)
-    try:
-        replay = connect_replay(args.replay, "reanalyser", cfg.config_hash(), run_id, stop, log,
-                                security=security)
-    except ReplayError as e:
-        log(f"[reanalyse] the replay refused us: {e}")
-        weights.close()
-        return 2
-    if replay is None:
-        weights.close()
-        return 0
+    links = open_links(args, cfg, spec, model.state_dict(), run_id, stop, log, security,
+                       "reanalyser", "reanalyse")
+    if isinstance(links, int):
+        return links
+    replay, weights = links.replay, links.weights
     mcts = BatchedMCTS(cfg.search, spec.num_actions, cfg.train.discount, grid=search_grid(spec))
     from pathlib import Path
 

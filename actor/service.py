@@ -411,13 +411,54 @@ def _log(line: str) -> None:
     print(line, flush=True)
 
 
+@dataclass
+class Links:
+    """A role's connections: the learner's weights (shared memory and/or TCP) and the replay."""
+
+    weights: Any  # shared.weights.WeightsClient
+    replay: Any  # replay.client.ReplayClient, None for a role that does not talk to the replay
+
+    def close(self) -> None:
+        if self.replay is not None:
+            self.replay.close()
+        self.weights.close()
+
+
+def open_links(args: argparse.Namespace, cfg: RunConfig, spec, state_dict: dict, run_id: str,
+               stop: StopFlag, log: Callable[[str], None], security: SecurityConfig,
+               replay_role: str | None, who: str) -> Links | int:
+    """The weights client for `--learner` / `--weights-shm` and, with `replay_role`, the replay
+    at `--replay` once it answers HELLO (told the env's action count). An exit code instead
+    when the replay refuses us (2, said in the log as `who`) or the role was stopped while
+    waiting for it (0); the weights client is closed then. The actor, reanalyser and
+    evaluator start through this one function."""
+    from shared.weights import WeightsClient, WeightsManifest
+
+    weights = WeightsClient(args.learner, cfg.config_hash(), run_id,
+                            WeightsManifest.from_state_dict(state_dict),
+                            shm_name=args.weights_shm, log=log, security=security)
+    if replay_role is None:
+        return Links(weights, None)
+    try:
+        replay = connect_replay(args.replay, replay_role, cfg.config_hash(), run_id, stop, log,
+                                security=security)
+    except ReplayError as e:
+        log(f"[{who}] the replay refused us: {e}")
+        weights.close()
+        return 2
+    if replay is None:
+        weights.close()
+        return 0
+    replay.num_actions = spec.num_actions
+    return Links(weights, replay)
+
+
 def run(args: argparse.Namespace) -> int:
     cap_threads()
     stop = StopFlag().install()
     cfg = resolve_config(args)
     from shared.envs import make_spec
     from shared.models import build_model
-    from shared.weights import WeightsClient, WeightsManifest
 
     if not args.learner and not args.weights_shm:
         print("lucidzero actor: give --learner ADDR and/or --weights-shm NAME", file=sys.stderr)
@@ -426,21 +467,12 @@ def run(args: argparse.Namespace) -> int:
     security.check_client()  # SecurityError (exit 2) before anything connects
     run_id = secrets.token_hex(8)
     spec = make_spec(cfg.env)
-    manifest = WeightsManifest.from_state_dict(
-        build_model(spec, cfg.model, cfg.train.value_scale).state_dict())
-    weights = WeightsClient(args.learner, cfg.config_hash(), run_id, manifest,
-                            shm_name=args.weights_shm, log=_log, security=security)
-    try:
-        sink = connect_replay(args.replay, "actor", cfg.config_hash(), run_id, stop, _log,
-                              security=security)
-    except ReplayError as e:
-        _log(f"[actor {args.actor_id}] the replay refused us: {e}")
-        weights.close()
-        return 2
-    if sink is None:
-        weights.close()
-        return 0
-    sink.num_actions = spec.num_actions
+    links = open_links(args, cfg, spec,
+                       build_model(spec, cfg.model, cfg.train.value_scale).state_dict(), run_id,
+                       stop, _log, security, "actor", f"actor {args.actor_id}")
+    if isinstance(links, int):
+        return links
+    sink, weights = links.replay, links.weights
     opts = ActorOptions(actor_id=args.actor_id, metrics_every_s=args.metrics_every_s, max_env_steps=args.max_env_steps)
     _log(f"[actor {args.actor_id}] run id {run_id}, config {cfg.config_hash()} ({cfg.preset}), "
          f"{cfg.actor.num_envs} envs, replay {args.replay}, weights "

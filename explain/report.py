@@ -147,14 +147,7 @@ def write_report(run_dir: str | Path, title: str, notes: dict[str, str] | None =
             svg = out / png.replace(".png", ".svg")
             link = f" (<a href='{svg.name}'>SVG</a>)" if svg.is_file() else ""
             parts.append(f"<p class='caption'>{html.escape(caption)}{link}</p>")
-            if (out / js).is_file():
-                try:
-                    line = _numbers(name, json.loads((out / js).read_text()))
-                except (KeyError, ValueError, IndexError, TypeError):
-                    line = ""
-                if line:
-                    parts.append(f"<p class='numbers'>{html.escape(line)} "
-                                 f"(<a href='{js}'>{js}</a>)</p>")
+            parts += _numbers_line(out, name, js)
             parts.append(f"<a href='{png}'><img src='{png}' alt='{html.escape(heading)}'></a>")
         else:
             why = notes.get(name, "not made yet: run `lucidzero explain " + name + "`")
@@ -165,6 +158,18 @@ def write_report(run_dir: str | Path, title: str, notes: dict[str, str] | None =
     return path
 
 
+def _numbers_line(out: Path, name: str, js: str) -> list[str]:
+    """The figure's key numbers from its JSON beside it, as one paragraph linking the file;
+    nothing when the JSON is missing or lacks them."""
+    if not (out / js).is_file():
+        return []
+    try:
+        line = _numbers(name, json.loads((out / js).read_text()))
+    except (KeyError, ValueError, IndexError, TypeError):
+        line = ""
+    return [f"<p class='numbers'>{html.escape(line)} (<a href='{js}'>{js}</a>)</p>"] if line else []
+
+
 def _video_section(out: Path, notes: dict[str, str]) -> list[str]:
     name, heading, mp4, js, caption = VIDEO
     parts = [f"<h2 id='{name}'>{html.escape(heading)}</h2>"]
@@ -172,13 +177,7 @@ def _video_section(out: Path, notes: dict[str, str]) -> list[str]:
         why = notes.get(name, "not made yet: run `lucidzero play --run-dir D`")
         return parts + [f"<p class='missing'>{html.escape(why)}</p>"]
     parts.append(f"<p class='caption'>{html.escape(caption)}</p>")
-    if (out / js).is_file():
-        try:
-            line = _numbers(name, json.loads((out / js).read_text()))
-        except (KeyError, ValueError, IndexError, TypeError):
-            line = ""
-        if line:
-            parts.append(f"<p class='numbers'>{html.escape(line)} (<a href='{js}'>{js}</a>)</p>")
+    parts += _numbers_line(out, name, js)
     parts.append(f"<video src='{mp4}' controls loop muted preload='auto'></video>")
     return parts
 

@@ -23,10 +23,12 @@ from collections.abc import Callable
 from pathlib import Path
 
 from actor.self_play import evaluate
-from actor.service import open_links
-from shared.metrics import EvalRecord, EvalWriter
-from shared.process import StopFlag, add_config_arguments, cap_threads, resolve_config
-from shared.security import SecurityConfig, add_security_arguments
+from actor.service import open_links, start_role
+from shared.logs import say
+from shared.metrics import EvalRecord, EvalWriter, TensorBoardWriter
+from shared.process import StopFlag, add_config_arguments
+from shared.security import add_security_arguments
+from shared.weights import load_snapshot
 
 # (tensorboard writer, config, env spec, model, learner step, seed=, log=) -> None
 EvalVideo = Callable[..., None]
@@ -46,38 +48,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace, eval_video: EvalVideo | None = None) -> int:
     """The role's entry point. `eval_video` draws the `eval.video_steps` episode into
     TensorBoard (launch/cli.py passes explain.play.write_eval_video; off without it)."""
-    cap_threads()
-    stop = StopFlag().install()
-    cfg = resolve_config(args)
-    from shared.envs import make_spec
-    from shared.models import build_model
-    from shared.weights import load_snapshot
-
-    def log(line: str) -> None:
-        print(line, flush=True)
-
-    if not args.learner and not args.weights_shm:
-        log("lucidzero evaluator: give --learner ADDR and/or --weights-shm NAME")
-        return 2
-    security = SecurityConfig.from_args(args)
-    security.check_client()
-    spec = make_spec(cfg.env)
-    model = build_model(spec, cfg.model, cfg.train.value_scale)
-    model.eval()
-    weights = open_links(args, cfg, spec, model.state_dict(), "eval-" + secrets.token_hex(6),
-                         stop, log, security, None, "evaluator").weights
+    base = start_role(args, "evaluator", "after this evaluation")
+    if isinstance(base, int):
+        return base
+    cfg, stop, spec, model = base.cfg, base.stop, base.spec, base.model
+    weights = open_links(args, base, "eval-" + secrets.token_hex(6), None).weights
     gap = cfg.eval.every_updates if args.every_updates is None else args.every_updates
     out = EvalWriter(args.run_dir)
     t0 = time.monotonic()
     last_step: int | None = None
     evals = 0
     tb = None  # TensorBoard, only for eval.video_steps
-    log(f"[evaluator] config {cfg.config_hash()} ({cfg.preset}), {cfg.eval.episodes} greedy "
+    say(f"config {cfg.config_hash()} ({cfg.preset}), {cfg.eval.episodes} greedy "
         f"episodes per version, versions at least {gap} learner steps apart")
     try:
         while not stop.set:
             if weights.fatal:
-                log(f"[evaluator] stopping: {weights.fatal}")
+                say(f"stopping: {weights.fatal}")
                 return 2
             snap, newest = None, weights.poll()
             while newest is not None:  # skip to the newest version available
@@ -99,15 +86,14 @@ def run(args: argparse.Namespace, eval_video: EvalVideo | None = None) -> int:
             out.write(row)
             evals += 1
             last_step = snap.learner_step
-            log(f"[evaluator] weights v{snap.version} (learner step {snap.learner_step}, "
+            say(f"weights v{snap.version} (learner step {snap.learner_step}, "
                 f"{snap.env_steps:.0f} env steps): return mean {row.return_mean:.1f} max "
                 f"{row.return_max:.1f} min {row.return_min:.1f} in {row.eval_s:.1f} s")
             if cfg.eval.video_steps and eval_video is not None:
                 if tb is None:  # its own event file in the run's tb/, beside the learner's
-                    from shared.metrics import TensorBoardWriter
                     tb = TensorBoardWriter(Path(args.run_dir) / "tb")
                 eval_video(tb, cfg, spec, model, snap.learner_step,
-                                 seed=10_000 + 97 * (evals - 1), log=log)
+                           seed=10_000 + 97 * (evals - 1), log=say)
                 tb.flush()
             if args.max_evals and evals >= args.max_evals:
                 break

@@ -26,16 +26,19 @@ import argparse
 import math
 import secrets
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from actor.mcts import BatchedMCTS
 from actor.self_play import search_grid
-from actor.service import open_links
+from actor.service import open_links, start_role
+from shared.logs import say
 from shared.metrics import MetricsWriter
-from shared.process import StopFlag, add_config_arguments, cap_threads, resolve_config
-from shared.security import SecurityConfig, add_security_arguments
+from shared.process import add_config_arguments
+from shared.security import add_security_arguments
+from shared.weights import load_snapshot
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -62,43 +65,26 @@ def reanalyse_batch(model, mcts: BatchedMCTS, spec, obs0: np.ndarray, seed: int
 
 
 def run(args: argparse.Namespace) -> int:
-    cap_threads()
-    cfg = resolve_config(args)
-    from shared.envs import make_spec
-    from shared.models import build_model
-    from shared.weights import load_snapshot
-
-    def log(line: str) -> None:
-        print(line, flush=True)
-
-    if not args.learner and not args.weights_shm:
-        log("lucidzero reanalyse: give --learner ADDR and/or --weights-shm NAME")
-        return 2
+    base = start_role(args, f"reanalyse {args.id}", "after this batch")
+    if isinstance(base, int):
+        return base
     if args.batch_size < 1:
-        log(f"lucidzero reanalyse: --batch-size {args.batch_size} must be at least 1")
+        say(f"--batch-size {args.batch_size} must be at least 1")
         return 2
-    stop = StopFlag().install(log=log, role="reanalyse", what="after this batch")
-    security = SecurityConfig.from_args(args)
-    security.check_client()
-    spec = make_spec(cfg.env)
-    model = build_model(spec, cfg.model, cfg.train.value_scale)
-    model.eval()
-    run_id = "reanalyse-" + secrets.token_hex(4)
-    links = open_links(args, cfg, spec, model.state_dict(), run_id, stop, log, security,
-                       "reanalyser", "reanalyse")
+    cfg, stop, spec, model = base.cfg, base.stop, base.spec, base.model
+    links = open_links(args, base, "reanalyse-" + secrets.token_hex(4), "reanalyser")
     if isinstance(links, int):
         return links
     replay, weights = links.replay, links.weights
     mcts = BatchedMCTS(cfg.search, spec.num_actions, cfg.train.discount, grid=search_grid(spec))
-    from pathlib import Path
-
     out = MetricsWriter(Path(args.run_dir) / "reanalyse" / f"reanalyse-{args.id}", columns=[
         "wall_s", "reanalyse/rows", "reanalyse/rows_per_s", "reanalyse/weights_version",
         "reanalyse/mean_root_value"])
     version, rows_done, batches, t0, last = 0, 0, 0, time.monotonic(), time.monotonic()
     rows_at_last, deltas = 0, []
-    log(f"[reanalyse] config {cfg.config_hash()} ({cfg.preset}), batches of {args.batch_size} "
+    say(f"config {cfg.config_hash()} ({cfg.preset}), batches of {args.batch_size} "
         f"rows, {cfg.search.simulations} simulations each")
+
     def rate(now: float) -> float:
         return (rows_done - rows_at_last) / max(now - last, 1e-9)
 
@@ -110,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         while not stop.set:
             if weights.fatal:
-                log(f"[reanalyse] stopping: {weights.fatal}")
+                say(f"stopping: {weights.fatal}")
                 return 2
             snap = weights.poll()
             while snap is not None:
@@ -138,13 +124,13 @@ def run(args: argparse.Namespace) -> int:
             now = time.monotonic()
             if now - last >= args.metrics_every_s:
                 write_row(now)
-                log(f"[reanalyse] {rows_done} rows ({rate(now):.1f}/s) with weights v{version}")
+                say(f"{rows_done} rows ({rate(now):.1f}/s) with weights v{version}")
                 last, rows_at_last, deltas = now, rows_done, []
             if args.max_rows and rows_done >= args.max_rows:
                 break
         if rows_done > rows_at_last:  # the rows since the last metrics row
             write_row(time.monotonic())
-        log(f"[reanalyse] stopped: {rows_done} rows in {time.monotonic() - t0:.0f} s")
+        say(f"stopped: {rows_done} rows in {time.monotonic() - t0:.0f} s")
         return 0
     finally:
         out.close()

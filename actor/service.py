@@ -26,7 +26,6 @@ import argparse
 import hashlib
 import json
 import secrets
-import sys
 import time
 from collections import OrderedDict, deque
 from collections.abc import Callable
@@ -35,13 +34,22 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
+import zmq
+from zmq.utils.monitor import recv_monitor_message
 
+from actor.self_play import SelfPlay
 from replay.client import ReplayError, connect_replay
+from shared import wire
 from shared.config import RunConfig
+from shared.envs import EnvSpec, make_spec
 from shared.files import atomic_write_text
+from shared.logs import say, setup
+from shared.metrics import MetricsWriter
+from shared.models import build_model
 from shared.process import StopFlag, add_config_arguments, cap_threads, resolve_config
 from shared.security import SecurityConfig, add_security_arguments
 from shared.types import Segment
+from shared.weights import WeightsClient, WeightsManifest, load_snapshot
 
 # ----------------------------------------------------------------------------------------------
 # The unacked-segment window
@@ -114,18 +122,13 @@ class ReconnectWatch:
     so every connection the monitor sees is a reconnection."""
 
     def __init__(self, sock: Any, already_connected: bool = True) -> None:
-        import zmq
-
-        self._zmq = zmq
         self._mon = sock.get_monitor_socket(zmq.EVENT_CONNECTED)
         self.connects = int(already_connected)
 
     def reconnected(self) -> bool:
-        from zmq.utils.monitor import recv_monitor_message
-
         again = False
         while self._mon.poll(0):
-            if recv_monitor_message(self._mon)["event"] == self._zmq.EVENT_CONNECTED:
+            if recv_monitor_message(self._mon)["event"] == zmq.EVENT_CONNECTED:
                 self.connects += 1
                 again = again or self.connects > 1
         return again
@@ -178,11 +181,7 @@ class ActorService:
 
     def __init__(self, cfg: RunConfig, sink: SegmentSink, weights: Any, opts: ActorOptions,
                  run_dir: str | Path | None = None, run_id: str | None = None,
-                 log: Callable[[str], None] = print, stop: StopFlag | None = None) -> None:
-        from actor.self_play import SelfPlay
-        from shared.envs import make_spec
-        from shared.models import build_model
-
+                 log: Callable[[str], None] = say, stop: StopFlag | None = None) -> None:
         self.cfg, self.sink, self.weights, self.opts, self.log = cfg, sink, weights, opts, log
         self.stop = stop or StopFlag()
         self.run_id = run_id or secrets.token_hex(8)
@@ -212,8 +211,6 @@ class ActorService:
         self.metrics = None
         self.run_dir = Path(run_dir) if run_dir else None
         if self.run_dir is not None:
-            from shared.metrics import MetricsWriter
-
             self.out_dir = self.run_dir / "actors" / f"actor-{opts.actor_id}"
             self.metrics = MetricsWriter(self.out_dir, columns=ACTOR_COLUMNS)
 
@@ -228,14 +225,12 @@ class ActorService:
         snap = self.weights.poll()
         if snap is None or snap.version < 1:
             return
-        from shared.weights import load_snapshot
-
         load_snapshot(self.model, snap)
         self.model.eval()
         self.sp.set_model(self.model, snap.version)
         self.sp.mode = "train"
         self.versions_received.append(snap.version)
-        self.log(f"[actor {self.opts.actor_id}] playing with weights version {snap.version} "
+        self.log(f"playing with weights version {snap.version} "
                  f"(learner step {snap.learner_step}, via {snap.source}) at env step "
                  f"{self.env_steps}")
 
@@ -259,7 +254,7 @@ class ActorService:
             seq, code, text = refused.popleft()
             if self.window.ack(seq) is not None:
                 self.refused += 1
-                self.log(f"[actor {self.opts.actor_id}] replay refused segment {seq} "
+                self.log(f"replay refused segment {seq} "
                          f"({code}): {text}")
         for seq, dup in self.sink.recv_acks(timeout_ms):
             p = self.window.ack(seq)
@@ -273,13 +268,11 @@ class ActorService:
         if self.reconnect is not None and self.reconnect.reconnected():
             # The replay came back (a restart, a network cut): what was queued to the old
             # connection is gone. Introduce ourselves again, then resend everything unacked.
-            from shared import wire
-
             self.reconnects += 1
             self.sink.sock.send_multipart(wire.hello_frames("actor", self.run_id,
                                                             self.cfg.config_hash()))
             due = list(self.window.pending.values())
-            self.log(f"[actor {self.opts.actor_id}] replay reconnected: resending "
+            self.log(f"replay reconnected: resending "
                      f"{len(due)} unacked segments")
         else:
             due = self.window.due(now, self.cfg.actor.ack_timeout_s)
@@ -300,7 +293,7 @@ class ActorService:
         try:
             while not self.stop.set:
                 if self.fatal:
-                    self.log(f"[actor {opts.actor_id}] stopping: {self.fatal}")
+                    self.log(f"stopping: {self.fatal}")
                     return 2
                 self._poll_weights()
                 if self.outbox:  # backpressure: the window is full; wait, never drop
@@ -345,7 +338,7 @@ class ActorService:
         if self.metrics is not None:
             self.metrics.write(row)
             self._write_summary()  # also while running: a killed actor leaves what it had
-        self.log(f"[actor {self.opts.actor_id}] env steps {self.env_steps} "
+        self.log(f"env steps {self.env_steps} "
                  f"({row['perf/env_steps_per_s']:.0f}/s), weights v{self.sp.weights_version}, "
                  f"sent {self.segments_sent} acked {self.segments_acked} unacked "
                  f"{len(self.window)} resends {self.resends}")
@@ -376,13 +369,13 @@ class ActorService:
         while (self.window or self.outbox) and time.monotonic() < deadline and not self.fatal:
             self.pump(100)
         if self.window or self.outbox:
-            self.log(f"[actor {self.opts.actor_id}] exiting with {len(self.window)} unacked and "
+            self.log(f"exiting with {len(self.window)} unacked and "
                      f"{len(self.outbox)} unsent segments")
         if self.metrics is not None:
             self._write_metrics(time.monotonic(), (self.t0, 0, 0.0))
             self.metrics.close()
             self._write_summary()
-        self.log(f"[actor {self.opts.actor_id}] summary {json.dumps(self.summary())}")
+        self.log(f"summary {json.dumps(self.summary())}")
         if self.reconnect is not None:
             self.reconnect.close()
         self.sp.close()
@@ -407,10 +400,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_security_arguments(p)
 
 
-def _log(line: str) -> None:
-    print(line, flush=True)
-
-
 @dataclass
 class Links:
     """A role's connections: the learner's weights (shared memory and/or TCP) and the replay."""
@@ -424,66 +413,87 @@ class Links:
         self.weights.close()
 
 
-def open_links(args: argparse.Namespace, cfg: RunConfig, spec, state_dict: dict, run_id: str,
-               stop: StopFlag, log: Callable[[str], None], security: SecurityConfig,
-               replay_role: str | None, who: str) -> Links | int:
+@dataclass
+class RoleStart:
+    """What the actor, reanalyser and evaluator each set up before they connect."""
+
+    cfg: RunConfig
+    stop: StopFlag
+    security: SecurityConfig
+    spec: EnvSpec
+    model: Any  # shared.models.LucidModel, eval mode, initial weights
+
+
+def start_role(args: argparse.Namespace, role: str, stop_what: str) -> RoleStart | int:
+    """The common start of the roles that follow the learner's weights: the log channel named
+    `role`, thread caps, the stop flag, the run's config, the security settings checked, the
+    env spec and a model. Exit code 2 (said in the log) when neither `--learner` nor
+    `--weights-shm` says where the weights come from; config and security errors are raised
+    (the command's entry point turns them into exit 2)."""
+    setup(role)
+    cap_threads()
+    stop = StopFlag().install(log=say, what=stop_what)
+    cfg = resolve_config(args)
+    if not args.learner and not args.weights_shm:
+        say("give --learner ADDR and/or --weights-shm NAME: the weights come from one of them")
+        return 2
+    security = SecurityConfig.from_args(args)
+    security.check_client()  # SecurityError (exit 2) before anything connects
+    spec = make_spec(cfg.env)
+    model = build_model(spec, cfg.model, cfg.train.value_scale)
+    model.eval()
+    return RoleStart(cfg, stop, security, spec, model)
+
+
+def open_links(args: argparse.Namespace, base: RoleStart, run_id: str,
+               replay_role: str | None) -> Links | int:
     """The weights client for `--learner` / `--weights-shm` and, with `replay_role`, the replay
     at `--replay` once it answers HELLO (told the env's action count). An exit code instead
-    when the replay refuses us (2, said in the log as `who`) or the role was stopped while
+    when the replay refuses us (2, said in the log) or the role was stopped while
     waiting for it (0); the weights client is closed then. The actor, reanalyser and
     evaluator start through this one function."""
-    from shared.weights import WeightsClient, WeightsManifest
-
+    cfg = base.cfg
     weights = WeightsClient(args.learner, cfg.config_hash(), run_id,
-                            WeightsManifest.from_state_dict(state_dict),
-                            shm_name=args.weights_shm, log=log, security=security)
+                            WeightsManifest.from_state_dict(base.model.state_dict()),
+                            shm_name=args.weights_shm, log=say, security=base.security)
     if replay_role is None:
         return Links(weights, None)
     try:
-        replay = connect_replay(args.replay, replay_role, cfg.config_hash(), run_id, stop, log,
-                                security=security)
+        replay = connect_replay(args.replay, replay_role, cfg.config_hash(), run_id, base.stop,
+                                say, security=base.security)
     except ReplayError as e:
-        log(f"[{who}] the replay refused us: {e}")
+        say(f"the replay refused us: {e}")
         weights.close()
         return 2
     if replay is None:
         weights.close()
         return 0
-    replay.num_actions = spec.num_actions
+    replay.num_actions = base.spec.num_actions
     return Links(weights, replay)
 
 
 def run(args: argparse.Namespace) -> int:
-    cap_threads()
-    stop = StopFlag().install()
-    cfg = resolve_config(args)
-    from shared.envs import make_spec
-    from shared.models import build_model
-
-    if not args.learner and not args.weights_shm:
-        print("lucidzero actor: give --learner ADDR and/or --weights-shm NAME", file=sys.stderr)
-        return 2
-    security = SecurityConfig.from_args(args)
-    security.check_client()  # SecurityError (exit 2) before anything connects
+    base = start_role(args, f"actor {args.actor_id}", "after this move")
+    if isinstance(base, int):
+        return base
+    cfg = base.cfg
     run_id = secrets.token_hex(8)
-    spec = make_spec(cfg.env)
-    links = open_links(args, cfg, spec,
-                       build_model(spec, cfg.model, cfg.train.value_scale).state_dict(), run_id,
-                       stop, _log, security, "actor", f"actor {args.actor_id}")
+    links = open_links(args, base, run_id, "actor")
     if isinstance(links, int):
         return links
     sink, weights = links.replay, links.weights
-    opts = ActorOptions(actor_id=args.actor_id, metrics_every_s=args.metrics_every_s, max_env_steps=args.max_env_steps)
-    _log(f"[actor {args.actor_id}] run id {run_id}, config {cfg.config_hash()} ({cfg.preset}), "
-         f"{cfg.actor.num_envs} envs, replay {args.replay}, weights "
-         f"{'shm ' + args.weights_shm if args.weights_shm else 'tcp ' + str(args.learner)}, "
-         f"{security.describe()}")
+    opts = ActorOptions(actor_id=args.actor_id, metrics_every_s=args.metrics_every_s,
+                        max_env_steps=args.max_env_steps)
+    say(f"run id {run_id}, config {cfg.config_hash()} ({cfg.preset}), "
+        f"{cfg.actor.num_envs} envs, replay {args.replay}, weights "
+        f"{'shm ' + args.weights_shm if args.weights_shm else 'tcp ' + str(args.learner)}, "
+        f"{base.security.describe()}")
     service = ActorService(cfg, sink, weights, opts, run_dir=args.run_dir, run_id=run_id,
-                           log=_log, stop=stop)
+                           log=say, stop=base.stop)
     try:
         rc = service.run()
     except ReplayError as e:
-        _log(f"[actor {args.actor_id}] the replay refused us: {e}")
+        say(f"the replay refused us: {e}")
         rc = 2
     finally:
         weights.close()

@@ -18,7 +18,8 @@ import sys
 import time
 from pathlib import Path
 
-from shared.config import PRESETS
+from shared import logs
+from shared.config import PRESETS, ConfigError
 
 
 def _thread_caps(threads: int) -> None:
@@ -61,9 +62,9 @@ def cmd_train(args) -> int:
         return 2
     from launch.inline import inline_loop
     run_dir = Path(args.run_dir) if args.run_dir else _default_run_dir(cfg)
-    print(f"[train] run directory: {run_dir} (config.json, metrics.csv, eval.csv, checkpoints/)",
-          flush=True)
-    summary = inline_loop(cfg, run_dir, log=lambda s: print(s, flush=True)).run()
+    logs.setup("inline")
+    logs.say(f"run directory: {run_dir} (config.json, metrics.csv, eval.csv, checkpoints/)")
+    summary = inline_loop(cfg, run_dir, log=logs.say).run()
     print(json.dumps(summary), flush=True)
     return 0
 
@@ -185,7 +186,6 @@ def _missing(name: str, err: Exception) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     _thread_caps(1)
-    from shared.config import ConfigError
     try:
         from shared.envs import EnvError
     except ImportError:  # pragma: no cover

@@ -30,6 +30,7 @@ from replay.buffer import make_replay
 from replay.limiter import limiter_for
 from shared.config import RunConfig
 from shared.envs import EnvSpec, make_spec
+from shared.logs import say
 from shared.metrics import Progress
 from shared.models import build_model
 from shared.process import StopFlag  # the roles' signal flag; inline installs it too
@@ -163,7 +164,7 @@ class ModelCopyPublisher:
         pass
 
 
-def inline_loop(cfg: RunConfig, run_dir: str | Path, *, log: Callable[[str], None] = print,
+def inline_loop(cfg: RunConfig, run_dir: str | Path, *, log: Callable[[str], None] = say,
                 stop: Stop | None = None) -> TrainingLoop:
     """The training loop wired for one process (config.json and env_spec.json written first)."""
 
@@ -193,7 +194,7 @@ def inline_loop(cfg: RunConfig, run_dir: str | Path, *, log: Callable[[str], Non
         return evaluate(cfg, spec, model, cfg.eval.episodes, seed=10_000 + 97 * i)
 
     if stop is None:
-        stop = StopFlag().install(log=log, role="inline", what="after this move")
+        stop = StopFlag().install(log=log, what="after this move")
     return TrainingLoop(cfg, spec, run_dir, source, ModelCopyPublisher(source), log=log,
-                        stop=stop, evaluate=run_evaluation, role="inline",
+                        stop=stop, evaluate=run_evaluation,
                         eval_video=_eval_video)

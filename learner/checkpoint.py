@@ -8,14 +8,16 @@ A torn or corrupt file is skipped with a warning and the next newest is used.
 from __future__ import annotations
 
 import json
+import logging
 import re
-import sys
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from shared.files import atomic_write
+
+_log = logging.getLogger(__name__)
 
 _NAME = re.compile(r"^ckpt-(\d{9})\.pt$")
 
@@ -55,7 +57,7 @@ def load_latest(run_dir: str | Path) -> tuple[Path, dict[str, Any]] | None:
         try:
             return path, load_checkpoint(path)
         except Exception as e:  # torn write, truncated file, foreign content
-            print(f"[checkpoint] skipping unreadable {path}: {type(e).__name__}: {e}", file=sys.stderr)
+            _log.warning("skipping unreadable %s: %s: %s", path, type(e).__name__, e)
     return None
 
 

@@ -148,12 +148,12 @@ class TrainingLoop:
                  publisher: WeightsPublisher, *, log: Callable[[str], None], stop: Stop,
                  evaluate: Evaluate | None = None, pictures: Pictures | None = None,
                  pictures_every: int = 0, steps: int = 0, metrics_every_s: float = 10.0,
-                 role: str = "learner", eval_video: Callable[..., None] | None = None) -> None:
+                 eval_video: Callable[..., None] | None = None) -> None:
         self.cfg, self.spec = cfg, spec
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.source, self.publisher = source, publisher
-        self.log, self.stop, self.role = log, stop, role
+        self.log, self.stop = log, stop
         self.evaluate, self.pictures = evaluate, pictures
         self.eval_video = eval_video  # explain.play.write_eval_video, given by launch/inline.py
         self.pictures_every = max(0, pictures_every)
@@ -201,11 +201,11 @@ class TrainingLoop:
                               f"{str(e).splitlines()[0]}; use another --run-dir") from None
         self.wall_offset = float(extra.get("wall_s", 0.0))
         self.source.resume(float(extra.get("env_steps", 0.0)), resumed=True)
-        self.log(f"[{self.role}] resumed from {path}: step {self.learner.step}, weights version "
+        self.log(f"resumed from {path}: step {self.learner.step}, weights version "
                  f"{self.learner.weights_version}")
         published = read_published_version(self.run_dir)
         if published > self.learner.weights_version:
-            self.log(f"[{self.role}] versions up to {published} were published after that "
+            self.log(f"versions up to {published} were published after that "
                      f"checkpoint; the next one is {published + 1}")
             self.learner.weights_version = published
 
@@ -257,7 +257,7 @@ class TrainingLoop:
         self.evals.append(rec)
         self.eval_writer.write(rec)
         self.tb.write(rec.tensorboard_row())
-        self.log(f"[eval] step {rec.learner_step} env_steps {rec.env_steps:.0f} wall "
+        self.log(f"eval: step {rec.learner_step} env_steps {rec.env_steps:.0f} wall "
                  f"{rec.wall_s / 60:.1f} min: mean {rec.return_mean:.1f} max {rec.return_max:.1f}")
         if self.cfg.eval.video_steps and self.eval_video is not None:
             self.eval_video(self.tb, self.cfg, self.spec, self.learner.model, rec.learner_step,
@@ -270,7 +270,7 @@ class TrainingLoop:
         if not self.source.bootstrap(t.bootstrap_samples, self.stop, self.log):
             return False
         self.phase = "pretrain"
-        self.log(f"[{self.role}] bootstrap: {self.source.env_steps():.0f} random transitions; "
+        self.log(f"bootstrap: {self.source.env_steps():.0f} random transitions; "
                  f"pretraining VAE + dynamics for {t.pretrain_steps} updates")
         m: dict[str, float] = {}
         for i in range(t.pretrain_steps):
@@ -281,7 +281,7 @@ class TrainingLoop:
             if (i + 1) % 100 == 0 or i + 1 == t.pretrain_steps:
                 self.metrics.write(self._row(m))
         version = self.publish()
-        self.log(f"[{self.role}] pretraining done at step {self.learner.step}; published "
+        self.log(f"pretraining done at step {self.learner.step}; published "
                  f"weights version {version}")
         return True
 
@@ -333,7 +333,7 @@ class TrainingLoop:
         try:
             self.tb.add_images(self.pictures(self.learner.model, batch), self.learner.step)
         except Exception as e:  # noqa: BLE001 - drawing must not stop training
-            self.log(f"[{self.role}] TensorBoard pictures at step {self.learner.step} failed: "
+            self.log(f"TensorBoard pictures at step {self.learner.step} failed: "
                      f"{type(e).__name__}: {e}")
 
     def _tb_evaluator_rows(self) -> None:
@@ -366,7 +366,7 @@ class TrainingLoop:
         self._tb_evaluator_rows()
         self._perf.update(perf)
         self.write_status()
-        self.log(f"[{self.role}] step {self.learner.step} v{self.learner.weights_version} "
+        self.log(f"step {self.learner.step} v{self.learner.weights_version} "
                  f"{perf['perf/updates_per_s']:.1f} upd/s, waiting for batches "
                  f"{100 * perf['learner/starvation_frac']:.0f}%, env steps {env:.0f} "
                  f"({perf['perf/env_steps_per_s']:.0f}/s), lag "
@@ -395,7 +395,7 @@ class TrainingLoop:
                 ready = self.bootstrap()
             else:
                 version = self.publish()  # resumed: serve the restored weights right away
-                self.log(f"[{self.role}] serving restored weights as version {version}")
+                self.log(f"serving restored weights as version {version}")
                 ready = True
             if ready:
                 self.train()
@@ -421,9 +421,9 @@ class TrainingLoop:
             has_ckpt = any((self.run_dir / "checkpoints").glob("ckpt-*.pt"))
             if self.learner.step != self.last_ckpt_step or not has_ckpt:
                 path = self.checkpoint()
-                self.log(f"[{self.role}] final checkpoint {path}")
+                self.log(f"final checkpoint {path}")
         starve = self.wait_s / self.train_s if self.train_s > 0 else float("nan")
-        self.log(f"[{self.role}] stopped at learner step {self.learner.step}, "
+        self.log(f"stopped at learner step {self.learner.step}, "
                  f"{self.source.env_steps():.0f} env steps, {self.wall() / 60:.1f} min, weights "
                  f"version {self.learner.weights_version}, waiting for batches "
                  f"{starve if np.isfinite(starve) else 0.0:.3f} of the time")

@@ -36,6 +36,7 @@ from learner.loop import TrainingLoop
 from replay.client import ReplayClient, ReplayError, connect_replay
 from shared.config import RunConfig
 from shared.envs import make_spec
+from shared.logs import say, setup
 from shared.models import build_model
 from shared.process import StopFlag, add_config_arguments, cap_threads, resolve_config
 from shared.security import NO_SECURITY, SecurityConfig, add_security_arguments
@@ -193,7 +194,7 @@ class ReplayBatchSource:
             if have >= max(n, 1):
                 return True
             if time.monotonic() - last_log >= 10.0:
-                log(f"[learner] bootstrap: replay holds {have:.0f} of {n} random transitions")
+                log(f"bootstrap: replay holds {have:.0f} of {n} random transitions")
                 last_log = time.monotonic()
             end = time.monotonic() + 0.5
             while not stop.set and time.monotonic() < end:
@@ -267,7 +268,7 @@ class ServedWeightsPublisher:
 def learner_loop(cfg: RunConfig, run_dir: str | Path, replay_addr: str, *,
                  bind: str | None = "tcp://127.0.0.1:5557", announce_bind: str | None = None,
                  shm_name: str | None = None, steps: int = 0,
-                 metrics_every_s: float = 10.0, log=print, stop: StopFlag | None = None,
+                 metrics_every_s: float = 10.0, log=say, stop: StopFlag | None = None,
                  security: SecurityConfig | None = None, tb_images_every: int = 1000,
                  pictures: RunPictures | None = None) -> TrainingLoop | None:
     """The training loop wired to the replay server and the weights sockets; None if stopped
@@ -302,7 +303,7 @@ def learner_loop(cfg: RunConfig, run_dir: str | Path, replay_addr: str, *,
                             log=log, stop=stop, pictures=None if pictures is None else (
                                 lambda m, b: pictures(m, spec, cfg, b)),
                             pictures_every=tb_images_every, steps=steps,
-                            metrics_every_s=metrics_every_s, role="learner")
+                            metrics_every_s=metrics_every_s)
     except BaseException:
         source.close()
         ServedWeightsPublisher(server, shm).close()
@@ -334,13 +335,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace, pictures: RunPictures | None = None) -> int:
     """The role's entry point; `pictures`: see `learner_loop` (launch/cli.py passes them)."""
+    setup("learner")
     cap_threads()
     cfg = resolve_config(args)
-
-    def log(line: str) -> None:
-        print(line, flush=True)
-
-    stop = StopFlag().install(log=log, role="learner", what="after this update")
+    log = say
+    stop = StopFlag().install(log=log, what="after this update")
     security = SecurityConfig.from_args(args)
     try:
         loop = learner_loop(cfg, args.run_dir, args.replay, bind=args.bind,
@@ -350,11 +349,11 @@ def run(args: argparse.Namespace, pictures: RunPictures | None = None) -> int:
                             security=security, tb_images_every=args.tb_images_every,
                             pictures=pictures)
     except ReplayError as e:
-        log(f"[learner] the replay refused us: {e}")
+        log(f"the replay refused us: {e}")
         return 2
     if loop is None:
         return 0
-    log(f"[learner] config {cfg.config_hash()} ({cfg.preset}), replay {args.replay}, weights "
+    log(f"config {cfg.config_hash()} ({cfg.preset}), replay {args.replay}, weights "
         f"tcp {args.bind} ({security.describe()})"
         + (f" + shm {args.weights_shm}" if args.weights_shm else "")
         + f", training to step {loop.steps}, run dir {args.run_dir}")

@@ -9,14 +9,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import signal
-import sys
 from pathlib import Path
 
 from replay.server import DEFAULT_BIND, ReplayServer
 from shared.config import ConfigError, RunConfig, config_from_dict, load_config
 from shared.envs import make_spec
+from shared.logs import say, setup
 from shared.security import SecurityConfig, add_security_arguments
 
 
@@ -65,8 +64,7 @@ def _resolve_config(args: argparse.Namespace) -> RunConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    setup("replay")
     security = SecurityConfig.from_args(args)
     security.check_bind(args.bind)  # before the config is written or the log is read
     cfg = _resolve_config(args)
@@ -81,16 +79,15 @@ def run(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, on_signal)
     lim = server.limiter
-    print(f"[replay] listening on {server.address} (config {server.config_hash}, capacity "
-          f"{server.buffer.capacity} transitions, limiter {lim.samples_per_insert:g} samples/"
-          f"insert, min size {lim.min_size_to_sample}, error buffer {lim.error_buffer:g}; "
-          f"{server.security_mode}: {security.describe()})", flush=True)
+    say(f"listening on {server.address} (config {server.config_hash}, capacity "
+        f"{server.buffer.capacity} transitions, limiter {lim.samples_per_insert:g} samples/"
+        f"insert, min size {lim.min_size_to_sample}, error buffer {lim.error_buffer:g}; "
+        f"{server.security_mode}: {security.describe()})")
     try:
         server.serve_forever()
     finally:
         server.close()
     s = server.stats()
-    print(f"[replay] stopped: {s['replay/segments_stored']} segments stored, "
-          f"{s['replay/transitions']} transitions held, {s['replay/rejected/total']} refused",
-          flush=True)
+    say(f"stopped: {s['replay/segments_stored']} segments stored, "
+        f"{s['replay/transitions']} transitions held, {s['replay/rejected/total']} refused")
     return 0

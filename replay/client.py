@@ -18,6 +18,7 @@ import numpy as np
 import zmq
 
 from shared import sockets, wire
+from shared.logs import say
 from shared.process import StopFlag
 from shared.security import NO_SECURITY, HandshakeWatch, SecurityConfig
 from shared.types import Batch, Segment
@@ -234,7 +235,7 @@ class ReplayClient:
 
 
 def connect_replay(addr: str, role: str, config_hash: str, run_id: str, stop: StopFlag,
-                   log: Callable[[str], None] = print, hello_timeout_ms: int = 5000,
+                   log: Callable[[str], None] = say, hello_timeout_ms: int = 5000,
                    security: SecurityConfig | None = None):
     """A `ReplayClient` once the replay answers HELLO; retries while it is not up yet. None if
     stopped first; ReplayError if it refuses us (config mismatch, our CURVE key denied)."""
@@ -248,5 +249,5 @@ def connect_replay(addr: str, role: str, config_hash: str, run_id: str, stop: St
                 raise
             tries += 1
             if tries == 1 or tries % 12 == 0:
-                log(f"[{role}] waiting for the replay at {addr} ({e})")
+                log(f"waiting for the replay at {addr} ({e})")
     return None

@@ -32,6 +32,7 @@ from shared import wire
 from shared.config import RunConfig
 from shared.envs import EnvSpec
 from shared.files import atomic_write
+from shared.logs import say
 from shared.types import Batch, Segment
 from shared.wire import WireError
 
@@ -91,7 +92,7 @@ class ReplayCore:
         self.config_hash = cfg.config_hash()
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        self._print = log or (lambda s: print(s, flush=True))
+        self._print = log or say
         self.outbox: list[tuple[Hashable, list[Any]]] = []
         self._reply: Reply = reply or (lambda peer, frames: self.outbox.append(
             (peer, list(frames))) is None)
@@ -173,7 +174,7 @@ class ReplayCore:
                                time.monotonic() - t0)
         cuts = ", ".join(f"file {r.file_no} at {r.offset}: {r.reason}" for r in self.log.torn)
         torn = f"; dropped a torn/corrupt tail ({cuts})" if cuts else "; no torn tail"
-        self._print(f"[replay] restored {segments} segments, {transitions} transitions from "
+        self._print(f"restored {segments} segments, {transitions} transitions from "
                     f"{self.log.dir} ({self.buffer.num_transitions} held after FIFO eviction, "
                     f"{skipped} skipped){torn}")
         return report

@@ -14,6 +14,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from shared.logs import say
+
 CSV_COLUMNS = [
     "wall_s", "phase", "learner/step", "actor/env_steps", "actor/episodes",
     "actor/episode_return",
@@ -228,11 +230,11 @@ class Progress:
         frac = min(done / self.total, 1.0) if self.total > 0 else 0.0
         eta = el * (1 - frac) / frac if frac > 0 else float("nan")
         eta_s = f"{eta / 60:.1f} min left" if math.isfinite(eta) else "estimating"
-        msg = f"[{self.label}] {100 * frac:5.1f}% {el / 60:.1f} min, {eta_s} {extra}"
+        msg = f"{self.label}: {100 * frac:5.1f}% {el / 60:.1f} min, {eta_s} {extra}"
         if self.tty:
             print("\r" + msg[:200].ljust(120), end="", file=sys.stderr, flush=True)
         else:
-            print(msg, file=sys.stderr, flush=True)
+            say(msg)
 
     def close(self) -> None:
         if self.tty:

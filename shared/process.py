@@ -64,10 +64,9 @@ class StopFlag:
         self._log: Callable[[str], None] | None = None
         self._what = ""
 
-    def install(self, log: Callable[[str], None] | None = None, role: str = "",
+    def install(self, log: Callable[[str], None] | None = None,
                 what: str = "after this step") -> StopFlag:
-        self._log, self._what = log, f"[{role}] " if role else ""
-        self._what += f"{{}}: stopping {what} (again to abort)"
+        self._log, self._what = log, f"{{}}: stopping {what} (again to abort)"
         for s in (signal.SIGINT, signal.SIGTERM):
             signal.signal(s, self._on_signal)
         return self

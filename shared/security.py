@@ -84,7 +84,7 @@ def is_loopback(endpoint: str) -> bool:
 def _secret_key_warning(path: Path) -> None:
     mode = path.stat().st_mode
     if mode & (stat.S_IRWXG | stat.S_IRWXO):
-        _log.warning("[security] %s can be read by other users (mode %o); chmod 600 it",
+        _log.warning("%s can be read by other users (mode %o); chmod 600 it",
                      path, stat.S_IMODE(mode))
 
 
@@ -191,7 +191,7 @@ class SecurityConfig:
             sock.curve_publickey = public
             sock.curve_server = True
         elif mode == "insecure":
-            _log.warning("[security] WARNING: %s is bound WITHOUT encryption or "
+            _log.warning("%s is bound WITHOUT encryption or "
                          "authentication (--insecure): anyone who can reach it can push data "
                          "and fetch weights. Use --keys for anything but a private network.",
                          bind_addr)
@@ -264,7 +264,7 @@ class AllowlistAuthenticator(ThreadAuthenticator):
             last, count = self._last_logged.get(key, (-1e9, 0))
             if now - last >= 60.0:
                 more = f" ({count} more denials since the last report)" if count else ""
-                _log.warning("[security] ZAP denied a CURVE client from %s: key %s is not in "
+                _log.warning("ZAP denied a CURVE client from %s: key %s is not in "
                              "the allowlist (%s)%s", self._address, key.decode(),
                              reason.decode(), more)
                 self._last_logged[key] = (now, 0)
@@ -304,7 +304,7 @@ def start_authenticator(context: zmq.Context, allowlist_dir: Path) -> str:
             domain = "*" if not entry.domains else f"lucidzero-{len(entry.domains)}"
             entry.auth.configure_curve(domain=domain, location=str(allowlist_dir))
             entry.domains[allowlist_dir] = domain
-            _log.info("[security] CURVE allowlist %s: %d client keys", allowlist_dir, len(keys))
+            _log.info("CURVE allowlist %s: %d client keys", allowlist_dir, len(keys))
         return domain
 
 

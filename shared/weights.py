@@ -38,6 +38,7 @@ import numpy as np
 import zmq
 
 from shared import sockets, wire
+from shared.logs import say
 from shared.security import NO_SECURITY, HandshakeWatch, SecurityConfig
 from shared.wire import Kind, WireError
 
@@ -498,7 +499,7 @@ class WeightsClient:
 
     def __init__(self, learner_addr: str | None, config_hash: str, run_id: str,
                  manifest: WeightsManifest, shm_name: str | None = None, poll_s: float = 3.0,
-                 log: Callable[[str], None] = print,
+                 log: Callable[[str], None] = say,
                  security: SecurityConfig | None = None) -> None:
         self.config_hash, self.run_id, self.manifest = config_hash, run_id, manifest
         self.shm_name, self.poll_s, self.log = shm_name, poll_s, log
@@ -571,7 +572,7 @@ class WeightsClient:
             denied = self._handshake.poll()
             if denied:
                 self.fatal = denied
-                self.log(f"[weights] {denied}")
+                self.log(f"weights: {denied}")
         while True:
             try:
                 frames = self._dealer.recv_multipart(zmq.NOBLOCK, copy=False)
@@ -581,10 +582,10 @@ class WeightsClient:
                 msg = wire.decode(frames, expect={Kind.HELLO_OK, Kind.WEIGHTS,
                                                   Kind.WEIGHTS_ANNOUNCE, Kind.ERROR})
             except WireError as err:
-                self.log(f"[weights] refused a message from the learner: {err}")
+                self.log(f"weights: refused a message from the learner: {err}")
                 continue
             if msg.kind is Kind.ERROR:
-                self.log(f"[weights] learner refused us: {msg.meta['code']}: {msg.meta['text']}")
+                self.log(f"weights: learner refused us: {msg.meta['code']}: {msg.meta['text']}")
                 if msg.meta["code"] == "config_mismatch":
                     self.fatal = msg.meta["text"]
                 continue
@@ -623,7 +624,7 @@ class WeightsClient:
         if not self._hello_ok and now - self._hello_sent > self.poll_s:
             if now - self._waiting_logged > 60.0 and self._handshake is not None:
                 if self._waiting_logged:  # not on the first resend: the learner may be starting
-                    self.log(f"[weights] no answer from the learner at {self._addr} yet"
+                    self.log(f"weights: no answer from the learner at {self._addr} yet"
                              f"{self._handshake.timeout_hint()}")
                 self._waiting_logged = now
             self._send_hello()

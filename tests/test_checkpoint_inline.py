@@ -111,7 +111,7 @@ def test_checkpoint_round_trip_restores_weights_optimizer_and_counters(tmp_path,
     _assert_same_state(src, dst)
 
 
-def test_torn_newest_checkpoint_is_skipped_for_the_previous(tmp_path, state_setup, capsys):
+def test_torn_newest_checkpoint_is_skipped_for_the_previous(tmp_path, state_setup, caplog):
     cfg, spec = state_setup
     learner = _trained_learner(cfg, spec, updates=1)
     save_checkpoint(tmp_path, 10, learner_payload(learner))
@@ -124,7 +124,8 @@ def test_torn_newest_checkpoint_is_skipped_for_the_previous(tmp_path, state_setu
     assert found is not None
     path, payload = found
     assert path.name == "ckpt-000000010.pt" and payload["step"] == 1
-    assert "skipping unreadable" in capsys.readouterr().err
+    assert any("skipping unreadable" in r.getMessage() and r.levelname == "WARNING"
+               for r in caplog.records)
     # garbage only: nothing readable
     for p in list_checkpoints(tmp_path):
         p.write_bytes(b"not a checkpoint")

@@ -352,7 +352,7 @@ def test_shm_reader_reattaches_to_a_restarted_learners_slot():
 
 
 def test_learner_restart_over_a_torn_newest_checkpoint_resumes_from_the_previous(tmp_path,
-                                                                                capsys):
+                                                                                caplog):
     """A kill inside save_checkpoint leaves a .tmp (never a ckpt name, thanks to the rename);
     a torn newest file (a disk that lost its tail) is skipped for the one before. The restarted
     learner takes that one's step, optimizer state and weights, and numbers its next weights
@@ -404,7 +404,7 @@ def test_learner_restart_over_a_torn_newest_checkpoint_resumes_from_the_previous
         srv.stop()
         thread.join(10)
         srv.close()
-    assert "skipping unreadable" in capsys.readouterr().err
+    assert any("skipping unreadable" in r.getMessage() for r in caplog.records)
     assert any("resumed from" in ln and "ckpt-000000100.pt: step 100, weights version 11" in ln
                for ln in lines), lines
     assert any("versions up to 24" in ln for ln in lines), lines

@@ -523,7 +523,7 @@ def test_reanalyse_role_renews_stored_targets_with_the_learners_weights(tmp_path
         assert codes == dict.fromkeys(codes, 0), codes
         rows = last_row(run_dir / "reanalyse" / "reanalyse-0" / "metrics.csv")
         assert num(rows, "reanalyse/rows") >= 50 and num(rows, "reanalyse/weights_version") >= 1
-        assert "[reanalyse] stopped:" in procs.log("reanalyse")
+        assert "[reanalyse 0] stopped:" in procs.log("reanalyse")
     finally:
         procs.kill_all()
 

@@ -25,6 +25,7 @@ os.environ.setdefault("LP_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import json  # noqa: E402
 import statistics  # noqa: E402
 import time  # noqa: E402
 from dataclasses import replace  # noqa: E402
@@ -126,5 +127,4 @@ def bench_learner(preset: str = "hopper", sets: list[str] | None = None, rounds:
 
 
 if __name__ == "__main__":
-    import json
     print(json.dumps(bench_learner()))

@@ -29,21 +29,38 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("LP_NUM_THREADS", "1")
 
-from bench.procs import Procs, free_port, free_port_pair
+import numpy as np  # noqa: E402
+import zmq  # noqa: E402
+
+from bench.procs import Procs, free_port, free_port_pair  # noqa: E402
+from replay.buffer import make_replay  # noqa: E402
+from replay.client import ReplayClient  # noqa: E402
+from shared import wire  # noqa: E402
+from shared.config import load_config  # noqa: E402
+from shared.envs import make_spec  # noqa: E402
+from shared.metrics import read_metrics  # noqa: E402
+from shared.types import Segment  # noqa: E402
+from shared.weights import (  # noqa: E402
+    ShmWeightsWriter,
+    WeightsClient,
+    WeightsManifest,
+    WeightsServer,
+)
+
+# torch (shared.models, actor/, learner/) is imported inside the benches that build a model: the
+# spawned children (_raw_router, _weights_follower) import this module, and the follower has 3 s
+# to import and connect before the first version is published.
 
 
 def _config(preset: str, sets: list[str] | None):
-    from shared.config import load_config
-
     return load_config(preset, None, sets or [])
 
 
 def _sample_segments(cfg, spec, n: int) -> list:
     """n segments of the preset's full segment length, random content, valid."""
-    from shared.types import Segment
-
     rng = np.random.default_rng(0)
     R, A = cfg.actor.segment_length, spec.num_actions
     if spec.frame_dtype == np.uint8:
@@ -63,10 +80,6 @@ def _sample_segments(cfg, spec, n: int) -> list:
 
 
 def _raw_router(port: int, ready) -> None:
-    import zmq
-
-    from shared import wire
-
     sock = zmq.Context.instance().socket(zmq.ROUTER)
     sock.setsockopt(zmq.RCVHWM, 256)
     sock.bind(f"tcp://127.0.0.1:{port}")
@@ -100,11 +113,6 @@ def _ratio_off(cfg):
 def bench_ingest(cfg, spec, n_segments: int = 2000, window: int = 16) -> dict[str, float]:
     # 2000 smoke segments are 121 MB, ~0.2 s through raw ZeroMQ; 300 (18 MB) took 35 ms
     # there, too short to time: the ratio swung from 0.37 to 0.62 between runs.
-    import zmq
-
-    from replay.client import ReplayClient
-    from shared import wire
-
     cfg = _ratio_off(cfg)  # before any frame carries its hash
     segs = _sample_segments(cfg, spec, n_segments)
     frames = [wire.segment_to_frames(s, cfg.config_hash()) for s in segs]
@@ -166,8 +174,6 @@ def bench_ingest(cfg, spec, n_segments: int = 2000, window: int = 16) -> dict[st
 
 def _weights_follower(addr: str, shm: str, config_hash: str, state_shapes, versions: int,
                       out_q) -> None:
-    from shared.weights import WeightsClient, WeightsManifest
-
     man = WeightsManifest.from_state_dict({k: np.zeros(s, np.float32) for k, s in state_shapes})
     tcp = WeightsClient(addr, config_hash, "bench-tcp", man, poll_s=3.0, log=lambda s: None)
     shm_c = WeightsClient(None, config_hash, "bench-shm", man, shm_name=shm, log=lambda s: None)
@@ -186,8 +192,7 @@ def _weights_follower(addr: str, shm: str, config_hash: str, state_shapes, versi
 
 def bench_weights_latency(cfg, spec, versions: int = 15, interval_s: float = 0.3
                           ) -> dict[str, float]:
-    from shared.models import build_model
-    from shared.weights import ShmWeightsWriter, WeightsManifest, WeightsServer
+    from shared.models import build_model  # torch: see the imports at the top
 
     model = build_model(spec, cfg.model, cfg.train.value_scale)
     sd = model.state_dict()
@@ -232,11 +237,11 @@ def bench_weights_latency(cfg, spec, versions: int = 15, interval_s: float = 0.3
 
 
 def bench_learner_synthetic(cfg, spec, updates: int = 40) -> dict[str, float]:
+    # torch: see the imports at the top
     import torch
 
     from actor.self_play import SelfPlay
     from learner.trainer import Learner
-    from replay.buffer import make_replay
 
     torch.set_num_threads(1)
     rb = make_replay(cfg, spec)
@@ -259,8 +264,6 @@ def bench_learner_synthetic(cfg, spec, updates: int = 40) -> dict[str, float]:
 
 
 def _rows(path: Path) -> list[dict[str, str]]:
-    from shared.metrics import read_metrics
-
     return read_metrics(path) if path.exists() else []
 
 
@@ -307,8 +310,7 @@ def bench_running_system(cfg, seconds: float = 45.0, actors: int = 2) -> dict[st
 
 def bench_actors(cfg, spec, actors: int, seconds: float = 30.0) -> float:
     """Env steps/s of `actors` processes together with weights v1 and no training."""
-    from shared.models import build_model
-    from shared.weights import ShmWeightsWriter, WeightsManifest
+    from shared.models import build_model  # torch: see the imports at the top
 
     tmp = Path(tempfile.mkdtemp(prefix="lz-bench-actors-"))
     procs = Procs(tmp)
@@ -343,10 +345,6 @@ def bench_actors(cfg, spec, actors: int, seconds: float = 30.0) -> float:
 
 def bench_pipeline(preset: str = "smoke", sets: list[str] | None = None) -> dict[str, Any]:
     """All the pipeline figures for one preset (see the module docstring)."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("LP_NUM_THREADS", "1")
-    from shared.envs import make_spec
-
     cfg = _config(preset, sets)
     spec = make_spec(cfg.env)
     t0 = time.monotonic()

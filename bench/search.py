@@ -15,6 +15,7 @@ os.environ.setdefault("LP_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import json  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -98,5 +99,4 @@ def bench_search(env_id: str = "HalfCheetah-v5", num_envs: int = 8, simulations:
 
 
 if __name__ == "__main__":
-    import json
     print(json.dumps(bench_search()))

@@ -25,15 +25,14 @@ from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from explain.common import load_run  # noqa: E402
+from explain.play import write_eval_video  # noqa: E402
+from shared.metrics import TensorBoardWriter  # noqa: E402
 
 
 def bench_video(run_dir: str, steps: int = 200, repeats: int = 2) -> dict[str, Any]:
-    import torch
-
-    from explain.common import load_run
-    from explain.play import write_eval_video
-    from shared.metrics import TensorBoardWriter
-
     torch.set_num_threads(1)
     loaded = load_run(run_dir)
     cfg = replace(loaded.cfg, eval=replace(loaded.cfg.eval, video_steps=int(steps)))

@@ -1,5 +1,6 @@
 """What every explain picture needs: the checkpoint's model, recorded episodes, error numbers,
-simulator renders of (imagined) states, figure saving, and the TensorBoard helper.
+simulator renders of (imagined) states, figure saving (explain/pictures.py turns figures into
+the learner's TensorBoard images).
 
 Pictures are drawn with matplotlib's object API (`matplotlib.figure.Figure` on the Agg canvas, no
 pyplot): no global figure state, so the learner can make them from any thread.
@@ -10,7 +11,8 @@ from __future__ import annotations
 import json
 import os
 import sys
-from dataclasses import dataclass, field, replace
+import textwrap
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -25,6 +27,9 @@ import torch  # noqa: E402
 from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
+from actor.mcts import BatchedMCTS, select_action  # noqa: E402
+from actor.self_play import search_grid  # noqa: E402
+from learner.checkpoint import load_checkpoint, load_latest  # noqa: E402
 from shared.config import RunConfig, config_from_dict  # noqa: E402
 from shared.envs import EnvSpec, FrameStacker, LucidEnv, make_spec  # noqa: E402
 from shared.metrics import Progress  # noqa: E402
@@ -64,8 +69,6 @@ class Loaded:
 
 def load_run(run_dir: str | Path, checkpoint: str | Path | None = None) -> Loaded:
     """Load the latest checkpoint of run_dir (or the given file) with weights_only=True."""
-    from learner.checkpoint import load_checkpoint, load_latest
-
     run_dir = Path(run_dir)
     if checkpoint is not None:
         path = Path(checkpoint)
@@ -143,12 +146,8 @@ def search_action(loaded: Loaded, stack: np.ndarray, simulations: int | None = N
                   rng: np.random.Generator | None = None):
     """Greedy search at one observation (no root noise; the most visited action, as the
     evaluation episodes play). Returns (action, SearchResult)."""
-    from actor.mcts import BatchedMCTS, select_action
-
     cfg = loaded.cfg
     scfg = cfg.search if simulations is None else replace(cfg.search, simulations=int(simulations))
-    from actor.self_play import search_grid
-
     mcts = BatchedMCTS(scfg, loaded.spec.num_actions, cfg.train.discount,
                        grid=search_grid(loaded.spec))
     state, logits, value = loaded.model.initial_inference(torch.as_tensor(stack[None]))
@@ -353,8 +352,6 @@ def save_figure(fig: Figure, base: Path, svg: bool = True) -> list[Path]:
 
 def wrap(text: str, width_in: float, fontsize: float = 7.0) -> str:
     """Break a caption into lines that fit a figure `width_in` inches wide."""
-    import textwrap
-
     chars = max(40, int(width_in * 72 / (fontsize * 0.52)))
     return "\n".join(textwrap.fill(par, chars) for par in text.split("\n"))
 
@@ -386,76 +383,3 @@ def _json_default(o: Any) -> Any:
 def note(msg: str) -> None:
     print(f"[explain] {msg}", file=sys.stderr, flush=True)
 
-
-# ----------------------------------------------------------------------------------------------
-# TensorBoard
-# ----------------------------------------------------------------------------------------------
-
-
-@dataclass
-class _Sequence:
-    stacks: np.ndarray  # [T+1, ...] network inputs
-    actions: np.ndarray  # int64 [T]
-    valid: np.ndarray = field(default_factory=lambda: np.ones(0, bool))  # [T+1] obs exists
-
-
-def _sequences(spec: EnvSpec, data: Any) -> list[_Sequence]:
-    """Batch (stacked obs [B, K+1, ...]) or Segment (unstacked frames [R, ...]) -> sequences."""
-    obs = np.asarray(data.obs)
-    if hasattr(data, "obs_mask"):  # shared.types.Batch
-        out = []
-        for b in range(obs.shape[0]):
-            valid = np.asarray(data.obs_mask[b]) > 0
-            out.append(_Sequence(obs[b], np.asarray(data.actions[b], np.int64), valid))
-        return out
-    # shared.types.Segment: stack frames as FrameStacker does (row 0 repeated before the start)
-    actions = np.asarray(data.actions, np.int64)
-    n = int(np.count_nonzero(actions >= 0))
-    stacker = FrameStacker(spec.frame_stack)
-    stacks = [stacker.reset(obs[0])] + [stacker.push(f) for f in obs[1:n + 1]]
-    return [_Sequence(np.stack(stacks), actions[:n], np.ones(len(stacks), bool))]
-
-
-def tensorboard_images(model: LucidModel, spec: EnvSpec, cfg: RunConfig, batch_or_segment: Any,
-                       samples: int = 6, horizon: int = 8, dyn_samples: int = 2, seed: int = 0
-                       ) -> dict[str, np.ndarray]:
-    """The latent-view and imagined-trajectory pictures as uint8 HWC arrays, for the learner:
-
-        for tag, img in tensorboard_images(model, spec, cfg, batch).items():
-            writer.add_image(tag, img, step, dataformats="HWC")
-
-    batch_or_segment: a `shared.types.Batch` (obs [B, K+1, ...]) or a `Segment`. The latent view
-    uses the first observation of up to `samples` sequences; the imagined trajectory rolls the
-    first sequence's actions (at most `horizon` of them). Empty dict for the muzero baseline
-    (no decoder). The model is used in eval mode and left in the mode it was in.
-    """
-    from explain.imagine import imagine_figure, imagine_rollout
-    from explain.latent import latent_figure, reconstruct
-
-    if model.kind != "lucid":
-        return {}
-    seqs = _sequences(spec, batch_or_segment)
-    if not seqs:
-        return {}
-    was_training = model.training
-    model.eval()
-    try:
-        stacks = np.stack([s.stacks[0] for s in seqs[:samples]])
-        real, recon = reconstruct(model, stacks)
-        fig = latent_figure(real, recon, [f"sample {i}" for i in range(len(real))],
-                            title="VAE: real observation vs reconstruction (encoder mean)",
-                            peak=None if real.dtype == np.uint8 else state_peak(real))
-        out = {"explain/latent": figure_to_array(fig)}
-        seq = seqs[0]
-        valid = np.nonzero(~seq.valid)[0]
-        h = min(horizon, seq.actions.shape[0], (valid[0] - 1) if valid.size else horizon)
-        if h >= 1:
-            roll = imagine_rollout(model, seq.stacks[0], seq.actions[:h], dyn_samples,
-                                   np.random.default_rng(seed))
-            real_seq = newest_frames(seq.stacks[: h + 1])
-            fig = imagine_figure(real_seq, roll, [action_text(spec, a) for a in seq.actions[:h]],
-                                 title="Dynamics: imagined (top) vs real (bottom)")
-            out["explain/imagine"] = figure_to_array(fig)
-        return out
-    finally:
-        model.train(was_training)

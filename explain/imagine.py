@@ -38,6 +38,7 @@ from explain.common import (
     wrap,
     write_json,
 )
+from explain.latent import component_names
 from shared.models import LucidModel
 
 
@@ -220,7 +221,6 @@ def run_imagine(loaded: Loaded, horizon: int = 10, dyn_samples: int = 3, steps: 
                 f"run under the actions really taken (column titles: actuator values). Spread = "
                 f"mean {'pixel' if pixels else 'component'} std across the {dyn_samples} samples.")
     if not pixels:
-        from explain.latent import component_names
         renderer = StateRenderer(loaded, render_size)
         names = component_names(renderer, real.shape[1])
         if renderer.mappable:

@@ -34,6 +34,7 @@ import cv2
 import numpy as np
 import torch
 
+from actor.self_play import SelfPlay
 from explain.common import Loaded, StateRenderer, explain_dir, write_json
 from explain.video import Mp4Writer
 from shared.config import RunConfig
@@ -122,8 +123,6 @@ def record_play(p: Player, episodes: int = 1, seed: int = 0, max_steps: int = 0,
                 label: str = "play: playing") -> list[PlayedEpisode]:
     """Play `episodes` greedy episodes (the evaluation's SelfPlay, mode `eval`), at most
     `max_steps` decisions in all (0: no limit; the last episode is then cut)."""
-    from actor.self_play import SelfPlay
-
     model, spec = p.model, p.spec
     sp = SelfPlay(p.cfg, spec, model, num_envs=1, seed=seed, mode="eval")
     rec = _RecordingEnv(sp.envs[0])

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
 
+import av
 import numpy as np
 
 # Tried in order: the first that this FFmpeg build has is used (`mpeg4` is the last resort: a
@@ -22,8 +23,6 @@ FALLBACK_ENCODER = "mpeg4"
 
 def pick_encoder() -> str:
     """The name of the first H.264 encoder this PyAV build has, else `mpeg4`."""
-    import av
-
     available = av.codecs_available
     for name in (*H264_ENCODERS, FALLBACK_ENCODER):
         if name in available:
@@ -46,8 +45,6 @@ class Mp4Writer:
 
     def __init__(self, path: str | Path, width: int, height: int, fps: float = 30.0,
                  crf: int = 23, threads: int = 1) -> None:
-        import av
-
         if width % 2 or height % 2:
             raise ValueError(f"frame size {width}x{height}: H.264 4:2:0 needs even sides")
         self.path = Path(path)
@@ -66,8 +63,6 @@ class Mp4Writer:
 
     def write(self, frame: np.ndarray) -> None:
         """One RGB uint8 [height, width, 3] frame."""
-        import av
-
         if frame.shape != (self.height, self.width, 3) or frame.dtype != np.uint8:
             raise ValueError(f"frame {frame.shape} {frame.dtype}: expected uint8 "
                              f"[{self.height}, {self.width}, 3]")
@@ -105,8 +100,6 @@ class VideoInfo:
 
 def read_video(path: str | Path, keep: tuple[int, ...] = ()) -> tuple[VideoInfo, dict[int, np.ndarray]]:
     """Decode every frame of path; (info, {index: RGB uint8 frame} for the indices in keep)."""
-    import av
-
     kept: dict[int, np.ndarray] = {}
     with av.open(str(path)) as c:
         stream = c.streams.video[0]

@@ -18,8 +18,11 @@ import sys
 import time
 from pathlib import Path
 
+from launch.inline import inline_loop
 from shared import logs
-from shared.config import PRESETS, ConfigError
+from shared.codebook import build_codebook_file
+from shared.config import PRESETS, ConfigError, load_config
+from shared.envs import EnvError, make_spec
 
 
 def _thread_caps(threads: int) -> None:
@@ -38,7 +41,6 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
 
 
 def _load(args):
-    from shared.config import load_config
     return load_config(args.preset, args.config, args.sets)
 
 
@@ -49,7 +51,6 @@ def _default_run_dir(cfg) -> Path:
 
 def cmd_train(args) -> int:
     cfg = _load(args)
-    from shared.envs import make_spec
     make_spec(cfg.env)  # refuse unknown ids / impossible grids before anything starts
     if not args.inline:
         print("lucidzero train: only --inline is available here; the distributed roles are "
@@ -60,7 +61,6 @@ def cmd_train(args) -> int:
               "distributed run (launch/local.sh); the inline replay samples uniformly",
               file=sys.stderr)
         return 2
-    from launch.inline import inline_loop
     run_dir = Path(args.run_dir) if args.run_dir else _default_run_dir(cfg)
     logs.setup("inline")
     logs.say(f"run directory: {run_dir} (config.json, metrics.csv, eval.csv, checkpoints/)")
@@ -93,7 +93,6 @@ def cmd_bench(args) -> int:
 
 
 def cmd_codebook(args) -> int:
-    from shared.codebook import build_codebook_file
     out = build_codebook_file(args.trajectories, args.k, args.out, seed=args.seed)
     print(json.dumps(out))
     return 0
@@ -165,7 +164,7 @@ ROLE_COMMANDS = [
 
 
 def _learner_hooks() -> dict:
-    from explain.common import tensorboard_images  # matplotlib: only for the roles that draw
+    from explain.pictures import tensorboard_images  # matplotlib: only for the roles that draw
     return {"pictures": tensorboard_images}
 
 
@@ -186,10 +185,6 @@ def _missing(name: str, err: Exception) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     _thread_caps(1)
-    try:
-        from shared.envs import EnvError
-    except ImportError:  # pragma: no cover
-        EnvError = ValueError  # noqa: N806
     try:
         return int(args.func(args) or 0)
     except (ConfigError, EnvError) as e:

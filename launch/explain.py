@@ -19,9 +19,13 @@ baseline, which has no decoder), with the reason on stderr.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import warnings
 from pathlib import Path
+
+# explain/ and torch are imported inside the functions: launch.cli's parser imports this module
+# for every `lucidzero` command, and explain/ loads matplotlib, torch and MuJoCo.
 
 WHAT = ("latent", "imagine", "tree", "curves", "report")
 
@@ -58,6 +62,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _makers(args, loaded) -> dict:
+    # explain/: only when a picture is made (see the top)
     from explain.curves import run_curves
     from explain.imagine import run_imagine
     from explain.latent import run_latent
@@ -78,8 +83,7 @@ def _makers(args, loaded) -> dict:
 def report_video(loaded, max_steps: int, seed: int) -> list:
     """The report's episode video: <run_dir>/explain/play.mp4 as `lucidzero play` left it when
     it was made with this checkpoint, else one greedy episode of at most `max_steps` steps."""
-    import json
-
+    # explain/: only when a picture is made (see the top)
     from explain.common import explain_dir
     from explain.play import run_play
 
@@ -97,6 +101,7 @@ def report_video(loaded, max_steps: int, seed: int) -> list:
 def run(args) -> int:
     # shared.models converts the read-only action table with torch.as_tensor: harmless here
     warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
+    # torch and explain/: only when `lucidzero explain` runs (see the top)
     import torch
 
     from explain.common import ExplainError, load_run
@@ -112,7 +117,7 @@ def run(args) -> int:
         if what == "curves":
             paths = _makers(args, None)["curves"]()
         elif what == "report":
-            from explain.report import run_report
+            from explain.report import run_report  # explain/: see the top
             notes: dict[str, str] = {}
             try:
                 loaded = load_run(run_dir, args.checkpoint)

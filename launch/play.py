@@ -35,9 +35,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     # shared.models converts the read-only action table with torch.as_tensor: harmless here
     warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
+    # torch and explain/ (matplotlib, MuJoCo, PyAV) only when `lucidzero play` runs: launch.cli's
+    # parser imports this module for every `lucidzero` command
     import torch
 
     from explain.common import ExplainError, load_run
+    from explain.play import run_play
 
     torch.set_num_threads(1)  # several processes share the cores (launch.cli caps the others)
     bad = [f"--{name} {v}: must be at least {lo}" for name, v, lo in
@@ -55,8 +58,6 @@ def run(args: argparse.Namespace) -> int:
     except ExplainError as e:
         print(f"lucidzero play: {e}", file=sys.stderr)
         return 2
-    from explain.play import run_play
-
     video, js, summary = run_play(loaded, args.episodes, args.seed, args.video, args.max_steps,
                                   args.fps)
     for i, ep in enumerate(summary["episodes"]):

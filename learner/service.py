@@ -43,7 +43,7 @@ from shared.security import NO_SECURITY, SecurityConfig, add_security_arguments
 from shared.types import Batch
 from shared.weights import ShmWeightsWriter, WeightsManifest, WeightsServer, announce_address
 
-# (model, env spec, config, batch) -> named HWC images: explain.common.tensorboard_images
+# (model, env spec, config, batch) -> named HWC images: explain.pictures.tensorboard_images
 RunPictures = Callable[[Any, Any, RunConfig, Batch], dict[str, Any]]
 
 

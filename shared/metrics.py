@@ -7,12 +7,15 @@ Keys are namespaced (`learner/loss/value`, `actor/episode_return`, `eval/return_
 from __future__ import annotations
 
 import csv
+import io
 import math
 import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
+
+from PIL import Image
 
 from shared.logs import say
 
@@ -133,6 +136,8 @@ class TensorBoardWriter:
 
     def __init__(self, log_dir: str | Path, step_key: str = "learner/step",
                  flush_secs: int = 10) -> None:
+        # torch and TensorBoard (slow to import) only where TensorBoard is written: the CSV side
+        # of this module is used without torch too (bench.procs.read_metrics, Progress)
         from torch.utils.tensorboard import SummaryWriter
 
         self.step_key = step_key
@@ -163,7 +168,7 @@ class TensorBoardWriter:
         image summary, shown in the Images tab. That is what SummaryWriter.add_video writes,
         but it encodes with moviepy, which this project does not install; Pillow (matplotlib's
         image library) encodes the same GIF here. Returns the GIF's size in bytes."""
-        from tensorboard.compat.proto.summary_pb2 import Summary
+        from tensorboard.compat.proto.summary_pb2 import Summary  # TensorBoard: as in __init__
 
         data = gif_bytes(frames, fps)
         _, h, w, c = frames.shape
@@ -181,10 +186,6 @@ class TensorBoardWriter:
 
 def gif_bytes(frames: Any, fps: float) -> bytes:
     """A looping animated GIF of RGB uint8 frames [T, H, W, 3] (Pillow)."""
-    import io
-
-    from PIL import Image
-
     images = [Image.fromarray(f) for f in frames]
     buf = io.BytesIO()
     images[0].save(buf, format="GIF", save_all=True, append_images=images[1:],

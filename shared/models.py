@@ -25,6 +25,7 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -649,8 +650,6 @@ class _StepParams(NamedTuple):
 
 def grid_bins(table) -> tuple[torch.Tensor | None, int]:
     """(bin index [A, act_dim], bins) if the action table is a full grid, else (None, 0)."""
-    import numpy as np
-
     table = np.asarray(table)
     cols = [np.unique(table[:, i], return_inverse=True) for i in range(table.shape[1])]
     bins = {len(u) for u, _ in cols}

@@ -39,6 +39,7 @@ import zmq
 import zmq.auth
 from zmq.auth.thread import ThreadAuthenticator
 from zmq.utils import z85
+from zmq.utils.monitor import recv_monitor_message
 
 from shared.config import ConfigError
 
@@ -367,8 +368,6 @@ class HandshakeWatch:
         self._early_drops = 0  # connections closed before any handshake completed
 
     def poll(self) -> str | None:
-        from zmq.utils.monitor import recv_monitor_message
-
         fatal = None
         while self._mon.poll(0):
             ev = recv_monitor_message(self._mon)

@@ -138,6 +138,8 @@ def state_dict_to_numpy(state: Mapping[str, Any]) -> dict[str, np.ndarray]:
 
 def load_snapshot(model: Any, snap: WeightsSnapshot) -> None:
     """Load a snapshot into a torch model (strict: every key, every shape)."""
+    # torch only here: the weights wire itself is torch-free (state dicts are read by duck
+    # typing), and processes without torch import it (bench pipeline's spawned weights follower)
     import torch
 
     model.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in snap.tensors.items()})

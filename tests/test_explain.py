@@ -256,7 +256,8 @@ def test_no_checkpoint_exits_2(tmp_path, capsys):
 
 
 def test_tensorboard_images(smoke_run):
-    from explain.common import load_run, play_episodes, tensorboard_images
+    from explain.common import load_run, play_episodes
+    from explain.pictures import tensorboard_images
     from shared.types import Batch, Segment
 
     loaded = load_run(smoke_run)

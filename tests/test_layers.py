@@ -123,3 +123,114 @@ def test_atomic_writes_and_socket_options_live_in_one_place():
         # bench/pipeline.py's raw ZeroMQ sockets are the bare baseline it measures against
         if rel not in ("shared/sockets.py", "bench/pipeline.py"):
             assert not opts.search(text), f"{rel}: socket options of its own (use shared.sockets)"
+
+
+# ----------------------------------------------------------------------------------------------
+# Imports inside functions: at the top of the module unless something forces otherwise
+# ----------------------------------------------------------------------------------------------
+
+_CLI = "launch/cli.py"
+_LAZY_SUBCOMMAND = "each bench is loaded only by `lucidzero bench` asking for it"
+_EXPLAIN_CMD = ("launch.cli's parser imports this module for every command; explain/ loads "
+                "matplotlib and PyAV, which only the explain and play commands need")
+_PIPELINE_TORCH = ("spawned children (_raw_router, _weights_follower) import bench.pipeline: "
+                   "torch stays out of them")
+
+# (file, module imported inside a function) -> why it is not at the top of the module
+LAZY_IMPORTS: dict[tuple[str, str], str] = {
+    ("shared/metrics.py", "torch.utils.tensorboard"):
+        "slow; only where TensorBoard is written, the CSV side is used without torch",
+    ("shared/metrics.py", "tensorboard.compat.proto.summary_pb2"):
+        "TensorBoard only where it is written, as SummaryWriter",
+    ("shared/process.py", "torch"): "after OMP_NUM_THREADS is set, which torch reads on import",
+    ("shared/weights.py", "torch"):
+        "the weights wire is torch-free; bench pipeline's weights follower never loads torch",
+    ("bench/pipeline.py", "shared.models"): _PIPELINE_TORCH,
+    ("bench/pipeline.py", "torch"): _PIPELINE_TORCH,
+    ("bench/pipeline.py", "actor.self_play"): _PIPELINE_TORCH,
+    ("bench/pipeline.py", "learner.trainer"): _PIPELINE_TORCH,
+    (_CLI, "bench.render"): _LAZY_SUBCOMMAND,
+    (_CLI, "bench.learner"): _LAZY_SUBCOMMAND,
+    (_CLI, "bench.replay_restart"): _LAZY_SUBCOMMAND,
+    (_CLI, "bench.pipeline"): _LAZY_SUBCOMMAND,
+    (_CLI, "bench.search"): _LAZY_SUBCOMMAND,
+    (_CLI, "explain.pictures"): "matplotlib only for the learner, the role that draws",
+    (_CLI, "explain.play"): "matplotlib and PyAV only for the evaluator, the role that films",
+    ("launch/inline.py", "explain.play"): "explain/ (matplotlib) only for runs that film",
+    ("launch/explain.py", "torch"): _EXPLAIN_CMD,
+    ("launch/explain.py", "explain.common"): _EXPLAIN_CMD,
+    ("launch/explain.py", "explain.curves"): _EXPLAIN_CMD,
+    ("launch/explain.py", "explain.imagine"): _EXPLAIN_CMD,
+    ("launch/explain.py", "explain.latent"): _EXPLAIN_CMD,
+    ("launch/explain.py", "explain.tree"): _EXPLAIN_CMD,
+    ("launch/explain.py", "explain.play"): _EXPLAIN_CMD,
+    ("launch/explain.py", "explain.report"): _EXPLAIN_CMD,
+    ("launch/play.py", "torch"): _EXPLAIN_CMD,
+    ("launch/play.py", "explain.common"): _EXPLAIN_CMD,
+    ("launch/play.py", "explain.play"): _EXPLAIN_CMD,
+}
+
+
+def _is_type_checking(test: ast.expr) -> bool:
+    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or \
+        (isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
+
+
+def _imports_in_functions(path: Path) -> list[tuple[int, str]]:
+    """(line, module) of every import inside a function body of `path` (any module, ours or
+    not; `if TYPE_CHECKING:` blocks left out). `import a.b` gives a.b, `from a.b import c` a.b."""
+    out: list[tuple[int, str]] = []
+
+    def visit(node: ast.AST, in_function: bool) -> None:
+        for child in ast.iter_child_nodes(node):
+            if isinstance(child, ast.If) and _is_type_checking(child.test):
+                children: list[ast.AST] = list(child.orelse)  # the `else:` runs
+            else:
+                children = [child]
+            for c in children:
+                if isinstance(c, ast.Import) and in_function:
+                    out.extend((c.lineno, a.name) for a in c.names)
+                elif isinstance(c, ast.ImportFrom) and in_function:
+                    out.append((c.lineno, "." * c.level + (c.module or "")))
+                else:
+                    visit(c, in_function or isinstance(
+                        c, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)))
+
+    visit(ast.parse(path.read_text(), str(path)), False)
+    return out
+
+
+def test_imports_inside_functions_are_the_listed_ones():
+    found: dict[tuple[str, str], int] = {}
+    for path in _modules():
+        for line, mod in _imports_in_functions(path):
+            found.setdefault((path.relative_to(ROOT).as_posix(), mod), line)
+    new = [f"{f}:{line}: import of {m} inside a function (move it to the top of the module, "
+           f"or list it in LAZY_IMPORTS with the reason)"
+           for (f, m), line in sorted(found.items()) if (f, m) not in LAZY_IMPORTS]
+    gone = [f"{f}: {m} is no longer imported inside a function (drop it from LAZY_IMPORTS)"
+            for f, m in sorted(LAZY_IMPORTS) if (f, m) not in found]
+    assert not new + gone, "\n".join(new + gone)
+    assert all(reason.strip() for reason in LAZY_IMPORTS.values())
+
+
+def test_the_lazy_import_checker_sees_nested_imports_only(tmp_path):
+    src = tmp_path / "m.py"
+    src.write_text(
+        "import os\n"
+        "from typing import TYPE_CHECKING\n"
+        "if TYPE_CHECKING:\n"
+        "    import numpy\n"
+        "def f():\n"
+        "    import torch.nn\n"
+        "    if TYPE_CHECKING:\n"
+        "        from actor import mcts\n"
+        "    def g():\n"
+        "        from .sibling import x\n"
+        "class C:\n"
+        "    def m(self):\n"
+        "        from shared.config import load_config\n"
+        "if __name__ == '__main__':\n"
+        "    import json\n")
+    assert _imports_in_functions(src) == [(6, "torch.nn"), (10, ".sibling"),
+                                          (13, "shared.config")]

@@ -47,7 +47,7 @@ def test_inline_run_writes_scalars_to_tensorboard(tmp_path):
 
 def test_learner_service_writes_scalars_eval_returns_and_pictures(tmp_path):
     from actor.self_play import SelfPlay
-    from explain.common import tensorboard_images
+    from explain.pictures import tensorboard_images
     from learner.service import learner_loop
     from replay.client import ReplayClient
     from replay.server import ReplayServer

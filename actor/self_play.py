@@ -45,7 +45,7 @@ class _EpisodeRows:
 @dataclass
 class MoveStats:
     finished: list[tuple[int, float, int]]  # (env index, return, length) of episodes ended now
-    env_steps: int
+    env_steps: int  # simulator steps: decisions x env.action_repeat
     search: SearchResult | None
 
 
@@ -136,7 +136,7 @@ class SelfPlay:
             rows.rewards.append(float(reward))
             rows.frames.append(frame)
             self.episode_returns[i] += float(reward)
-            self.env_steps += 1
+            self.env_steps += self.cfg.env.action_repeat  # simulator steps
             if terminated or truncated:
                 segments.append(self._flush(i, ends=True, terminated=terminated))
                 finished.append((i, self.episode_returns[i], env.episode_steps))
@@ -147,7 +147,7 @@ class SelfPlay:
                     segments.append(self._flush(i, ends=False, terminated=False))
         self.timing["search"] += t1 - t0
         self.timing["env"] += time.perf_counter() - t1
-        return MoveStats(finished, self.num_envs, res), segments
+        return MoveStats(finished, self.num_envs * self.cfg.env.action_repeat, res), segments
 
     def _flush(self, i: int, ends: bool, terminated: bool) -> Segment:
         """Turn env i's pending rows into a Segment and start the next one."""

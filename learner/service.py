@@ -69,16 +69,19 @@ class EnvStepCounter:
     """Env steps of the whole run from the replay's insert counter, kept monotone across
     restarts: of the learner (`base` from its checkpoint; the replay's count at the first look
     is then taken as already counted) and of the replay (its counter dropping means it started
-    again from 0). Inserts between the last checkpoint and a learner crash are not recounted."""
+    again from 0). Inserts between the last checkpoint and a learner crash are not recounted.
+    A transition is one decision, `per_transition` (env.action_repeat) simulator steps: env
+    steps count simulator steps, as the actors' own counters do."""
 
-    def __init__(self, base: float = 0.0, resumed: bool = False) -> None:
+    def __init__(self, base: float = 0.0, resumed: bool = False, per_transition: int = 1) -> None:
         self.total = base
+        self.per_transition = per_transition
         self._last: float | None = None if resumed else 0.0
 
     def update(self, stats: dict[str, Any]) -> float:
         if "replay/transitions_inserted" not in stats:
             return self.total
-        ins = float(stats["replay/transitions_inserted"])
+        ins = float(stats["replay/transitions_inserted"]) * self.per_transition
         if self._last is None or ins < self._last:
             self._last = ins if self._last is None else 0.0
         self.total += ins - self._last
@@ -158,7 +161,7 @@ class ReplayBatchSource:
         self._make_client = make_client
         self.prefetch_depth = prefetch
         self.prefetcher: BatchPrefetcher | None = None
-        self.counter = EnvStepCounter()
+        self.counter = EnvStepCounter(per_transition=cfg.env.action_repeat)
         self._drawn_at = 0  # rows_written of the replay when the last batch was drawn
         self.priorities_sent = 0
         self.stats: dict[str, Any] = {}
@@ -185,7 +188,8 @@ class ReplayBatchSource:
         return self.stats
 
     def resume(self, env_steps: float, resumed: bool) -> None:
-        self.counter = EnvStepCounter(env_steps, resumed=resumed)
+        self.counter = EnvStepCounter(env_steps, resumed=resumed,
+                                      per_transition=self.cfg.env.action_repeat)
 
     def bootstrap(self, n: int, stop, log) -> bool:
         last_log = 0.0

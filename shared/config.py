@@ -55,9 +55,12 @@ class EnvConfig:
     codebook_size: int = 64
     """K of the codebook built when `codebook_path` is empty."""
     max_episode_steps: int = 1000
-    """Time limit of one episode (gymnasium's MuJoCo default is 1000)."""
+    """Time limit of one episode in simulator steps (gymnasium's MuJoCo default is 1000), at
+    any `action_repeat`: returns stay on the task's usual scale."""
     action_repeat: int = 1
-    """Simulator steps per agent decision (rewards summed)."""
+    """Simulator steps per agent decision (rewards summed; the observation is the last step's).
+    Env steps (`max_env_steps`, the curves' x axis) count simulator steps, decisions x repeat;
+    replay rows, `train.bootstrap_samples` and the replay ratio count decisions."""
 
 
 @dataclass(frozen=True)

@@ -442,6 +442,12 @@ class _FastRenderer:
 # ----------------------------------------------------------------------------------------------
 
 
+def decisions_per_episode(cfg: EnvConfig) -> int:
+    """Agent decisions in an episode that runs to its time limit: `max_episode_steps` counts
+    simulator steps, each decision takes `action_repeat` of them."""
+    return -(-cfg.max_episode_steps // cfg.action_repeat)
+
+
 class LucidEnv:
     """One gymnasium MuJoCo env with a discrete action set, action repeat, a time limit counted
     in agent steps and, in pixels mode, frames from the fast renderer.
@@ -505,8 +511,10 @@ class LucidEnv:
         """Apply discrete action `action_index` for `action_repeat` simulator steps.
 
         Returns (obs, reward, terminated, truncated): reward is summed over the repeats, which
-        stop early on termination; truncated is True once `max_episode_steps` agent steps were
-        taken (as gymnasium's TimeLimit, it can be True together with terminated).
+        stop early on termination; truncated is True once the episode's decisions cover
+        `max_episode_steps` simulator steps (ceil(max_episode_steps / action_repeat) decisions:
+        the same 1000-step episode, and the same return scale, at any repeat; as gymnasium's
+        TimeLimit, it can be True together with terminated).
         """
         if self._done:
             raise EnvError("step() called before reset() or after the episode ended; call reset()")
@@ -523,13 +531,14 @@ class LucidEnv:
             if terminated:
                 break
         self._t += 1
-        truncated = self._t >= self.cfg.max_episode_steps
+        truncated = self._t >= decisions_per_episode(self.cfg)
         self._done = bool(terminated or truncated)
         return self._observe(obs), total, bool(terminated), bool(truncated)
 
     @property
     def episode_steps(self) -> int:
-        """Agent steps taken in the current episode."""
+        """Agent decisions taken in the current episode (each `action_repeat` simulator
+        steps)."""
         return self._t
 
     # -- simulator state (used to render imagined states) -----------------------------------

@@ -6,16 +6,19 @@ Real MuJoCo throughout (small envs, few steps); behaviour only, no timings.
 from __future__ import annotations
 
 import itertools
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 import shared.envs as envs
-from shared.config import EnvConfig
+from actor.self_play import SelfPlay
+from shared.config import EnvConfig, preset
 from shared.envs import (
     EnvError,
     FrameStacker,
     LucidEnv,
+    decisions_per_episode,
     grid_index,
     make_spec,
     nearest_action_index,
@@ -224,6 +227,33 @@ def test_time_limit_truncates_at_max_episode_steps():
         assert env.episode_steps == 0
     finally:
         env.close()
+
+
+@pytest.mark.parametrize("repeat,decisions", [(2, 3), (3, 2), (5, 1), (7, 1)])
+def test_time_limit_counts_simulator_steps_at_any_action_repeat(repeat, decisions):
+    """max_episode_steps is in simulator steps: 5 of them are ceil(5 / repeat) decisions, so a
+    1000-step episode (and its return) is the same length at any repeat; self-play counts
+    each decision as `repeat` env steps."""
+    cfg = _pendulum_state(max_episode_steps=5, action_repeat=repeat)
+    assert decisions_per_episode(cfg) == decisions
+    env = _make(cfg)
+    try:
+        env.reset()
+        for t in range(1, decisions + 1):
+            _, reward, terminated, truncated = env.step(2)
+            assert not terminated and reward == float(repeat)
+            assert truncated == (t == decisions)
+        assert env.episode_steps == decisions
+    finally:
+        env.close()
+    run = replace(preset("inverted-pendulum"), env=replace(cfg, max_episode_steps=1000))
+    spec = make_spec(run.env)
+    sp = SelfPlay(run, spec, None, num_envs=2, seed=0, mode="random")
+    try:
+        stats, _ = sp.play_move()
+        assert stats.env_steps == 2 * repeat and sp.env_steps == 2 * repeat
+    finally:
+        sp.close()
 
 
 def test_action_index_out_of_range_is_refused():

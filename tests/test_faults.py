@@ -27,6 +27,7 @@ from pathlib import Path
 
 from bench.procs import Procs, free_port, free_port_pair, wait_for
 from learner.loop import read_published_version
+from learner.service import EnvStepCounter
 from shared.config import preset
 from shared.metrics import EvalRecord
 
@@ -408,3 +409,17 @@ def test_learner_restart_over_a_torn_newest_checkpoint_resumes_from_the_previous
     assert any("resumed from" in ln and "ckpt-000000100.pt: step 100, weights version 11" in ln
                for ln in lines), lines
     assert any("versions up to 24" in ln for ln in lines), lines
+
+
+def test_env_step_counter_survives_restarts_and_counts_simulator_steps():
+    """The learner's env steps come from the replay's insert counter: monotone across a replay
+    restart (its counter starts again from 0) and a learner resume (the first look is already
+    counted), each transition worth env.action_repeat simulator steps."""
+    c = EnvStepCounter(per_transition=2)
+    assert c.update({"replay/transitions_inserted": 100}) == 200
+    assert c.update({}) == 200  # a STATS reply without the counter changes nothing
+    assert c.update({"replay/transitions_inserted": 150}) == 300
+    assert c.update({"replay/transitions_inserted": 10}) == 320  # the replay started again
+    resumed = EnvStepCounter(320.0, resumed=True, per_transition=2)
+    assert resumed.update({"replay/transitions_inserted": 500}) == 320  # counted before
+    assert resumed.update({"replay/transitions_inserted": 510}) == 340

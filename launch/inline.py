@@ -184,6 +184,9 @@ def inline_loop(cfg: RunConfig, run_dir: str | Path, *, log: Callable[[str], Non
     eval_model = None  # a CPU copy when the learner trains elsewhere (device=cuda): the
     # search and the environments run on the CPU
 
+    if stop is None:
+        stop = StopFlag().install(log=log, what="after this move")
+
     def run_evaluation(model: torch.nn.Module, i: int) -> list[float]:
         nonlocal eval_model
         if next(model.parameters()).device.type != "cpu":
@@ -191,10 +194,7 @@ def inline_loop(cfg: RunConfig, run_dir: str | Path, *, log: Callable[[str], Non
                 eval_model = build_model(spec, cfg.model, cfg.train.value_scale).eval()
             eval_model.load_state_dict(model.state_dict())
             model = eval_model
-        return evaluate(cfg, spec, model, cfg.eval.episodes, seed=10_000 + 97 * i)
-
-    if stop is None:
-        stop = StopFlag().install(log=log, what="after this move")
+        return evaluate(cfg, spec, model, cfg.eval.episodes, seed=10_000 + 97 * i, stop=stop)
     return TrainingLoop(cfg, spec, run_dir, source, ModelCopyPublisher(source), log=log,
                         stop=stop, evaluate=run_evaluation,
                         eval_video=_eval_video)

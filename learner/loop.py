@@ -245,12 +245,16 @@ class TrainingLoop:
         return not (cfg.max_wall_seconds and self.wall() >= cfg.max_wall_seconds)
 
     # ------------------------------------------------------------------------------------------
-    def run_eval(self) -> EvalRecord:
-        """Greedy test episodes with the learner's weights (inline), one EvalRecord."""
+    def run_eval(self) -> EvalRecord | None:
+        """Greedy test episodes with the learner's weights (inline), one EvalRecord; None (and
+        no row) when the stop flag ended the episodes early: a stopped run stops at once."""
         assert self.evaluate is not None and self.eval_writer is not None
         self.learner.model.eval()
         te = time.monotonic()
         rets = self.evaluate(self.learner.model, len(self.evals))
+        if not rets:
+            self.log(f"eval: step {self.learner.step} cut short by the stop; no row written")
+            return None
         rec = EvalRecord.of(rets, weights_version=self.learner.weights_version,
                             learner_step=self.learner.step, env_steps=self.source.env_steps(),
                             wall_s=self.wall(), eval_s=time.monotonic() - te)

@@ -247,6 +247,30 @@ def test_inline_resume_from_checkpoint_continues_training(tmp_path):
         inline_loop(other, tmp_path, log=lambda s: None, stop=NoStop())
 
 
+def test_a_stop_during_the_test_episodes_ends_them_at_once_and_writes_no_row(tmp_path):
+    """SIGTERM while inline training plays its (final) evaluation: the episodes end at the next
+    move, no half-evaluated row goes to eval.csv, the last checkpoint is still written."""
+
+    class Flag:
+        set = False
+
+    flag, lines = Flag(), []
+    loop = inline_loop(_tiny_inline_cfg(20), tmp_path, log=lines.append, stop=flag)
+    real = loop.evaluate
+
+    def evaluate_then_stop(model, i):
+        flag.set = True  # the signal arrives as the test episodes start
+        return real(model, i)
+
+    loop.evaluate = evaluate_then_stop
+    summary = loop.run()
+    assert summary["learner_step"] == 20
+    assert any("cut short by the stop" in line for line in lines), lines
+    rows = (tmp_path / "eval.csv").read_text().splitlines()
+    assert len(rows) == 1, rows  # the header only
+    assert list_checkpoints(tmp_path)[-1].name == "ckpt-000000020.pt"
+
+
 def test_inline_policy_lag_is_never_negative(tmp_path):
     # learner/policy_lag: how many weight versions behind the learner the sampled rows were
     # played; rows cannot be played with weights newer than the learner's.

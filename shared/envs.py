@@ -45,10 +45,19 @@ from shared.config import EnvConfig  # noqa: E402
 _log = logging.getLogger("mujoco")
 
 
+_warned: set[str] = set()
+
+
 def _log_mujoco_warning(message: str) -> None:
-    """MuJoCo's warnings go to Python logging instead of a MUJOCO_LOG.TXT in the working dir
-    (HalfCheetah and Humanoid warn about `settotalmass` each time their XML is compiled)."""
-    _log.warning(message)
+    """MuJoCo's warnings go to Python logging instead of a MUJOCO_LOG.TXT in the working dir,
+    each distinct one once per process at WARNING, repeats at DEBUG (HalfCheetah and Humanoid
+    warn about `settotalmass` each time their XML is compiled: every env, every evaluation)."""
+    text = message.strip()
+    if text in _warned:
+        _log.debug(text)
+        return
+    _warned.add(text)
+    _log.warning(text)
 
 
 # Only when nobody installed a handler already: a process may want its own.

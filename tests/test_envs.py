@@ -6,6 +6,7 @@ Real MuJoCo throughout (small envs, few steps); behaviour only, no timings.
 from __future__ import annotations
 
 import itertools
+import logging
 from dataclasses import replace
 
 import numpy as np
@@ -346,3 +347,19 @@ def test_frame_stacker_matches_spec_stacked_shape_on_real_frames():
         assert fs.push(env.step(1)[0]).shape == spec.stacked_shape
     finally:
         env.close()
+
+
+def test_mujoco_warnings_reach_the_log_once_each(caplog):
+    """MuJoCo's compiler warning about HalfCheetah's `settotalmass` comes with every env made
+    (every evaluation makes new ones): the log gets it once at WARNING, repeats at DEBUG."""
+    envs._warned.clear()
+    caplog.set_level(logging.DEBUG, logger="mujoco")
+    cfg = EnvConfig(env_id="HalfCheetah-v5", obs_mode="state", bins=2)
+    for seed in range(3):
+        _make(cfg, seed=seed).close()
+    got = [(r.levelname, r.getMessage()) for r in caplog.records if r.name == "mujoco"]
+    assert got, "no MuJoCo warning seen (has gymnasium's half_cheetah.xml changed?)"
+    warned = [m for lvl, m in got if lvl == "WARNING"]
+    assert len(warned) == len(set(warned)) >= 1
+    assert any("settotalmass" in m for m in warned)
+    assert any(lvl == "DEBUG" for lvl, _ in got)

@@ -50,6 +50,7 @@ def _default_run_dir(cfg) -> Path:
 
 
 def cmd_train(args) -> int:
+    logs.setup("inline")
     cfg = _load(args)
     make_spec(cfg.env)  # refuse unknown ids / impossible grids before anything starts
     if not args.inline:
@@ -62,7 +63,6 @@ def cmd_train(args) -> int:
               file=sys.stderr)
         return 2
     run_dir = Path(args.run_dir) if args.run_dir else _default_run_dir(cfg)
-    logs.setup("inline")
     logs.say(f"run directory: {run_dir} (config.json, metrics.csv, eval.csv, checkpoints/)")
     summary = inline_loop(cfg, run_dir, log=logs.say).run()
     print(json.dumps(summary), flush=True)

@@ -82,6 +82,11 @@ class Learner:
         times its sections: batch, encode, decode, unroll, backward, optimizer."""
         t0 = time.perf_counter()
         tb = TorchBatch.from_batch(batch, self.device)
+        rep = self.model.representation
+        if not rep.state_stats_set:  # model.normalize_state: from the first batch, then fixed
+            rep.set_state_stats(tb.obs[tb.obs_mask > 0])
+            if self.target_model is not None:
+                self.target_model.load_state_dict(self.model.state_dict())
         if clock is not None:
             clock.mark("batch")
         reanalysed = 0

@@ -103,6 +103,12 @@ class ModelConfig:
     of `train.value_scale`; `twohot`, `support_bins` logits over a symlog-spaced support fitted by
     cross-entropy to the target's two-hot (MuZero App. F, DreamerV3), which needs no scale chosen
     per task: locomotion returns run from single digits to thousands (shared/support.py)."""
+    normalize_state: bool = False
+    """State observations: the encoder reads, and the decoder rebuilds, each component
+    standardised by a mean and std measured on the first pretraining batch (random play,
+    frozen after; part of the weights, so actors and checkpoints carry them). MuJoCo state
+    vectors mix angles of ~0.1 with velocities of ~10: in raw units the reconstruction loss
+    is all velocities. Ignored for pixels."""
     support_bins: int = 101
     """Bins of the `twohot` support (an odd count puts a bin centre on 0)."""
     support_limit: float = 10.0

@@ -178,6 +178,7 @@ class Representation(nn.Module):
         super().__init__()
         self.pixels = shapes.obs_mode == "pixels"
         self.variational = variational
+        self.normalize = False
         self.channels_last = False  # see LucidModel.use_fast_convs
         self.conv_dtype: torch.dtype | None = None
         L = cfg.latent_dim
@@ -193,6 +194,11 @@ class Representation(nn.Module):
         else:
             (d,) = shapes.stacked_shape
             w = cfg.state_hidden
+            self.normalize = bool(cfg.normalize_state)
+            if self.normalize:  # set once by set_state_stats; 0 in obs_stats_set until then
+                self.register_buffer("obs_mean", torch.zeros(d))
+                self.register_buffer("obs_std", torch.ones(d))
+                self.register_buffer("obs_stats_set", torch.zeros((), dtype=torch.uint8))
             self.encoder = nn.Sequential(nn.Linear(d, w), nn.ReLU(), nn.Linear(w, w), nn.ReLU(),
                                          nn.Linear(w, out))
             self.decoder = (nn.Sequential(nn.Linear(L, w), nn.ReLU(), nn.Linear(w, w), nn.ReLU(),
@@ -205,10 +211,28 @@ class Representation(nn.Module):
         the fp32 frames to, within one bf16 rounding, at a quarter of the memory traffic
         (measured: 3 ms instead of 14 for the 160 target frames of a hopper batch)."""
         if not self.pixels:
-            return obs.float()
+            return self._standardise(obs.float())
         if self.conv_dtype is not None:
             return obs.to(self.conv_dtype).mul_(1.0 / 255.0)
         return obs / 255.0  # the same float32 numbers as .float() / 255.0
+
+    def _standardise(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.obs_mean) / self.obs_std if self.normalize else x
+
+    @property
+    def state_stats_set(self) -> bool:
+        """True once set_state_stats ran (or a checkpoint with them was loaded)."""
+        return not self.normalize or bool(self.obs_stats_set)
+
+    @torch.no_grad()
+    def set_state_stats(self, obs: torch.Tensor, min_std: float = 1e-2) -> None:
+        """Fix the standardisation (model.normalize_state) from state vectors [..., d]: each
+        component's mean and std (at least `min_std`: a component random play hardly moves
+        must not blow up)."""
+        flat = obs.reshape(-1, obs.shape[-1]).float()
+        self.obs_mean.copy_(flat.mean(0))
+        self.obs_std.copy_(flat.std(0, unbiased=False).clamp_min(min_std))
+        self.obs_stats_set.fill_(1)
 
     def encode(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if self.channels_last and obs.dim() == 4:  # convert the uint8 frames: 4x fewer bytes
@@ -221,10 +245,11 @@ class Representation(nn.Module):
 
     def recon_target(self, obs: torch.Tensor) -> torch.Tensor:
         """What decode_raw reconstructs from obs: the whole stack or its newest frame, in
-        [0, 1] (pixels); the newest state vector (state)."""
+        [0, 1] (pixels); the newest state vector, standardised where model.normalize_state
+        (state)."""
         if self.pixels:
             return obs[:, -self.recon_channels:] / 255.0
-        return obs.float()
+        return self._standardise(obs.float())
 
     def decode_raw(self, z: torch.Tensor) -> torch.Tensor:
         """The decoder's output before clamping: what the reconstruction loss sees (pixels: the
@@ -234,10 +259,11 @@ class Representation(nn.Module):
         return self.decoder(z)
 
     def decode(self, z: torch.Tensor) -> torch.Tensor:
-        """The reconstruction of the newest frame in [0, 1] (pixels) or the state vector."""
+        """The reconstruction of the newest frame in [0, 1] (pixels) or the state vector (in
+        the observation's own units: standardisation undone)."""
         out = self.decode_raw(z)
         if not self.pixels:
-            return out
+            return out * self.obs_std + self.obs_mean if self.normalize else out
         return out[:, -self.frame_channels:].clamp(0.0, 1.0)
 
 

@@ -414,3 +414,40 @@ def test_importance_weights_scale_each_samples_loss_linearly(pixel_data, smoke_c
     assert err.shape == (6,) and np.all(np.isfinite(err)) and np.all(err >= 0)
     np.testing.assert_allclose(err, np.abs(model.real_units(v0).numpy() - b.value_target[:, 0]),
                                rtol=1e-4, atol=1e-5)
+
+
+def test_state_standardisation_is_set_from_the_first_batch_and_travels_with_the_weights(
+        state_data, state_cfg):
+    """model.normalize_state: the first update fixes each component's mean and std from its
+    batch's valid observations; the encoder reads standardised states, the reconstruction
+    target is standardised and decode() gives raw units back; the statistics are part of the
+    state_dict (what actors and checkpoints get), and later batches do not move them."""
+    spec, _, b = state_data
+    cfg = replace(state_cfg, model=replace(state_cfg.model, normalize_state=True))
+    learner = Learner(cfg, spec)
+    rep = learner.model.representation
+    assert not rep.state_stats_set
+    learner.update(b, pretrain=True)
+    assert rep.state_stats_set
+    valid = b.obs[b.obs_mask > 0].astype(np.float64)
+    np.testing.assert_allclose(rep.obs_mean.numpy(), valid.mean(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(rep.obs_std.numpy(), np.maximum(valid.std(0), 1e-2), rtol=1e-4)
+    mean, std = rep.obs_mean.clone(), rep.obs_std.clone()
+    learner.update(b, pretrain=False)
+    torch.testing.assert_close(rep.obs_mean, mean)
+    torch.testing.assert_close(rep.obs_std, std)
+
+    obs0 = torch.as_tensor(b.obs[:, 0])
+    torch.testing.assert_close(rep.recon_target(obs0), (obs0 - mean) / std)
+    with torch.no_grad():
+        z = rep.encode(obs0)[0]
+        torch.testing.assert_close(rep.decode(z), rep.decode_raw(z) * std + mean)
+    # an actor's copy built from the config gets them with the weights
+    actor = build_model(spec, cfg.model, cfg.train.value_scale)
+    assert not actor.representation.state_stats_set
+    actor.load_state_dict(learner.weights())
+    assert actor.representation.state_stats_set
+    torch.testing.assert_close(actor.representation.obs_std, std)
+    with torch.no_grad():
+        torch.testing.assert_close(actor.initial_inference(obs0)[2],
+                                   learner.model.eval().initial_inference(obs0)[2])

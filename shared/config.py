@@ -371,12 +371,17 @@ def _pixel_locomotion(name: str, state: RunConfig) -> RunConfig:
     # The paper's pixel task with what the state runs and the InvertedPendulum pixel runs showed:
     # the state preset's learning settings, 64x64 frames two per stack with the decoder
     # rebuilding both (the latent must hold velocities), 2000 pretraining updates of the VAE and
-    # dynamics on the bootstrap data, the unroll starting from the encoder mean.
+    # dynamics on the bootstrap data, the unroll starting from the encoder mean. The replay
+    # ratio stays 0.25 updates per transition: a pixel update costs ~80 ms on one CPU core
+    # (`lucidzero bench learner`), so Hopper's state ratio of 1 would put 100k env steps at
+    # 2-3 hours of updates alone.
     return replace(
         state, preset=name,
         env=replace(state.env, obs_mode="pixels", image_size=64, frame_stack=2),
-        model=replace(state.model, decode_stack=True),
-        train=replace(state.train, pretrain_steps=2000, root_latent="mean"))
+        model=replace(state.model, decode_stack=True, normalize_state=False),
+        train=replace(state.train, pretrain_steps=2000, root_latent="mean",
+                      updates_per_env_step=0.25),
+        eval=replace(state.eval, every_updates=1000))
 
 
 def _preset_hopper() -> RunConfig:
@@ -423,11 +428,22 @@ def _state_locomotion(name: str, env: EnvConfig) -> RunConfig:
 
 
 def _preset_hopper_state() -> RunConfig:
-    return _state_locomotion("hopper-state", _HOPPER)
+    # One update per transition instead of 0.25 (batch 32: 32 samples per transition, what
+    # Sampled EfficientZero's batch 256 at 0.125 gives), evaluations every 4000 updates (every
+    # 4000 env steps, as before). Seeds 0, 1, 2: 0.25 learned to balance with seed 0 only
+    # (1025.6, 38, 148); 1.0 with seeds 0 and 1 (README, "Does it learn?"); seed 2 stays at
+    # ~195 either way.
+    cfg = _state_locomotion("hopper-state", _HOPPER)
+    return replace(cfg, train=replace(cfg.train, updates_per_env_step=1.0),
+                   eval=replace(cfg.eval, every_updates=4000))
 
 
 def _preset_halfcheetah_state() -> RunConfig:
-    return _state_locomotion("halfcheetah-state", _HALFCHEETAH)
+    # State components standardised (model.normalize_state): run hc-norm doubled what the
+    # preset reached in raw units (537.6 at 100k; README, "Does it learn?"). A replay ratio
+    # of 1 changed nothing in raw units (540 at 35k) and costs twice the wall time.
+    cfg = _state_locomotion("halfcheetah-state", _HALFCHEETAH)
+    return replace(cfg, model=replace(cfg.model, normalize_state=True))
 
 
 def _preset_humanoid_state() -> RunConfig:

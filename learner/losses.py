@@ -151,9 +151,15 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
         z0 = mu0 + (0.5 * logvar0).exp() * torch.randn_like(mu0)
         recon = model.representation.decode_raw(z0)
         target = model.representation.recon_target(b.obs[:, 0])
-        if model.representation.pixels:  # a Huber likelihood with scale recon_pixel_scale
-            recon, target = recon / cfg.recon_pixel_scale, target / cfg.recon_pixel_scale
-        recon_loss = F.smooth_l1_loss(recon, target, reduction="none").flatten(1).sum(-1)
+        if model.representation.pixels:
+            # a Huber likelihood with scale s = recon_pixel_scale: Huber(x/s - y/s) with
+            # threshold 1 is Huber(x - y) with threshold s, divided by s (no pass over the
+            # frames to divide them)
+            s = cfg.recon_pixel_scale
+            recon_loss = F.smooth_l1_loss(recon, target, reduction="none",
+                                          beta=s).flatten(1).sum(-1) / s
+        else:
+            recon_loss = F.smooth_l1_loss(recon, target, reduction="none").flatten(1).sum(-1)
         kl = -0.5 * (1 + logvar0 - mu0.pow(2) - logvar0.exp()).sum(-1)
         if w is not None:
             recon_loss, kl = recon_loss * w, kl * w

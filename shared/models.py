@@ -127,16 +127,24 @@ class ConvEncoder(nn.Module):
         super().__init__()
         layers, c = [], in_ch
         for ch in channels:
-            layers += [nn.Conv2d(c, ch, 4, stride=2, padding=1), nn.ReLU()]
+            layers += [nn.Conv2d(c, ch, 4, stride=2, padding=1), nn.ReLU(inplace=True)]
             c = ch
         self.net = nn.Sequential(*layers)
         self.feat_side = size // 16
         self.fc = nn.Linear(c * self.feat_side * self.feat_side, out)
         self.conv_dtype: torch.dtype | None = None  # see LucidModel.use_fast_convs
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, in_scale: float = 1.0) -> torch.Tensor:
+        """`in_scale`: x is the input times 1/in_scale (raw 0..255 frame values where the
+        model reads [0, 1]): the first convolution's weight is scaled instead, the same
+        function at one multiply per weight instead of one per input element."""
         with conv_autocast(x, self.conv_dtype):
-            h = self.net(x)
+            if in_scale == 1.0:
+                h = self.net(x)
+            else:
+                first = self.net[0]
+                h = F.conv2d(x, first.weight * in_scale, first.bias, first.stride, first.padding)
+                h = self.net[1:](h)
         return self.fc(h.flatten(1).float())  # the latent's layer in fp32
 
 
@@ -154,7 +162,7 @@ class DeconvDecoder(nn.Module):
             nxt = rev[i + 1] if i + 1 < len(rev) else out_ch
             layers.append(nn.ConvTranspose2d(ch, nxt, 4, stride=2, padding=1))
             if i + 1 < len(rev):
-                layers.append(nn.ReLU())
+                layers.append(nn.ReLU(inplace=True))
         self.net = nn.Sequential(*layers)
         self.conv_dtype: torch.dtype | None = None  # see LucidModel.use_fast_convs
         self.channels_last = False
@@ -206,14 +214,9 @@ class Representation(nn.Module):
                             if variational else None)
 
     def prepare(self, obs: torch.Tensor) -> torch.Tensor:
-        """uint8 frames -> float in [0, 1]; state vectors unchanged. With bf16 convolutions
-        (use_fast_convs) the frames go to bf16 straight from uint8: what autocast would cast
-        the fp32 frames to, within one bf16 rounding, at a quarter of the memory traffic
-        (measured: 3 ms instead of 14 for the 160 target frames of a hopper batch)."""
+        """uint8 frames -> float in [0, 1]; state vectors standardised (or unchanged)."""
         if not self.pixels:
             return self._standardise(obs.float())
-        if self.conv_dtype is not None:
-            return obs.to(self.conv_dtype).mul_(1.0 / 255.0)
         return obs / 255.0  # the same float32 numbers as .float() / 255.0
 
     def _standardise(self, x: torch.Tensor) -> torch.Tensor:
@@ -237,7 +240,14 @@ class Representation(nn.Module):
     def encode(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if self.channels_last and obs.dim() == 4:  # convert the uint8 frames: 4x fewer bytes
             obs = obs.contiguous(memory_format=torch.channels_last)
-        out = self.encoder(self.prepare(obs))
+        if self.pixels and self.conv_dtype is not None:
+            # bf16 convolutions (use_fast_convs): the uint8 values go to bf16 as they are
+            # (0..255 are exact in bf16) and the 1/255 moves into the first convolution's
+            # weight: no fp32 copy of the frames and no pass over them to divide (measured on
+            # a hopper batch: 14 ms for the fp32 route, 3 ms + 4 ms for bf16 then the divide)
+            out = self.encoder(obs.to(self.conv_dtype), in_scale=1.0 / 255.0)
+        else:
+            out = self.encoder(self.prepare(obs))
         if not self.variational:
             return out, torch.zeros_like(out)
         mu, logvar = out.chunk(2, dim=-1)
@@ -248,7 +258,10 @@ class Representation(nn.Module):
         [0, 1] (pixels); the newest state vector, standardised where model.normalize_state
         (state)."""
         if self.pixels:
-            return obs[:, -self.recon_channels:] / 255.0
+            frames = obs[:, -self.recon_channels:]
+            if self.channels_last:  # the decoder's output layout: the loss reads both alike
+                frames = frames.contiguous(memory_format=torch.channels_last)
+            return frames / 255.0
         return self._standardise(obs.float())
 
     def decode_raw(self, z: torch.Tensor) -> torch.Tensor:

@@ -220,6 +220,26 @@ def test_all_loss_terms_finite_and_named(pixel_data, smoke_cfg):
         assert getattr(terms, name) != 0, name
 
 
+def test_pixel_reconstruction_term_is_huber_of_scaled_errors(pixel_data, smoke_cfg):
+    # l_h's reconstruction part is Huber(x/s - y/s) summed per sample, s = recon_pixel_scale;
+    # the loss computes it as Huber with threshold s divided by s: the same numbers
+    spec, _, b = pixel_data
+    model = _model(smoke_cfg, spec)
+    s = smoke_cfg.train.recon_pixel_scale
+    torch.manual_seed(5)
+    got = compute_losses(model, TorchBatch.from_batch(b), smoke_cfg.train).recon
+    rep = model.representation
+    obs0 = torch.as_tensor(b.obs[:, 0])
+    torch.manual_seed(5)
+    with torch.no_grad():
+        mu, logvar = rep.encode(obs0)
+        z = mu + (0.5 * logvar).exp() * torch.randn_like(mu)
+        x, y = rep.decode_raw(z) / s, rep.recon_target(obs0) / s
+        d = (x - y).abs()
+        want = torch.where(d < 1, 0.5 * d * d, d - 0.5).flatten(1).sum(-1).mean()
+    torch.testing.assert_close(got.detach(), want, rtol=1e-5, atol=1e-4)
+
+
 def _terms(model, b: Batch, cfg, pretrain: bool, seed: int = 0):
     torch.manual_seed(seed)  # the same reparametrisation and MDN noise for both calls
     return compute_losses(model, TorchBatch.from_batch(b), cfg.train, pretrain=pretrain)

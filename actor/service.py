@@ -203,6 +203,8 @@ class ActorService:
         self.refused = 0
         self.versions_received: list[int] = []
         self.acked_versions: dict[int, int] = {}  # weights version -> segments acked with it
+        self._version_logged_at: float | None = None  # monotonic time of the last version line
+        self._versions_at_log = 0
         self.acked_seqs: set[int] = set()  # every seq of this run the replay acked (summary)
         self.returns: deque[float] = deque(maxlen=20)
         self.episodes = 0
@@ -230,9 +232,16 @@ class ActorService:
         self.sp.set_model(self.model, snap.version)
         self.sp.mode = "train"
         self.versions_received.append(snap.version)
-        self.log(f"playing with weights version {snap.version} "
-                 f"(learner step {snap.learner_step}, via {snap.source}) at env step "
-                 f"{self.env_steps}")
+        # a new version comes every train.publish_every updates (seconds apart): one line for
+        # the first, then at most one a minute, saying how many arrived since
+        now = time.monotonic()
+        if self._version_logged_at is None or now - self._version_logged_at >= 60.0:
+            since = len(self.versions_received) - self._versions_at_log
+            self.log(f"playing with weights version {snap.version} "
+                     f"(learner step {snap.learner_step}, via {snap.source}) at env step "
+                     f"{self.env_steps}" + (f"; {since} versions since the last line"
+                                            if self._version_logged_at is not None else ""))
+            self._version_logged_at, self._versions_at_log = now, len(self.versions_received)
 
     def _send(self, seg: Segment, nbytes: int) -> None:
         self.sink.send_segment(seg)

@@ -6,7 +6,8 @@ l_g: negative log-likelihood of the next latent (the encoder's mean of the next 
      fixed target as in World Models) under the MDN, plus the reward term. The paper writes l_g as
      -log g(s_{t+1}, r_t | s_t, a_t); the reward's part is a Huber loss, the NLL of a Laplace-like
      density that stays robust to rare large rewards.
-l_v: Huber to the n-step bootstrapped target z_t.   l_p: cross-entropy to the search's visits.
+l_v: Huber to the n-step bootstrapped target z_t.   l_p: cross-entropy to the search's visits
+(less train.policy_entropy_weight x the prior's entropy, where that weight is set).
 With model.value_head=twohot the reward and value parts are instead the cross-entropy between
 the head's softmax and the target's two-hot on the symlog support (shared/support.py), the NLL
 of a categorical, in real units: no value_scale.
@@ -70,13 +71,16 @@ class LossTerms:
     recon: torch.Tensor  # l_h, reconstruction part
     kl: torch.Tensor  # l_h, KL part
     consistency: torch.Tensor  # optional latent MSE (0 weight by default)
+    entropy: torch.Tensor  # H of the policy head's prior, nats (over steps with a policy target)
     # [B] |v_0 - z_0| in real units (NaN: no target), for a batch with importance weights only
     value_error: torch.Tensor | None = None
 
     def metrics(self) -> dict[str, float]:
-        return {f"learner/loss/{k}": float(getattr(self, k).detach())
-                for k in ("total", "latent_nll", "reward", "value", "policy", "recon", "kl",
-                          "consistency")}
+        out = {f"learner/loss/{k}": float(getattr(self, k).detach())
+               for k in ("total", "latent_nll", "reward", "value", "policy", "recon", "kl",
+                         "consistency")}
+        out["learner/policy_entropy"] = float(self.entropy.detach())
+        return out
 
 
 def _masked_mean(x: torch.Tensor, mask: torch.Tensor,
@@ -100,6 +104,30 @@ def head_loss(model: LucidModel, raw: torch.Tensor, target: torch.Tensor) -> tor
         probs = twohot(target, model.cfg.support_bins, model.cfg.support_limit)
         return -(probs * F.log_softmax(raw, -1)).sum(-1)
     return F.smooth_l1_loss(raw, target / model.value_scale, reduction="none")
+
+
+def policy_terms(model: LucidModel, logits_t: torch.Tensor, policy_target: torch.Tensor
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(cross-entropy to the policy target, entropy of the prior), each [B, K+1], from the
+    policy head's outputs over the unroll (predict(): joint logits, or per-actuator
+    log-probabilities for a sampled grid).
+
+    A target the replay truncated to its largest entries (a Gumbel root's dense improved
+    policy) is renormalised over what it kept; a full visit distribution sums to 1 already.
+    Sampled grid: per-actuator marginals (shared.envs.EnvSpec.policy_width) against the
+    per-actuator log-probabilities: sum_a pi(a) log p(a) = sum_i sum_b pi_i(b) log p_i(b) for
+    a factorized p, so this is the cross-entropy with the joint visit distribution itself; and
+    the entropy of a product is the sum of its factors' entropies."""
+    if model.sampled:
+        Bn, K1, _ = logits_t.shape
+        per = policy_target.view(Bn, K1, -1, model.bins)
+        target = per / per.sum(-1, keepdim=True).clamp_min(1e-12)
+        per_logp = logits_t.view(Bn, K1, -1, model.bins)
+        return (-(target * per_logp).sum((-1, -2)),
+                -(per_logp.exp() * per_logp).sum((-1, -2)))
+    target = policy_target / policy_target.sum(-1, keepdim=True).clamp_min(1e-12)
+    logp = F.log_softmax(logits_t, -1)
+    return -(target * logp).sum(-1), -(logp.exp() * logp).sum(-1)
 
 
 class SectionClock:
@@ -212,20 +240,9 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
         logits_t = torch.stack(logits, 1)  # [B, K+1, A]
         values_t = torch.stack(values, 1)  # [B, K+1], or [B, K+1, bins] for the twohot head
     v_loss = _masked_mean(head_loss(model, values_t, b.value_target), b.value_mask, w)
-    # a target the replay truncated to its largest entries (a Gumbel root's dense improved
-    # policy) is renormalised over what it kept; a full visit distribution sums to 1 already
-    if model.sampled:
-        # per-actuator marginals (shared.envs.EnvSpec.policy_width) against the per-actuator
-        # log-probabilities: sum_a pi(a) log p(a) = sum_i sum_b pi_i(b) log p_i(b) for a
-        # factorized p, so this is the cross-entropy with the joint visit distribution itself
-        Bn, K1, W = logits_t.shape
-        per = b.policy_target.view(Bn, K1, -1, model.bins)
-        target = per / per.sum(-1, keepdim=True).clamp_min(1e-12)
-        ce = -(target * logits_t.view(Bn, K1, -1, model.bins)).sum((-1, -2))
-    else:
-        target = b.policy_target / b.policy_target.sum(-1, keepdim=True).clamp_min(1e-12)
-        ce = -(target * F.log_softmax(logits_t, -1)).sum(-1)
+    ce, ent = policy_terms(model, logits_t, b.policy_target)
     p_loss = _masked_mean(ce, b.policy_mask, w)
+    entropy = _masked_mean(ent, b.policy_mask, w)
 
     mean_or_zero = lambda xs: torch.stack(xs).mean() if xs else zero  # noqa: E731
     latent_t, reward_t, cons_t = mean_or_zero(latent_nll), mean_or_zero(reward_loss), mean_or_zero(consistency)
@@ -234,6 +251,8 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
     total = l_g + l_h + cfg.latent_consistency_weight * cons_t
     if not pretrain:
         total = total + cfg.value_loss_weight * v_loss + cfg.policy_loss_weight * p_loss
+        if cfg.policy_entropy_weight:
+            total = total - cfg.policy_entropy_weight * entropy
     if clock is not None:
         clock.mark("unroll")
     value_error = None
@@ -243,5 +262,5 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
             value_error = torch.where(b.value_mask[:, 0] > 0, (v0 - b.value_target[:, 0]).abs(),
                                       torch.full_like(v0, float("nan")))
     return LossTerms(total=total, latent_nll=latent_t, reward=reward_t, value=v_loss,
-                     policy=p_loss, recon=recon_loss, kl=kl, consistency=cons_t,
+                     policy=p_loss, recon=recon_loss, kl=kl, consistency=cons_t, entropy=entropy,
                      value_error=value_error)

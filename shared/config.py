@@ -199,6 +199,12 @@ class TrainConfig:
     """Weight of l_v."""
     policy_loss_weight: float = 1.0
     """Weight of l_p."""
+    policy_entropy_weight: float = 0.0
+    """Weight of an entropy bonus on the policy head: the loss gets -weight x H(prior), in nats,
+    averaged over the unroll steps that have a policy target (LightZero's Sampled EfficientZero
+    uses one for MuJoCo). With 20 simulations over a peaked prior nearly every visit goes to
+    the prior's mode, the visit target is the mode again, and a played move explores nothing.
+    0: the paper's loss."""
     dynamics_loss_weight: float = 1.0
     """Weight of l_g (latent NLL + reward NLL)."""
     recon_loss_weight: float = 1.0

@@ -13,7 +13,7 @@ import torch
 from torch import distributions as td
 
 from actor.self_play import SelfPlay
-from learner.losses import TorchBatch, compute_losses
+from learner.losses import TorchBatch, compute_losses, policy_terms
 from learner.trainer import Learner
 from replay.buffer import ReplayBuffer
 from shared.config import RunConfig, preset
@@ -214,7 +214,7 @@ def test_all_loss_terms_finite_and_named(pixel_data, smoke_cfg):
     m = terms.metrics()
     assert set(m) == {f"learner/loss/{k}" for k in
                       ("total", "latent_nll", "reward", "value", "policy", "recon", "kl",
-                       "consistency")}
+                       "consistency")} | {"learner/policy_entropy"}
     assert all(math.isfinite(v) for v in m.values()), m
     for name in ("latent_nll", "reward", "recon", "kl"):
         assert getattr(terms, name) != 0, name
@@ -238,6 +238,46 @@ def test_pixel_reconstruction_term_is_huber_of_scaled_errors(pixel_data, smoke_c
         d = (x - y).abs()
         want = torch.where(d < 1, 0.5 * d * d, d - 0.5).flatten(1).sum(-1).mean()
     torch.testing.assert_close(got.detach(), want, rtol=1e-5, atol=1e-4)
+
+
+@pytest.mark.parametrize("mode,head", [("grid", "factorized"), ("sampled", "factorized"),
+                                       ("grid", "joint")])
+def test_policy_entropy_is_the_joint_priors_entropy(mode, head):
+    # Hopper, 3 bins: 27 joint actions, few enough to enumerate for every head
+    cfg = preset("hopper-state")
+    cfg = replace(cfg, env=replace(cfg.env, action_mode=mode, bins=3),
+                  model=replace(cfg.model, policy_head=head))
+    spec = make_spec(cfg.env)
+    model = build_model(spec, cfg.model, cfg.train.value_scale)
+    torch.manual_seed(1)
+    states = torch.randn(6, model.state_dim) * 3
+    with torch.no_grad():
+        logits, _ = model.predict(states)
+        if model.sampled:  # the joint prior: the product of the actuators' distributions
+            per = logits.view(6, -1, 3).exp()
+            joint = per[:, 0, :, None, None] * per[:, 1, None, :, None] * per[:, 2, None, None, :]
+            joint = joint.reshape(6, 27)
+        else:
+            joint = logits.softmax(-1)
+        want = -(joint * joint.log()).sum(-1)
+        target = torch.rand(6, logits.shape[-1])
+        ce, ent = policy_terms(model, logits.unsqueeze(0), target.unsqueeze(0))
+    torch.testing.assert_close(ent[0], want, rtol=1e-5, atol=1e-5)
+    assert (ent[0] > 0).all() and (ent[0] <= math.log(27) + 1e-5).all()
+    assert ce.shape == (1, 6) and (ce > 0).all()
+
+
+def test_policy_entropy_weight_subtracts_the_entropy_from_the_loss(pixel_data, smoke_cfg):
+    spec, _, b = pixel_data
+    model = _model(smoke_cfg, spec)
+    base = _terms(model, b, smoke_cfg, pretrain=False)
+    cfg = replace(smoke_cfg, train=replace(smoke_cfg.train, policy_entropy_weight=0.3))
+    bonus = _terms(model, b, cfg, pretrain=False)
+    assert 0 < float(base.entropy.detach()) <= math.log(spec.num_actions) + 1e-5
+    torch.testing.assert_close(bonus.entropy, base.entropy)
+    torch.testing.assert_close(bonus.total, base.total - 0.3 * base.entropy)
+    pre = _terms(model, b, cfg, pretrain=True)  # pretraining: l_h + l_g only, no bonus
+    torch.testing.assert_close(pre.total, _terms(model, b, smoke_cfg, pretrain=True).total)
 
 
 def _terms(model, b: Batch, cfg, pretrain: bool, seed: int = 0):

@@ -15,6 +15,8 @@ host-to-device copy on CUDA), encode (step 0 with gradients and the K target lat
 decode (reconstruction and its loss), unroll (K dynamics steps and the heads, all losses),
 backward, optimizer (gradient clip and Adam). On every device present: the CPU (torch on
 `--threads` threads, 1 by default: the figure per core) and CUDA where torch sees one.
+With `--set train.reanalyse_fraction=F` the update includes reanalysis (the target network's
+value of the bootstrap observations of a fraction F of the batch): what reanalysis costs a run.
 """
 
 from __future__ import annotations
@@ -44,7 +46,8 @@ SECTIONS = ("batch", "encode", "decode", "unroll", "backward", "optimizer")
 
 
 def synthetic_batch(cfg: RunConfig, spec, seed: int) -> Batch:
-    """A batch of the preset's shape: B unrolls of K steps, every target present."""
+    """A batch of the preset's shape: B unrolls of K steps, every target present (and the
+    bootstrap observations that `train.reanalyse_fraction` re-values)."""
     rng = np.random.default_rng(seed)
     B, K = cfg.train.batch_size, cfg.train.unroll_steps
     if spec.obs_mode == "pixels":
@@ -53,6 +56,11 @@ def synthetic_batch(cfg: RunConfig, spec, seed: int) -> Batch:
         obs = rng.standard_normal((B, K + 1, *spec.stacked_shape)).astype(np.float32)
     pol = rng.random((B, K + 1, spec.policy_width)).astype(np.float32)
     ones = lambda *s: np.ones(s, np.float32)  # noqa: E731
+    # the fields reanalysis reads (train.reanalyse_fraction > 0): every value target
+    # bootstraps from an observation n steps on
+    boot = rng.integers(0, 256, obs.shape, dtype=np.uint8) if spec.obs_mode == "pixels" else \
+        rng.standard_normal(obs.shape).astype(np.float32)
+    n_disc = np.float32(cfg.train.discount ** cfg.train.td_steps)
     return Batch(obs=obs, obs_mask=ones(B, K + 1),
                  actions=rng.integers(0, min(spec.num_actions, 2**62), (B, K)).astype(np.int64),
                  reward_target=rng.standard_normal((B, K)).astype(np.float32),
@@ -60,7 +68,10 @@ def synthetic_batch(cfg: RunConfig, spec, seed: int) -> Batch:
                  value_target=(10 * rng.random((B, K + 1))).astype(np.float32),
                  value_mask=ones(B, K + 1), policy_target=pol / pol.sum(-1, keepdims=True),
                  policy_mask=ones(B, K + 1), weights_version=np.zeros(B, np.int64),
-                 indices=np.arange(B, dtype=np.int64))
+                 indices=np.arange(B, dtype=np.int64),
+                 value_reward_sum=rng.standard_normal((B, K + 1)).astype(np.float32),
+                 bootstrap_discount=np.full((B, K + 1), n_disc, np.float32),
+                 bootstrap_mask=ones(B, K + 1), bootstrap_obs=boot)
 
 
 def _time_device(cfg: RunConfig, spec, device: str, rounds: int, updates: int) -> dict:
@@ -114,6 +125,7 @@ def bench_learner(preset: str = "hopper", sets: list[str] | None = None, rounds:
         "stacked_shape": list(spec.stacked_shape), "batch_size": cfg.train.batch_size,
         "unroll_steps": cfg.train.unroll_steps, "channels": list(cfg.model.channels),
         "decode_stack": cfg.model.decode_stack, "precision": cfg.train.precision,
+        "reanalyse_fraction": cfg.train.reanalyse_fraction,
         "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
         "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "cpu_native_bf16": cpu_has_native_bf16(), "rounds": rounds,

@@ -75,6 +75,9 @@ class Learner:
             self.target_model = build_model(spec, cfg.model, cfg.train.value_scale).to(self.device)
             self.target_model.load_state_dict(self.model.state_dict())
             self.target_model.eval()
+            # its encodes of the bootstrap observations take the fast path's convolutions too
+            self.target_model.use_fast_convs(self.conv_dtype,
+                                             cfg.train.channels_last and not plain)
 
     def update(self, batch: Batch, pretrain: bool = False,
                clock: SectionClock | None = None) -> dict[str, float]:

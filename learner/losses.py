@@ -109,17 +109,19 @@ def head_loss(model: LucidModel, raw: torch.Tensor, target: torch.Tensor) -> tor
 def policy_terms(model: LucidModel, logits_t: torch.Tensor, policy_target: torch.Tensor
                  ) -> tuple[torch.Tensor, torch.Tensor]:
     """(cross-entropy to the policy target, entropy of the prior), each [B, K+1], from the
-    policy head's outputs over the unroll (predict(): joint logits, or per-actuator
-    log-probabilities for a sampled grid).
+    policy head's outputs over the unroll (predict(per_actuator=True): joint logits, or
+    per-actuator log-probabilities for a factorized head).
 
     A target the replay truncated to its largest entries (a Gumbel root's dense improved
     policy) is renormalised over what it kept; a full visit distribution sums to 1 already.
-    Sampled grid: per-actuator marginals (shared.envs.EnvSpec.policy_width) against the
-    per-actuator log-probabilities: sum_a pi(a) log p(a) = sum_i sum_b pi_i(b) log p_i(b) for
+    Factorized head: per-actuator marginals of the target (a sampled grid's targets are them
+    already, shared.envs.EnvSpec.policy_width) against the per-actuator log-probabilities: sum_a pi(a) log p(a) = sum_i sum_b pi_i(b) log p_i(b) for
     a factorized p, so this is the cross-entropy with the joint visit distribution itself; and
     the entropy of a product is the sum of its factors' entropies."""
-    if model.sampled:
+    if model.sampled or model.factorized:
         Bn, K1, _ = logits_t.shape
+        if not model.sampled:  # an enumerated grid's joint target: its actuator marginals
+            policy_target = model.actuator_marginals(policy_target)
         per = policy_target.view(Bn, K1, -1, model.bins)
         target = per / per.sum(-1, keepdim=True).clamp_min(1e-12)
         per_logp = logits_t.view(Bn, K1, -1, model.bins)
@@ -204,7 +206,7 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
     # states stacked (batched_heads: the same rows through the same layers, 6x fewer ops)
     states, logits, values = [state], [], []
     if not batched_heads:
-        lg, lv = model.predict(state)
+        lg, lv = model.predict(state, per_actuator=True)
         logits.append(lg)
         values.append(lv)
     latent_nll, reward_loss, consistency = [], [], []
@@ -228,12 +230,12 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
         if batched_heads:
             states.append(state)
         else:
-            lg, lv = model.predict(state)
+            lg, lv = model.predict(state, per_actuator=True)
             logits.append(lg)
             values.append(lv)
 
     if batched_heads:  # rows k*B .. (k+1)*B - 1 are step k
-        lg, lv = model.predict(torch.cat(states, 0))
+        lg, lv = model.predict(torch.cat(states, 0), per_actuator=True)
         logits_t = lg.view(K1, B, *lg.shape[1:]).transpose(0, 1)
         values_t = lv.view(K1, B, *lv.shape[1:]).transpose(0, 1)
     else:

@@ -410,6 +410,7 @@ class LucidModel(nn.Module):
             self.register_buffer("action_norm", ((shapes.action_table - mid) / half).float())
         L = cfg.latent_dim
         self.latent_dim = L
+        self.act_dim = shapes.act_dim
         if cfg.kind == "lucid":
             self.representation = Representation(shapes, cfg, variational=True)
             self.dynamics: nn.Module = MDNRNN(shapes, cfg)
@@ -512,12 +513,16 @@ class LucidModel(nn.Module):
             return raw * self.value_scale
         return raw
 
-    def predict(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def predict(self, state: torch.Tensor, per_actuator: bool = False
+                ) -> tuple[torch.Tensor, torch.Tensor]:
         """f: (policy logits [B, A], the value head's raw output: [B] in value_scale units, or
-        two-hot logits [B, support_bins]; see real_units)."""
+        two-hot logits [B, support_bins]; see real_units). A factorized head gives the joint
+        log-probabilities, or with `per_actuator` (the loss: no joint table of bins^act_dim
+        entries to build and differentiate) each actuator's, [B, act_dim * bins], as a sampled
+        grid always does."""
         out = self.prediction(self.features(state))
         logits, value = out[:, :-self.value_width], out[:, self.value_cols]
-        if self.sampled:
+        if self.sampled or (self.factorized and per_actuator):
             B = logits.shape[0]
             logits = F.log_softmax(logits.view(B, -1, self.bins), -1).reshape(B, -1)
         elif self.factorized:
@@ -531,6 +536,22 @@ class LucidModel(nn.Module):
                 joint = (joint.unsqueeze(-1) + per[:, i].unsqueeze(1)).reshape(B, -1)
             logits = joint if self.product_order else joint[:, self.joint_order]
         return logits, value
+
+    def actuator_marginals(self, joint: torch.Tensor) -> torch.Tensor:
+        """A distribution over the grid's joint actions [..., A] (a factorized head's enumerated
+        grid) -> each actuator's marginal [..., act_dim * bins], in predict(per_actuator)'s
+        order."""
+        lead = joint.shape[:-1]
+        if not self.product_order:  # into the product-order enumeration first
+            joint = joint.new_zeros(joint.shape).index_copy_(-1, self.joint_order, joint)
+        n = self.act_dim
+        if n == 1:  # one actuator: the joint distribution is its marginal
+            return joint
+        grid = joint.reshape(*lead, *([self.bins] * n))
+        d = len(lead)
+        axes = range(d, d + n)
+        return torch.stack([grid.sum(tuple(a for a in axes if a != d + i)) for i in range(n)],
+                           -2).reshape(*lead, n * self.bins)
 
     def transition(self, state: torch.Tensor, action: torch.Tensor, noise: torch.Tensor | None
                    ) -> tuple[torch.Tensor, torch.Tensor, MixtureOut | None]:

@@ -242,8 +242,10 @@ def test_pixel_reconstruction_term_is_huber_of_scaled_errors(pixel_data, smoke_c
 
 @pytest.mark.parametrize("mode,head", [("grid", "factorized"), ("sampled", "factorized"),
                                        ("grid", "joint")])
-def test_policy_entropy_is_the_joint_priors_entropy(mode, head):
-    # Hopper, 3 bins: 27 joint actions, few enough to enumerate for every head
+def test_policy_terms_equal_the_joint_priors_cross_entropy_and_entropy(mode, head):
+    # Hopper, 3 bins: 27 joint actions, few enough to enumerate for every head. The loss reads
+    # a factorized head per actuator (no joint table), against the target's marginals: the
+    # same cross-entropy and entropy as the joint distributions give
     cfg = preset("hopper-state")
     cfg = replace(cfg, env=replace(cfg.env, action_mode=mode, bins=3),
                   model=replace(cfg.model, policy_head=head))
@@ -252,19 +254,28 @@ def test_policy_entropy_is_the_joint_priors_entropy(mode, head):
     torch.manual_seed(1)
     states = torch.randn(6, model.state_dim) * 3
     with torch.no_grad():
-        logits, _ = model.predict(states)
-        if model.sampled:  # the joint prior: the product of the actuators' distributions
-            per = logits.view(6, -1, 3).exp()
+        out, _ = model.predict(states, per_actuator=True)
+        if head == "factorized":  # the joint prior: the product of the actuators' softmaxes
+            per = out.view(6, -1, 3).exp()
             joint = per[:, 0, :, None, None] * per[:, 1, None, :, None] * per[:, 2, None, None, :]
             joint = joint.reshape(6, 27)
+            if mode == "grid":  # predict()'s own joint table, in the grid's action order
+                torch.testing.assert_close(model.predict(states)[0].exp(), joint)
         else:
-            joint = logits.softmax(-1)
-        want = -(joint * joint.log()).sum(-1)
-        target = torch.rand(6, logits.shape[-1])
-        ce, ent = policy_terms(model, logits.unsqueeze(0), target.unsqueeze(0))
-    torch.testing.assert_close(ent[0], want, rtol=1e-5, atol=1e-5)
+            joint = out.softmax(-1)
+        joint_target = torch.rand(6, 27)
+        joint_target /= joint_target.sum(-1, keepdim=True)
+        want_ce = -(joint_target * joint.log()).sum(-1)
+        want_h = -(joint * joint.log()).sum(-1)
+        if mode == "sampled":  # the replay gives a sampled grid's targets as marginals
+            t = joint_target.view(6, 3, 3, 3)
+            target = torch.cat([t.sum((2, 3)), t.sum((1, 3)), t.sum((1, 2))], -1)
+        else:
+            target = joint_target
+        ce, ent = policy_terms(model, out.unsqueeze(0), target.unsqueeze(0))
+    torch.testing.assert_close(ent[0], want_h, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(ce[0], want_ce, rtol=1e-5, atol=1e-5)
     assert (ent[0] > 0).all() and (ent[0] <= math.log(27) + 1e-5).all()
-    assert ce.shape == (1, 6) and (ce > 0).all()
 
 
 def test_policy_entropy_weight_subtracts_the_entropy_from_the_loss(pixel_data, smoke_cfg):
@@ -405,8 +416,8 @@ def test_value_and_reward_losses_equal_a_per_entry_loop(kind, value_head, value_
     values, rewards = [], []
     predict, transition = model.predict, model.transition
 
-    def seen_predict(state):
-        out = predict(state)
+    def seen_predict(state, per_actuator=False):
+        out = predict(state, per_actuator)
         values.append(out[1].detach().clone())
         return out
 

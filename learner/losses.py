@@ -83,6 +83,32 @@ class LossTerms:
         return out
 
 
+def _shift_axis(dst: torch.Tensor, src: torch.Tensor, d: int, axis: int) -> None:
+    """dst = src moved by d along `axis` (dst[i] = src[clamp(i + d)]): the edge repeats."""
+    n = src.shape[axis]
+    if d == 0:
+        dst.copy_(src)
+    elif d > 0:
+        dst.narrow(axis, 0, n - d).copy_(src.narrow(axis, d, n - d))
+        dst.narrow(axis, n - d, d).copy_(src.narrow(axis, n - 1, 1).expand_as(dst.narrow(axis, n - d, d)))
+    else:
+        dst.narrow(axis, -d, n + d).copy_(src.narrow(axis, 0, n + d))
+        dst.narrow(axis, 0, -d).copy_(src.narrow(axis, 0, 1).expand_as(dst.narrow(axis, 0, -d)))
+
+
+def random_shift(obs: torch.Tensor, shift: int, generator: torch.Generator) -> torch.Tensor:
+    """Frames [B, K+1, C, H, W] moved by (dy, dx), each drawn uniformly from [-shift, shift]
+    per sample (one shift for its whole unroll), the edge rows and columns repeated into the
+    gap: DrQ's random shift (replicate padding by `shift`, then a random crop back to H x W),
+    as slice copies."""
+    d = torch.randint(-shift, shift + 1, (obs.shape[0], 2), generator=generator).tolist()
+    rows, out = torch.empty_like(obs[0]), torch.empty_like(obs)
+    for b, (dy, dx) in enumerate(d):
+        _shift_axis(rows, obs[b], dy, 2)  # axes of one sample: K+1, C, H, W
+        _shift_axis(out[b], rows, dx, 3)
+    return out
+
+
 def _masked_mean(x: torch.Tensor, mask: torch.Tensor,
                  weight: torch.Tensor | None = None) -> torch.Tensor:
     """Mean of x over the entries mask keeps; `weight` [B] (importance weights) scales each

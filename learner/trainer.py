@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
 import torch
 
-from learner.losses import SectionClock, TorchBatch, compute_losses
+from learner.losses import SectionClock, TorchBatch, compute_losses, random_shift
 from shared.config import RunConfig
 from shared.device import resolve_conv_dtype, resolve_device
 from shared.models import LucidModel, build_model
@@ -62,6 +63,8 @@ class Learner:
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.train.lr,
                                     weight_decay=cfg.train.weight_decay,
                                     **({} if plain else {"fused": True}))
+        self.augment = cfg.train.augment_shift > 0 and spec.obs_mode == "pixels"
+        self._augment_rng = torch.Generator().manual_seed(cfg.train.seed + 1)
         self.step = 0  # learner updates done
         # |value error| per sample of the last update's batch when it came by priority (the
         # replay's new priorities for its rows, NaN: no value target); None otherwise
@@ -84,6 +87,10 @@ class Learner:
         """One update; returns named metrics (losses, gradient norm). `clock` (benchmarks)
         times its sections: batch, encode, decode, unroll, backward, optimizer."""
         t0 = time.perf_counter()
+        if self.augment:  # train.augment_shift: the frames moved, on the host, before the copy
+            batch = dataclasses.replace(batch, obs=random_shift(
+                torch.as_tensor(batch.obs), self.cfg.train.augment_shift,
+                self._augment_rng).numpy())
         tb = TorchBatch.from_batch(batch, self.device)
         rep = self.model.representation
         if not rep.state_stats_set:  # model.normalize_state: from the first batch, then fixed

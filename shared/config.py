@@ -232,6 +232,12 @@ class TrainConfig:
     from (EfficientZero V2 refreshes its reanalysis model every 200 steps)."""
     latent_consistency_weight: float = 0.0
     """Optional MSE between imagined latents and encoder means (0 = the paper's loss only)."""
+    augment_shift: int = 0
+    """Pixels: every sample of a batch is shifted by a random whole number of pixels in
+    [-s, s] along each axis, edge pixels repeated (DrQ's random shift, which EfficientZero
+    uses too), the same shift for all K+1 frame stacks of its unroll, so the dynamics still
+    predicts the next frame of one picture. An encoder fitted to ~100k frames learns their
+    exact pixels otherwise. 0: off; ignored for state observations."""
     value_scale: float = 1.0
     """Values and rewards are divided by this before the Huber loss, to keep it in its quadratic part
     (model.value_head=scalar; the twohot head ignores it)."""
@@ -718,6 +724,9 @@ def validate(cfg: RunConfig) -> RunConfig:
     need(t.bootstrap_samples >= 0, "train.bootstrap_samples must be >= 0")
     need(t.value_scale > 0, "train.value_scale must be positive")
     need(t.recon_pixel_scale > 0, "train.recon_pixel_scale must be positive")
+    need(0 <= t.augment_shift <= e.image_size // 4,
+         f"train.augment_shift: {t.augment_shift} must be in [0, env.image_size / 4 = "
+         f"{e.image_size // 4}]")
     need(cfg.eval.video_steps >= 0, f"eval.video_steps: {cfg.eval.video_steps} must be >= 0")
     need(a.num_envs >= 1, "actor.num_envs must be at least 1")
     need(a.segment_length >= 1, "actor.segment_length must be at least 1")

@@ -13,7 +13,7 @@ import torch
 from torch import distributions as td
 
 from actor.self_play import SelfPlay
-from learner.losses import TorchBatch, compute_losses, policy_terms
+from learner.losses import TorchBatch, compute_losses, policy_terms, random_shift
 from learner.trainer import Learner
 from replay.buffer import ReplayBuffer
 from shared.config import RunConfig, preset
@@ -289,6 +289,36 @@ def test_policy_entropy_weight_subtracts_the_entropy_from_the_loss(pixel_data, s
     torch.testing.assert_close(bonus.total, base.total - 0.3 * base.entropy)
     pre = _terms(model, b, cfg, pretrain=True)  # pretraining: l_h + l_g only, no bonus
     torch.testing.assert_close(pre.total, _terms(model, b, smoke_cfg, pretrain=True).total)
+
+
+def test_random_shift_is_an_edge_padded_crop_one_per_unroll():
+    B, K1, C, H, W, s = 5, 3, 6, 16, 12, 3
+    x = torch.randint(0, 256, (B, K1, C, H, W), dtype=torch.uint8)
+    out = random_shift(x, s, torch.Generator().manual_seed(7))
+    d = torch.randint(-s, s + 1, (B, 2), generator=torch.Generator().manual_seed(7)).numpy()
+    padded = np.pad(x.numpy(), ((0, 0), (0, 0), (0, 0), (s, s), (s, s)), mode="edge")
+    for b, (dy, dx) in enumerate(d):  # every step of the unroll moved alike
+        want = padded[b, :, :, s + dy:s + dy + H, s + dx:s + dx + W]
+        np.testing.assert_array_equal(out[b].numpy(), want)
+    assert out.dtype == torch.uint8 and out.shape == x.shape
+    assert (np.abs(d) > 0).any()  # the draw moved something
+    assert torch.equal(random_shift(x, 0, torch.Generator().manual_seed(1)), x)
+
+
+def test_augment_shift_moves_the_frames_the_update_sees(pixel_data, smoke_cfg):
+    spec, _, b = pixel_data
+    cfg = replace(smoke_cfg, train=replace(smoke_cfg.train, augment_shift=2))
+    seen = []
+    learner = Learner(cfg, spec)
+    real = learner.model.representation.encode
+    learner.model.representation.encode = lambda o: (seen.append(o.clone()), real(o))[1]
+    learner.update(b)
+    root = seen[0]  # step 0's stacks, as the update encoded them
+    assert root.shape == b.obs[:, 0].shape and not torch.equal(root, torch.as_tensor(b.obs[:, 0]))
+    d = torch.randint(-2, 3, (b.size, 2), generator=torch.Generator().manual_seed(cfg.train.seed + 1))
+    want = random_shift(torch.as_tensor(b.obs), 2, torch.Generator().manual_seed(cfg.train.seed + 1))
+    torch.testing.assert_close(root, want[:, 0])
+    assert (d.abs() > 0).any()
 
 
 def _terms(model, b: Batch, cfg, pretrain: bool, seed: int = 0):

@@ -383,15 +383,20 @@ def _pixel_locomotion(name: str, state: RunConfig) -> RunConfig:
     # The paper's pixel task with what the state runs and the InvertedPendulum pixel runs showed:
     # the state preset's learning settings, 64x64 frames two per stack with the decoder
     # rebuilding both (the latent must hold velocities), 2000 pretraining updates of the VAE and
-    # dynamics on the bootstrap data, the unroll starting from the encoder mean. The replay
-    # ratio stays 0.25 updates per transition: a pixel update costs ~80 ms on one CPU core
-    # (`lucidzero bench learner`), so Hopper's state ratio of 1 would put 100k env steps at
-    # 2-3 hours of updates alone.
+    # dynamics on the bootstrap data. l_h (reconstruction and KL) weighted 0.01: summed over
+    # 24576 pixel values the reconstruction is ~700 against ~2 for the value and policy terms,
+    # so at weight 1 the encoder serves the picture only. Run px-hopper-lowrecon (weight 0.01,
+    # the unroll from a latent sample as on state) reached 111 at 47k env steps where the
+    # weight-1 runs fell at once (3.6-3.9, from the encoder mean or a sample; README, "Does it
+    # learn?"). The replay ratio stays 0.25 updates per transition: a pixel update costs ~80 ms
+    # on one CPU core (`lucidzero bench learner`), so Hopper's state ratio of 1 would put 100k
+    # env steps at 2-3 hours of updates alone.
     return replace(
         state, preset=name,
         env=replace(state.env, obs_mode="pixels", image_size=64, frame_stack=2),
         model=replace(state.model, decode_stack=True, normalize_state=False),
-        train=replace(state.train, pretrain_steps=2000, root_latent="mean",
+        train=replace(state.train, pretrain_steps=2000, root_latent="sample",
+                      recon_loss_weight=0.01, kl_weight=state.train.kl_weight * 0.01,
                       updates_per_env_step=0.25),
         eval=replace(state.eval, every_updates=1000))
 

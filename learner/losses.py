@@ -141,9 +141,10 @@ def policy_terms(model: LucidModel, logits_t: torch.Tensor, policy_target: torch
     A target the replay truncated to its largest entries (a Gumbel root's dense improved
     policy) is renormalised over what it kept; a full visit distribution sums to 1 already.
     Factorized head: per-actuator marginals of the target (a sampled grid's targets are them
-    already, shared.envs.EnvSpec.policy_width) against the per-actuator log-probabilities: sum_a pi(a) log p(a) = sum_i sum_b pi_i(b) log p_i(b) for
-    a factorized p, so this is the cross-entropy with the joint visit distribution itself; and
-    the entropy of a product is the sum of its factors' entropies."""
+    already, shared.envs.EnvSpec.policy_width) against the per-actuator log-probabilities:
+    sum_a pi(a) log p(a) = sum_i sum_b pi_i(b) log p_i(b) for a factorized p, so this is the
+    cross-entropy with the joint visit distribution itself; and the entropy of a product is
+    the sum of its factors' entropies."""
     if model.sampled or model.factorized:
         Bn, K1, _ = logits_t.shape
         if not model.sampled:  # an enumerated grid's joint target: its actuator marginals

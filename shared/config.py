@@ -385,10 +385,10 @@ def _pixel_locomotion(name: str, state: RunConfig) -> RunConfig:
     # rebuilding both (the latent must hold velocities), 2000 pretraining updates of the VAE and
     # dynamics on the bootstrap data. l_h (reconstruction and KL) weighted 0.01: summed over
     # 24576 pixel values the reconstruction is ~700 against ~2 for the value and policy terms,
-    # so at weight 1 the encoder serves the picture only. Run px-hopper-lowrecon (weight 0.01,
-    # the unroll from a latent sample as on state) reached 111 at 47k env steps where the
-    # weight-1 runs fell at once (3.6-3.9, from the encoder mean or a sample; README, "Does it
-    # learn?"). The replay ratio stays 0.25 updates per transition: a pixel update costs ~80 ms
+    # so at weight 1 the encoder serves the picture only. At weight 0.01, with the unroll from
+    # a latent sample as on state, three Hopper runs got out of falling over at once (the
+    # preset: 128.6 at 100k env steps) where the three weight-1 runs did not (3.1-3.9; README,
+    # "Does it learn?"). The replay ratio stays 0.25 updates per transition: a pixel update costs ~80 ms
     # on one CPU core (`lucidzero bench learner`), so Hopper's state ratio of 1 would put 100k
     # env steps at 2-3 hours of updates alone.
     return replace(

@@ -118,11 +118,6 @@ class EvalWriter:
         self.path = Path(run_dir) / "eval.csv"
         self.path.parent.mkdir(parents=True, exist_ok=True)
         new = not self.path.exists() or self.path.stat().st_size == 0
-        if not new:  # a resumed run appends under the header its file already has
-            with open(self.path, newline="") as f:
-                header = next(csv.reader(f), None)
-            if header:
-                self.columns = header
         self._f = open(self.path, "a", newline="")
         self._w = csv.DictWriter(self._f, fieldnames=EVAL_COLUMNS)
         if new:

@@ -199,8 +199,7 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
     need_targets = K > 0 and (lucid or cfg.latent_consistency_weight > 0)
     if need_targets:
         with torch.no_grad():
-            rest = b.obs[:, 1:].reshape(B * K, *b.obs.shape[2:])
-            mu_rest = model.representation.encode(rest)[0].view(B, K, -1)
+            mu_rest = model.representation.encode(b.obs[:, 1:])[0]  # [B, K, L]
     if clock is not None:
         clock.mark("encode")
 

@@ -31,6 +31,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from shared.config import ModelConfig
+from shared.fused_convs import conv_relu, deconv_relu, fused_available
 from shared.support import centres, decode_on
 
 
@@ -138,6 +139,8 @@ class ConvEncoder(nn.Module):
         """`in_scale`: x is the input times 1/in_scale (raw 0..255 frame values where the
         model reads [0, 1]): the first convolution's weight is scaled instead, the same
         function at one multiply per weight instead of one per input element."""
+        if self.conv_dtype is not None and fused_available(x):
+            return self.fc(self._fused(x, in_scale).flatten(1).float())
         with conv_autocast(x, self.conv_dtype):
             if in_scale == 1.0:
                 h = self.net(x)
@@ -146,6 +149,16 @@ class ConvEncoder(nn.Module):
                 h = F.conv2d(x, first.weight * in_scale, first.bias, first.stride, first.padding)
                 h = self.net[1:](h)
         return self.fc(h.flatten(1).float())  # the latent's layer in fp32
+
+    def _fused(self, x: torch.Tensor, in_scale: float) -> torch.Tensor:
+        """The fast path's convolutions on the CPU: each with its ReLU in one oneDNN call
+        (shared/fused_convs.py), the weights cast to conv_dtype as autocast would."""
+        dt = self.conv_dtype
+        h = x.to(dt)
+        for i, conv in enumerate(self.net[::2]):
+            w = conv.weight * in_scale if i == 0 and in_scale != 1.0 else conv.weight
+            h = conv_relu(h, w.to(dt), conv.bias.to(dt), conv.stride[0], conv.padding[0])
+        return h
 
 
 class DeconvDecoder(nn.Module):
@@ -174,6 +187,16 @@ class DeconvDecoder(nn.Module):
         x = F.relu(self.fc(z)).view(-1, self.c0, self.side, self.side)
         if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
+        if self.conv_dtype is not None and fused_available(x):
+            # the fast path on the CPU: each ReLU fused into its transposed convolution
+            dt = self.conv_dtype
+            h = x.to(dt)
+            *hidden, last = self.net[::2]
+            for deconv in hidden:
+                h = deconv_relu(h, deconv.weight.to(dt), deconv.bias.to(dt),
+                                deconv.stride[0], deconv.padding[0])
+            return F.conv_transpose2d(h, last.weight.to(dt), last.bias.to(dt), last.stride,
+                                      last.padding).float()
         with conv_autocast(x, self.conv_dtype):
             out = self.net(x)
         return out.float()
@@ -238,16 +261,29 @@ class Representation(nn.Module):
         self.obs_stats_set.fill_(1)
 
     def encode(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        if self.channels_last and obs.dim() == 4:  # convert the uint8 frames: 4x fewer bytes
-            obs = obs.contiguous(memory_format=torch.channels_last)
-        if self.pixels and self.conv_dtype is not None:
+        """(mu, logvar) of q(z|o) for observations of any leading shape: frames uint8
+        [..., C, H, W], state vectors [..., D]; both [..., latent_dim]."""
+        if not self.pixels:
+            out = self.encoder(self.prepare(obs))
+        elif self.conv_dtype is not None:
             # bf16 convolutions (use_fast_convs): the uint8 values go to bf16 as they are
             # (0..255 are exact in bf16) and the 1/255 moves into the first convolution's
             # weight: no fp32 copy of the frames and no pass over them to divide (measured on
-            # a hopper batch: 14 ms for the fp32 route, 3 ms + 4 ms for bf16 then the divide)
-            out = self.encoder(obs.to(self.conv_dtype), in_scale=1.0 / 255.0)
+            # a hopper batch: 14 ms for the fp32 route, 3 ms + 4 ms for bf16 then the divide).
+            # To bf16 first, in one pass that also gathers a strided slice of the batch, then
+            # to NHWC: the NHWC transpose of uint8 frames is the slow one (3.6 ms against
+            # 0.7 + 1.7 ms for 160 hopper stacks)
+            x = obs.to(self.conv_dtype).reshape(-1, *obs.shape[-3:])
+            if self.channels_last:
+                x = x.contiguous(memory_format=torch.channels_last)
+            out = self.encoder(x, in_scale=1.0 / 255.0)
         else:
-            out = self.encoder(self.prepare(obs))
+            x = obs.reshape(-1, *obs.shape[-3:])
+            if self.channels_last:  # convert the uint8 frames: 4x fewer bytes than floats
+                x = x.contiguous(memory_format=torch.channels_last)
+            out = self.encoder(self.prepare(x))
+        if self.pixels:
+            out = out.view(*obs.shape[:-3], out.shape[-1])
         if not self.variational:
             return out, torch.zeros_like(out)
         mu, logvar = out.chunk(2, dim=-1)

@@ -20,7 +20,7 @@ import torch
 
 from actor.mcts import BatchedMCTS, SearchResult, select_action
 from shared.config import RunConfig
-from shared.envs import EnvSpec, FrameStacker, LucidEnv
+from shared.envs import EnvSpec, FrameStacker, LucidEnv, grid_index
 from shared.types import Segment
 
 Mode = Literal["train", "eval", "random"]
@@ -117,6 +117,10 @@ class SelfPlay:
             else:
                 actions = [select_action(res.visits[i], temp, self.rngs[i])
                            for i in range(self.num_envs)]
+            eps = self.cfg.search.actuator_epsilon
+            if train and eps > 0:
+                actions = [explore_action(self.spec, a, eps, r)
+                           for a, r in zip(actions, self.rngs, strict=True)]
             if self.spec.sampled:
                 policies = res.marginal_policy(self.spec.act_dim, self.spec.bins)
             else:
@@ -178,6 +182,20 @@ class SelfPlay:
     def close(self) -> None:
         for env in self.envs:
             env.close()
+
+
+def explore_action(spec: EnvSpec, action: int, epsilon: float, rng: np.random.Generator) -> int:
+    """search.actuator_epsilon: each actuator's bin of a grid action (enumerated or sampled)
+    replaced by a uniformly random bin with probability epsilon; a codebook action replaced
+    by a uniformly random one with probability epsilon."""
+    if not spec.bins:
+        return int(rng.integers(0, spec.num_actions)) if rng.random() < epsilon else action
+    bins = spec.action_bins(action)
+    swap = rng.random(spec.act_dim) < epsilon
+    if not swap.any():
+        return action
+    bins = np.where(swap, rng.integers(0, spec.bins, spec.act_dim), bins)
+    return grid_index(bins, spec.bins)
 
 
 def search_grid(spec: EnvSpec) -> tuple[int, int] | None:

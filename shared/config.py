@@ -133,6 +133,14 @@ class SearchConfig:
     temperature: float = 0.9
     """Visit-count temperature when acting (paper Sec. IV); evaluation uses 0 (argmax). pUCT root
     only: a `gumbel` root plays its own action (see `root`) and ignores it."""
+    actuator_epsilon: float = 0.0
+    """Training play only: after the search chose the move, each actuator's bin is replaced by
+    a uniformly random bin with this probability (a codebook action: the whole action), what
+    TD3's Gaussian action noise does for a continuous policy. Once the prior is peaked, 20
+    simulations send every visit to its mode, the visit distribution is one-hot and the
+    temperature samples nothing else: play repeats one gait and the model never sees the
+    outcome of another action. The row keeps the search's policy target and root value.
+    0: off."""
     root: Literal["puct", "gumbel"] = "puct"
     """Root action selection. `puct`: MuZero's pUCT with Dirichlet noise on the root prior; the
     move is sampled from visits^(1/temperature) and the policy target is the visit distribution.
@@ -703,6 +711,8 @@ def validate(cfg: RunConfig) -> RunConfig:
     need(s.max_depth >= 1, "search.max_depth must be at least 1")
     need(s.temperature >= 0, "search.temperature must be >= 0")
     need(0 <= s.exploration_fraction <= 1, "search.exploration_fraction must be in [0, 1]")
+    need(0 <= s.actuator_epsilon <= 1,
+         f"search.actuator_epsilon: {s.actuator_epsilon} must be in [0, 1]")
     need(s.root in ("puct", "gumbel"), f"search.root: {s.root!r} is not 'puct' or 'gumbel'")
     need(s.gumbel_considered >= 1,
          f"search.gumbel_considered: {s.gumbel_considered} must be at least 1")

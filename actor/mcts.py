@@ -601,8 +601,11 @@ class BatchedMCTS:
         parent_v = tr.v.take(base)
         tr.q.put(dummy, parent_v)  # unvisited children: the root's value, as pUCT scores them
         q = tr.q.take(rchild)
-        lo = np.minimum(tr.qmin, parent_v)
-        hi = np.maximum(tr.qmax, parent_v)
+        if self.cfg.gumbel_q_range == "root":  # the considered actions' own range
+            lo, hi = q.min(1), q.max(1)
+        else:
+            lo = np.minimum(tr.qmin, parent_v)
+            hi = np.maximum(tr.qmax, parent_v)
         span = hi - lo
         qn = (q - lo[:, None]) / (span + (span == 0))[:, None]
         sig = (self.cfg.gumbel_c_visit + cv.max(1)) * self.cfg.gumbel_c_scale
@@ -629,14 +632,17 @@ class BatchedMCTS:
             wq += np.where(vis[:, k], pc[:, k] * q[:, k] / np.where(sum_p > 0, sum_p, 1.0), 0.0)
         sum_n = cv.sum(1)
         v_mix = (np.asarray(net_value, dtype=np.float64) + sum_n * wq) / (sum_n + 1)
-        root_v = tr.v.take(base)
-        lo = np.minimum(np.minimum(tr.qmin, root_v), v_mix)
-        hi = np.maximum(np.maximum(tr.qmax, root_v), v_mix)
-        span = hi - lo
-        den = (span + (span == 0))[:, None]
         completed = np.repeat(v_mix[:, None], A, axis=1)
         r, k = np.nonzero(vis)
         completed[r, rcand[r, k]] = q[r, k]
+        if cfg.gumbel_q_range == "root":  # mctx: the range of the completed Q
+            lo, hi = completed.min(1), completed.max(1)
+        else:
+            root_v = tr.v.take(base)
+            lo = np.minimum(np.minimum(tr.qmin, root_v), v_mix)
+            hi = np.maximum(np.maximum(tr.qmax, root_v), v_mix)
+        span = hi - lo
+        den = (span + (span == 0))[:, None]
         sig = ((cfg.gumbel_c_visit + cv.max(1)) * cfg.gumbel_c_scale)[:, None]
         improved = softmax(logits64 + sig * ((completed - lo[:, None]) / den))
         qc = (np.where(vis, q, v_mix[:, None]) - lo[:, None]) / den

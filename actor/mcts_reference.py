@@ -194,7 +194,15 @@ def _gumbel_root_step(root: Node, considered: list[int], gl: np.ndarray, target:
     """Sequential Halving at the root: among the considered slots with `target` visits, the
     highest g + logits + sigma(q_hat) (the lowest slot on ties). Slot a plays acts[a]."""
     parent_v = root.value_sum / root.visits if root.visits > 0 else root.net_value
-    lo, hi = min(qmin, parent_v), max(qmax, parent_v)
+
+    def q_of(a: int) -> float:  # an unvisited action scores with the root's value
+        child = root.children.get(acts[a])
+        return child.q(discount) if child is not None and child.visits > 0 else parent_v
+
+    if cfg.gumbel_q_range == "root":
+        lo, hi = min(q_of(a) for a in considered), max(q_of(a) for a in considered)
+    else:
+        lo, hi = min(qmin, parent_v), max(qmax, parent_v)
     sig = _sigma_scale(root, cfg)
     best, best_a = -math.inf, considered[0]
     for a in considered:
@@ -202,7 +210,7 @@ def _gumbel_root_step(root: Node, considered: list[int], gl: np.ndarray, target:
         cv = child.visits if child else 0
         if cv != target:
             continue
-        q = child.q(discount) if child is not None and cv > 0 else parent_v
+        q = q_of(a)
         qn = (q - lo) / (hi - lo) if hi > lo else 0.0
         score = gl[a] + sig * qn
         if score > best:
@@ -229,13 +237,18 @@ def _gumbel_final(root: Node, considered: list[int], gl: np.ndarray, logits: np.
         wq += max(float(prior[a]), tiny) * kids[a].q(discount) / sum_p
     sum_n = float(sum(kids[a].visits for a in visited))
     v_mix = (net_value + sum_n * wq) / (sum_n + 1)
-    root_v = root.value_sum / root.visits if root.visits > 0 else root.net_value
-    lo, hi = min(qmin, root_v, v_mix), max(qmax, root_v, v_mix)
+    def completed(a: int) -> float:
+        return kids[a].q(discount) if a in visited else v_mix
+
+    if cfg.gumbel_q_range == "root":  # mctx: the range of the completed Q of all A actions
+        lo, hi = min(completed(a) for a in range(A)), max(completed(a) for a in range(A))
+    else:
+        root_v = root.value_sum / root.visits if root.visits > 0 else root.net_value
+        lo, hi = min(qmin, root_v, v_mix), max(qmax, root_v, v_mix)
     sig = _sigma_scale(root, cfg)
 
     def q_hat(a: int) -> float:
-        q = kids[a].q(discount) if a in visited else v_mix
-        return (q - lo) / (hi - lo) if hi > lo else 0.0
+        return (completed(a) - lo) / (hi - lo) if hi > lo else 0.0
 
     root.improved_policy = softmax(np.array([logits[a] + sig * q_hat(a) for a in range(A)]))
     most = max(kids[a].visits if a in kids else 0 for a in considered)

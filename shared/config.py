@@ -157,6 +157,13 @@ class SearchConfig:
     """Gumbel root: c_visit of sigma(q) = (c_visit + max_b N(b)) c_scale q (mctx `maxvisit_init`)."""
     gumbel_c_scale: float = 0.1
     """Gumbel root: c_scale of sigma(q), applied to min-max normalised Q (mctx `value_scale`)."""
+    gumbel_q_range: Literal["root", "tree"] = "root"
+    """Gumbel root: the range q_hat is min-max normalised over. `root`: the completed Q of the
+    root's own actions (mctx `qtransform_completed_by_mix_value` with `rescale_values`), so
+    sigma spreads the root's choices over its full scale; `tree`: every Q in the tree, the
+    range pUCT uses below the root, which at depth spans far more than the root's choices
+    differ by: sigma then hardly moves the improved policy off the prior (run hc-gs, tree:
+    the policy's entropy stayed at 7.4 of 8.3 nats for 40k env steps)."""
     sampled_actions: int = 16
     """`env.action_mode = sampled` only: K, the joint actions drawn per expanded node from the
     factorized policy (Sampled MuZero, Hubert et al. 2021); duplicates merge, and a candidate's
@@ -473,10 +480,13 @@ def _preset_halfcheetah_state() -> RunConfig:
 
 def _preset_humanoid_state() -> RunConfig:
     # A Gumbel root over 16 distinct sampled actions, one of them the policy's mode (run hum-gs:
-    # 440.5 at 99k env steps; pUCT over 16 sampled per node, run hum-sampled: 317.2)
+    # 440.5 at 99k env steps; pUCT over 16 sampled per node, run hum-sampled: 317.2). Measured
+    # with q_hat normalised over the whole tree's range, which the preset keeps until a run
+    # with the root's range (mctx, the default) has measured it.
     cfg = _state_locomotion("humanoid-state", _HUMANOID)
     return replace(cfg, search=replace(cfg.search, root="gumbel", sampled_actions=16,
-                                       gumbel_considered=16, sampled_mode_first=True))
+                                       gumbel_considered=16, sampled_mode_first=True,
+                                       gumbel_q_range="tree"))
 
 
 def _preset_inverted_pendulum() -> RunConfig:
@@ -717,6 +727,8 @@ def validate(cfg: RunConfig) -> RunConfig:
     need(s.gumbel_considered >= 1,
          f"search.gumbel_considered: {s.gumbel_considered} must be at least 1")
     need(s.gumbel_c_visit >= 0, f"search.gumbel_c_visit: {s.gumbel_c_visit} must be >= 0")
+    need(s.gumbel_q_range in ("root", "tree"),
+         f"search.gumbel_q_range: {s.gumbel_q_range!r} is not 'root' or 'tree'")
     need(s.gumbel_c_scale >= 0, f"search.gumbel_c_scale: {s.gumbel_c_scale} must be >= 0")
     need(s.sampled_actions >= 1,
          f"search.sampled_actions: {s.sampled_actions} must be at least 1")

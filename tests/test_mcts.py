@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from actor.mcts import BatchedMCTS, SearchResult, considered_visits, select_action
+from actor.mcts import BatchedMCTS, SearchResult, considered_visits, select_action, softmax
 from actor.mcts_reference import search_one
 from shared.config import EnvConfig, ModelConfig, SearchConfig
 from shared.envs import make_spec
@@ -467,17 +467,19 @@ def _compare_gumbel_with_reference(model, root_state, root_logits, root_value, c
     return res
 
 
+@pytest.mark.parametrize("q_range", ["root", "tree"])
 @pytest.mark.parametrize("add_noise", [False, True])
 @pytest.mark.parametrize("T,simulations", [(1, 4), (3, 16), (6, 20), (4, 32)])
 @pytest.mark.parametrize("A,m,uniform", [(30, 16, False), (12, 16, False), (30, 4, True),
                                          (5, 5, False)])
-def test_gumbel_batched_equals_reference(T, simulations, A, m, uniform, add_noise):
+def test_gumbel_batched_equals_reference(T, simulations, A, m, uniform, add_noise, q_range):
     # m < A and m >= A; uniform logits without noise make the considered set a tie of all A
     model = RandomNetToy(A, S=3, seed=2)
     rs = torch.randn(T, 3, generator=torch.Generator().manual_seed(T), dtype=torch.float64)
     logits, value = model.prediction_inference(rs)
     logits = np.zeros((T, A)) if uniform else logits.numpy()
-    res = _compare_gumbel_with_reference(model, rs, logits, value.numpy(), _gcfg(simulations, m),
+    res = _compare_gumbel_with_reference(model, rs, logits, value.numpy(),
+                                         _gcfg(simulations, m, gumbel_q_range=q_range),
                                          seeds=[30 + t for t in range(T)], add_noise=add_noise,
                                          atol=0)
     np.testing.assert_allclose(res.policy().sum(-1), 1.0, atol=1e-6)
@@ -593,3 +595,21 @@ def test_gumbel_config_validation():
                 "search.gumbel_c_scale=-0.1"):
         with pytest.raises(ConfigError):
             load_config("smoke", None, [bad])
+
+
+def test_gumbel_root_range_is_the_completed_q_of_the_root():
+    """gumbel_q_range=root: q_hat spans the root's own completed Q (mctx rescale_values), so
+    the improved policy is softmax(logits + sigma (q - min q) / (max q - min q)) whatever the
+    deeper nodes' values are; with every action visited, completed Q is the children's Q."""
+    A, T, n = 5, 3, 40
+    model = RandomNetToy(A, S=3, seed=6)
+    rs = torch.randn(T, 3, generator=torch.Generator().manual_seed(9), dtype=torch.float64)
+    logits, value = model.prediction_inference(rs)
+    res = BatchedMCTS(_gcfg(n, A, gumbel_q_range="root"), A, GAMMA).run(
+        model, rs, logits.numpy(), value.numpy(), _rngs(range(T)), add_noise=False)
+    for t in range(T):
+        q = res.q[t]
+        assert np.all(res.visits[t] > 0) and np.all(np.isfinite(q))
+        sig = (50.0 + res.visits[t].max()) * 0.1
+        want = softmax(logits.numpy()[t] + sig * (q - q.min()) / (q.max() - q.min()))
+        np.testing.assert_allclose(res.improved_policy[t], want, rtol=1e-9, atol=1e-12)

@@ -270,13 +270,13 @@ class Representation(nn.Module):
             # (0..255 are exact in bf16) and the 1/255 moves into the first convolution's
             # weight: no fp32 copy of the frames and no pass over them to divide (measured on
             # a hopper batch: 14 ms for the fp32 route, 3 ms + 4 ms for bf16 then the divide).
-            # To bf16 first, in one pass that also gathers a strided slice of the batch, then
-            # to NHWC: the NHWC transpose of uint8 frames is the slow one (3.6 ms against
-            # 0.7 + 1.7 ms for 160 hopper stacks)
-            x = obs.to(self.conv_dtype).reshape(-1, *obs.shape[-3:])
+            # The NHWC transpose is done on the uint8 frames, before the bf16 copy: it moves
+            # half the bytes. (Converting to bf16 first is faster only while the frames sit in
+            # cache; on a batch fresh from the replay it was not: 9.0 against 8.0 ms.)
+            x = obs.reshape(-1, *obs.shape[-3:])
             if self.channels_last:
                 x = x.contiguous(memory_format=torch.channels_last)
-            out = self.encoder(x, in_scale=1.0 / 255.0)
+            out = self.encoder(x.to(self.conv_dtype), in_scale=1.0 / 255.0)
         else:
             x = obs.reshape(-1, *obs.shape[-3:])
             if self.channels_last:  # convert the uint8 frames: 4x fewer bytes than floats

@@ -313,11 +313,14 @@ def test_augment_shift_moves_the_frames_the_update_sees(pixel_data, smoke_cfg):
     real = learner.model.representation.encode
     learner.model.representation.encode = lambda o: (seen.append(o.clone()), real(o))[1]
     learner.update(b)
-    root = seen[0]  # step 0's stacks, as the update encoded them
-    assert root.shape == b.obs[:, 0].shape and not torch.equal(root, torch.as_tensor(b.obs[:, 0]))
+    # step 0's stacks, as the update encoded them (the fast path's staged bf16 copy holds the
+    # same 0..255 values)
+    root = seen[0].float()
+    assert root.shape == b.obs[:, 0].shape
+    assert not torch.equal(root, torch.as_tensor(b.obs[:, 0]).float())
     d = torch.randint(-2, 3, (b.size, 2), generator=torch.Generator().manual_seed(cfg.train.seed + 1))
     want = random_shift(torch.as_tensor(b.obs), 2, torch.Generator().manual_seed(cfg.train.seed + 1))
-    torch.testing.assert_close(root, want[:, 0])
+    torch.testing.assert_close(root, want[:, 0].float())
     assert (d.abs() > 0).any()
 
 

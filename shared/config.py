@@ -403,9 +403,10 @@ def _pixel_locomotion(name: str, state: RunConfig) -> RunConfig:
     # so at weight 1 the encoder serves the picture only. At weight 0.01, with the unroll from
     # a latent sample as on state, three Hopper runs got out of falling over at once (the
     # preset: 128.6 at 100k env steps) where the three weight-1 runs did not (3.1-3.9; README,
-    # "Does it learn?"). The replay ratio stays 0.25 updates per transition: a pixel update costs ~80 ms
-    # on one CPU core (`lucidzero bench learner`), so Hopper's state ratio of 1 would put 100k
-    # env steps at 2-3 hours of updates alone.
+    # "Does it learn?"). The replay ratio stays 0.25 updates per transition: Hopper's state ratio
+    # of 1 was no better on pixels (run pxd-hopper-r1, distributed: 48 at 25k env steps where
+    # the preset had 98), and at the 14-16 updates/s the learner then made (a pixel update is
+    # ~45 ms on a free core, `lucidzero bench learner`) 100k env steps do not fit in 2 hours.
     return replace(
         state, preset=name,
         env=replace(state.env, obs_mode="pixels", image_size=64, frame_stack=2),

@@ -90,7 +90,9 @@ def curves_figure(curves: list[Curve], title: str) -> Figure:
     axes = fig.subplots(1, 2)
     fig.subplots_adjust(left=0.07, right=0.99, top=0.86, bottom=0.2, wspace=0.18)
     fig.suptitle(title, fontsize=11)
-    colors = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown"]
+    # matplotlib's ten tab colours: up to ten runs without a colour drawn twice
+    colors = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown",
+              "tab:pink", "tab:gray", "tab:olive", "tab:cyan"]
     missing_env = []
     for k, c in enumerate(curves):
         col = colors[k % len(colors)]

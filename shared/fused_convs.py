@@ -23,43 +23,31 @@ def fused_available(x: torch.Tensor) -> bool:
 
 
 class _ConvReLU(torch.autograd.Function):
+    """relu(conv) or, `transposed`, relu(conv_transpose) as one oneDNN call; the backward is
+    the ReLU's mask from the saved output, then aten's convolution_backward."""
+
     @staticmethod
-    def forward(ctx, x, weight, bias, stride: int, padding: int):  # type: ignore[override]
-        y = torch.ops.mkldnn._convolution_pointwise(
-            x, weight, bias, [padding] * 2, [stride] * 2, [1, 1], 1, "relu", [], "")
+    def forward(ctx, x, weight, bias, stride: int, padding: int,  # type: ignore[override]
+                transposed: bool):
+        if transposed:
+            y = torch.ops.mkldnn._convolution_transpose_pointwise(
+                x, weight, bias, [padding] * 2, [0, 0], [stride] * 2, [1, 1], 1, "relu", [], "")
+        else:
+            y = torch.ops.mkldnn._convolution_pointwise(
+                x, weight, bias, [padding] * 2, [stride] * 2, [1, 1], 1, "relu", [], "")
         ctx.save_for_backward(x, weight, y)
-        ctx.conf = (stride, padding, bias.shape[0])
+        ctx.conf = (stride, padding, bias.shape[0], transposed)
         return y
 
     @staticmethod
     def backward(ctx, grad_y):  # type: ignore[override]
         x, weight, y = ctx.saved_tensors
-        stride, padding, out_ch = ctx.conf
+        stride, padding, out_ch, transposed = ctx.conf
         g = torch.ops.aten.threshold_backward(grad_y, y, 0)
         gx, gw, gb = torch.ops.aten.convolution_backward(
-            g, x, weight, [out_ch], [stride] * 2, [padding] * 2, [1, 1], False, [0, 0], 1,
+            g, x, weight, [out_ch], [stride] * 2, [padding] * 2, [1, 1], transposed, [0, 0], 1,
             list(ctx.needs_input_grad[:3]))
-        return gx, gw, gb, None, None
-
-
-class _DeconvReLU(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, x, weight, bias, stride: int, padding: int):  # type: ignore[override]
-        y = torch.ops.mkldnn._convolution_transpose_pointwise(
-            x, weight, bias, [padding] * 2, [0, 0], [stride] * 2, [1, 1], 1, "relu", [], "")
-        ctx.save_for_backward(x, weight, y)
-        ctx.conf = (stride, padding, bias.shape[0])
-        return y
-
-    @staticmethod
-    def backward(ctx, grad_y):  # type: ignore[override]
-        x, weight, y = ctx.saved_tensors
-        stride, padding, out_ch = ctx.conf
-        g = torch.ops.aten.threshold_backward(grad_y, y, 0)
-        gx, gw, gb = torch.ops.aten.convolution_backward(
-            g, x, weight, [out_ch], [stride] * 2, [padding] * 2, [1, 1], True, [0, 0], 1,
-            list(ctx.needs_input_grad[:3]))
-        return gx, gw, gb, None, None
+        return gx, gw, gb, None, None, None
 
 
 def conv_relu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, stride: int,
@@ -67,7 +55,7 @@ def conv_relu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, stride:
     """relu(conv2d(x, weight, bias)) for square stride and padding, fused where
     `fused_available(x)`. x, weight and bias must share a dtype (no autocast inside)."""
     if fused_available(x):
-        return _ConvReLU.apply(x, weight, bias, stride, padding)
+        return _ConvReLU.apply(x, weight, bias, stride, padding, False)
     return F.relu(F.conv2d(x, weight, bias, stride, padding))
 
 
@@ -75,5 +63,5 @@ def deconv_relu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, strid
                 padding: int) -> torch.Tensor:
     """relu(conv_transpose2d(x, weight, bias)), fused where `fused_available(x)`."""
     if fused_available(x):
-        return _DeconvReLU.apply(x, weight, bias, stride, padding)
+        return _ConvReLU.apply(x, weight, bias, stride, padding, True)
     return F.relu(F.conv_transpose2d(x, weight, bias, stride, padding))

@@ -29,6 +29,15 @@ def _case(transposed: bool, dtype: torch.dtype, seed: int = 0):
     return leaves, grad_out.to(dtype).contiguous(memory_format=cl)
 
 
+def _fns(transposed: bool):
+    """(fused, unfused reference) of relu(conv) or relu(conv_transpose), stride 2, padding 1."""
+    if transposed:
+        return (lambda x, w, b: deconv_relu(x, w, b, 2, 1),
+                lambda x, w, b: F.relu(F.conv_transpose2d(x, w, b, 2, 1)))
+    return (lambda x, w, b: conv_relu(x, w, b, 2, 1),
+            lambda x, w, b: F.relu(F.conv2d(x, w, b, 2, 1)))
+
+
 def _run(fn, leaves, grad_out):
     ins = [t.detach().clone().requires_grad_() for t in leaves]
     y = fn(*ins)
@@ -39,10 +48,7 @@ def _run(fn, leaves, grad_out):
 @pytest.mark.parametrize("transposed", [False, True])
 def test_fused_equals_unfused_fp32(transposed):
     leaves, grad_out = _case(transposed, torch.float32)
-    fused = (lambda x, w, b: deconv_relu(x, w, b, 2, 1)) if transposed else \
-        (lambda x, w, b: conv_relu(x, w, b, 2, 1))
-    plain = (lambda x, w, b: F.relu(F.conv_transpose2d(x, w, b, 2, 1))) if transposed else \
-        (lambda x, w, b: F.relu(F.conv2d(x, w, b, 2, 1)))
+    fused, plain = _fns(transposed)
     y_f, g_f = _run(fused, leaves, grad_out)
     y_p, g_p = _run(plain, leaves, grad_out)
     assert (y_p == 0).float().mean() > 0.2  # the ReLU cut part of the map: its mask is tested
@@ -57,10 +63,7 @@ def test_fused_equals_unfused_bf16(transposed):
     to bf16 rounding (a relative norm: an output that rounds to the other side of 0 moves its
     whole gradient), and keeps the NHWC layout."""
     leaves, grad_out = _case(transposed, torch.bfloat16)
-    fused = (lambda x, w, b: deconv_relu(x, w, b, 2, 1)) if transposed else \
-        (lambda x, w, b: conv_relu(x, w, b, 2, 1))
-    plain = (lambda x, w, b: F.relu(F.conv_transpose2d(x, w, b, 2, 1))) if transposed else \
-        (lambda x, w, b: F.relu(F.conv2d(x, w, b, 2, 1)))
+    fused, plain = _fns(transposed)
     y_f, g_f = _run(fused, leaves, grad_out)
     y_p, g_p = _run(plain, leaves, grad_out)
     assert fused(*leaves).is_contiguous(memory_format=torch.channels_last)

@@ -42,9 +42,10 @@ class SearchModel(Protocol):
 
     noise_dim: int
 
-    def dynamics_inference(self, state: torch.Tensor, action: torch.Tensor, noise: torch.Tensor
-                           ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(state [B, S], action [B], noise [B, noise_dim]) -> (next state, reward [B])."""
+    def dynamics_inference(self, state: torch.Tensor, action: torch.Tensor,
+                           noise: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(state [B, S], action [B], noise [B, noise_dim]) -> (next state, reward [B]); noise
+        None (`search.latent=mean`): the deterministic next state, no draw."""
         ...
 
     def prediction_inference(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -472,6 +473,7 @@ class BatchedMCTS:
         leaf_parent = np.zeros(T, dtype=np.int64)  # flat id of a new leaf's parent, -1 none
         leaf_slot = np.zeros(T, dtype=np.int64)  # and its flat slot index
         noise = np.zeros((P, T, model.noise_dim), dtype=np.float32)
+        sample_latents = cfg.latent == "sample"  # `mean`: no noise, the mixture's mean
         rewards = np.zeros((P, T))
         levels = np.arange(P)[:, None]
 
@@ -505,14 +507,16 @@ class BatchedMCTS:
             #    order, so every batch is the one the plain per-level loop would make), then
             #    one prediction call over all leaves.
             D = level
-            for t in range(T):
-                draw_noise(rngs[t], int(depth[t]), model.noise_dim, out=noise[: depth[t], t])
+            if sample_latents:
+                for t in range(T):
+                    draw_noise(rngs[t], int(depth[t]), model.noise_dim, out=noise[: depth[t], t])
             state, live = root_state, trees
             ends: list[np.ndarray] = []  # trees whose path ends at a level, and their states
             leaves: list[torch.Tensor] = []
             for lv in range(D):
                 state, r = model.dynamics_inference(
-                    state, torch.from_numpy(path_acts[lv, live]), torch.from_numpy(noise[lv, live]))
+                    state, torch.from_numpy(path_acts[lv, live]),
+                    torch.from_numpy(noise[lv, live]) if sample_latents else None)
                 rewards[lv, live] = r.numpy()
                 going = depth[live] > lv + 1
                 if not going.all():

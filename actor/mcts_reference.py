@@ -139,11 +139,13 @@ def search_one(model: SearchModel, root_state: torch.Tensor, root_logits: np.nda
                 break
 
         # open loop: re-sample the latents from the root along the action sequence
-        noise = draw_noise(rng, len(actions), model.noise_dim)
+        sample = cfg.latent == "sample"  # `mean`: the mixture's mean, no draw
+        noise = draw_noise(rng, len(actions), model.noise_dim) if sample else None
         state, rewards = root_state, []
         for level, a in enumerate(actions):
             state, r = model.dynamics_inference(
-                state, torch.tensor([a], dtype=torch.long), torch.as_tensor(noise[level:level + 1]))
+                state, torch.tensor([a], dtype=torch.long),
+                torch.as_tensor(noise[level:level + 1]) if sample else None)
             rewards.append(float(r.numpy()[0]))
         logits, v = model.prediction_inference(state)
         leaf_logits, leaf_value = logits.numpy()[0], float(v.numpy()[0])

@@ -164,6 +164,13 @@ class SearchConfig:
     range pUCT uses below the root, which at depth spans far more than the root's choices
     differ by: sigma then hardly moves the improved policy off the prior (run hc-gs, tree:
     the policy's entropy stayed at 7.4 of 8.3 nats for 40k env steps)."""
+    latent: Literal["sample", "mean"] = "sample"
+    """Which next latent the search's dynamics steps give (the `lucid` model). `sample`: a
+    draw from the MDN, fresh at every simulation along the node's action sequence (the paper's
+    open-loop search: a node's Q then averages the dynamics' outcomes, one draw per visit);
+    `mean`: the mixture's mean, the same latent at every visit, so Q differs between actions by
+    what the model expects of them and not by which draws their few visits got (20 simulations
+    give most candidates one or two). The training unroll samples either way."""
     sampled_actions: int = 16
     """`env.action_mode = sampled` only: K, the joint actions drawn per expanded node from the
     factorized policy (Sampled MuZero, Hubert et al. 2021); duplicates merge, and a candidate's

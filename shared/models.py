@@ -618,10 +618,11 @@ class LucidModel(nn.Module):
         logits, value = self.prediction_inference(state)  # = predict(), fewer dispatches
         return state, logits, value
 
-    def dynamics_inference(self, state: torch.Tensor, action: torch.Tensor, noise: torch.Tensor
-                           ) -> tuple[torch.Tensor, torch.Tensor]:
+    def dynamics_inference(self, state: torch.Tensor, action: torch.Tensor,
+                           noise: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         """g for the search: (state, action [B] long, noise [B, noise_dim]) -> (next state,
-        reward in real units). The latent is sampled from the MDN (open-loop re-sampling)."""
+        reward in real units). The latent is sampled from the MDN with the noise (open-loop
+        re-sampling), or is the mixture's mean where noise is None (`search.latent=mean`)."""
         if not torch.is_inference_mode_enabled():  # the batched search enters it once per run
             with torch.inference_mode():
                 return self.dynamics_inference(state, action, noise)
@@ -641,6 +642,11 @@ class LucidModel(nn.Module):
         x = torch.cat([z, emb], 1)
         h, c = torch.lstm_cell(x, (h, c), fp.w_ih, fp.w_hh, fp.b_ih, fp.b_hh)
         out = F.linear(h, fp.w_out, fp.b_out)
+        if noise is None:  # MixtureOut.mean(): the components' means weighted by pi
+            pi = out[:, :fp.K].softmax(-1)
+            mus = out[:, fp.K:fp.K + fp.K * fp.L].view(-1, fp.K, fp.L)
+            z = (pi.unsqueeze(-1) * mus).sum(1)
+            return torch.cat([z, h, c], 1), self.real_units(out[:, fp.reward_cols])
         u, eps = torch.split_with_sizes(noise, fp.noise_sizes, 1)
         cdf = out[:, :fp.K].softmax(-1).cumsum(-1)
         k = (cdf[:, :-1] < u).sum(-1, keepdim=True)  # inverse-cdf component

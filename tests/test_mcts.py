@@ -7,6 +7,8 @@ reference search must agree to rounding; the real model is float32 (1e-5).
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -243,10 +245,13 @@ def _compare_with_reference(model, root_state, root_logits, root_value, cfg, see
                                          float(root_value[t]), cfg, GAMMA,
                                          np.random.default_rng(s), add_noise)
         np.testing.assert_array_equal(res.visits[t], visits, err_msg=f"tree {t}")
-        np.testing.assert_allclose(res.root_value[t], value, rtol=0, atol=atol)
+        # rtol: float32 matrix products over T rows and over one row may round differently
+        # (measured on an AMD EPYC: 1e-6 relative on a two-hot model's values of ~-15)
+        rtol = 2e-6 if atol else 0
+        np.testing.assert_allclose(res.root_value[t], value, rtol=rtol, atol=atol)
         np.testing.assert_allclose(res.root_prior[t], root.child_priors, rtol=0, atol=1e-12)
         for a, child in root.children.items():
-            np.testing.assert_allclose(res.q[t, a], child.q(GAMMA), rtol=0, atol=atol)
+            np.testing.assert_allclose(res.q[t, a], child.q(GAMMA), rtol=rtol, atol=atol)
         assert int(res.num_nodes[t]) == _count_nodes(root)
     return res
 
@@ -314,6 +319,33 @@ def test_batched_equals_reference_on_real_model(kind, add_noise, value_head):
     cfg = _cfg(25, max_depth=6)
     _compare_with_reference(model, state, logits.numpy(), value.numpy(), cfg,
                             seeds=[7 * t + 1 for t in range(T)], add_noise=add_noise, atol=1e-5)
+
+
+@pytest.mark.parametrize("root", ["puct", "gumbel"])
+@pytest.mark.parametrize("add_noise", [False, True])
+def test_mean_latent_search_batched_equals_reference_and_ignores_the_draws(root, add_noise):
+    # search.latent=mean: the dynamics give the mixture's mean, so two searches that differ in
+    # their generators' draws only through the latents (no root noise) visit alike
+    spec, model = _real_model("lucid", "twohot")
+    T = 4
+    obs = torch.as_tensor(np.random.default_rng(9).standard_normal((T, *spec.stacked_shape)),
+                          dtype=torch.float32)
+    state, logits, value = model.initial_inference(obs)
+    cfg = _cfg(25, max_depth=6, latent="mean", root=root, gumbel_considered=4)
+    compare = _compare_gumbel_with_reference if root == "gumbel" else _compare_with_reference
+    compare(model, state, logits.numpy(), value.numpy(), cfg,
+            seeds=[11 * t + 3 for t in range(T)], add_noise=add_noise, atol=1e-5)
+    if not add_noise and root == "puct":
+        A = logits.shape[-1]
+        runs = [BatchedMCTS(cfg, A, GAMMA).run(model, state, logits.numpy(), value.numpy(),
+                                               _rngs([s + t for t in range(T)]), False)
+                for s in (100, 200)]
+        np.testing.assert_array_equal(runs[0].visits, runs[1].visits)
+        np.testing.assert_allclose(runs[0].root_value, runs[1].root_value, atol=1e-12)
+        sampled = BatchedMCTS(replace(cfg, latent="sample"), A, GAMMA).run(
+            model, state, logits.numpy(), value.numpy(), _rngs([100 + t for t in range(T)]),
+            False)
+        assert not np.allclose(sampled.root_value, runs[0].root_value)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -55,6 +55,23 @@ def test_dynamics_inference_equals_transition_and_mixture_sample(kind, value_hea
         torch.testing.assert_close(fast_reward, raw_reward * value_scale, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("value_head", ["scalar", "twohot"])
+def test_dynamics_inference_without_noise_is_the_mixture_mean(value_head):
+    model, spec = _model(kind="lucid", value_head=value_head, value_scale=1.0)
+    B = 6
+    state = torch.randn(B, model.state_dim)
+    action = torch.randint(0, spec.num_actions, (B,))
+    fast_state, fast_reward = model.dynamics_inference(state, action, None)
+    with torch.no_grad():
+        ref_state, raw_reward, mix = model.transition(state, action, None)
+        # by hand: the components' means weighted by their softmax weights
+        pi = torch.softmax(mix.logit_pi, -1)
+        by_hand = sum(pi[:, k:k + 1] * mix.mu[:, k] for k in range(mix.mu.shape[1]))
+    torch.testing.assert_close(fast_state, ref_state, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(fast_state[:, :model.latent_dim], by_hand, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(fast_reward, model.real_units(raw_reward), rtol=1e-5, atol=1e-6)
+
+
 @pytest.mark.parametrize("value_head,value_scale", [("scalar", 1.0), ("scalar", 3.0),
                                                     ("twohot", 1.0)])
 @pytest.mark.parametrize("kind,policy_head", [("lucid", "joint"), ("lucid", "factorized"),

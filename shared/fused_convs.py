@@ -12,14 +12,26 @@ saved output, then aten's own `convolution_backward`. The same numbers as F.conv
 
 from __future__ import annotations
 
+import functools
+
 import torch
 import torch.nn.functional as F
 
 
-def fused_available(x: torch.Tensor) -> bool:
-    """True where the fused op can run: a CPU tensor and a torch build with oneDNN."""
-    return (x.device.type == "cpu" and torch.backends.mkldnn.is_available()
-            and hasattr(torch.ops.mkldnn, "_convolution_pointwise"))
+@functools.cache
+def onednn_bf16() -> bool:
+    """True where oneDNN runs bf16 convolutions on this CPU (AVX512 BW/VL/DQ or AVX-NE-CONVERT;
+    an AMD EPYC without AVX512 has neither, and the op then raises)."""
+    return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
+def fused_available(x: torch.Tensor, dtype: torch.dtype | None = None) -> bool:
+    """True where the fused op can run on x in `dtype` (default x's): a CPU tensor, a torch
+    build with oneDNN and, for bf16, a CPU whose oneDNN has bf16 convolutions."""
+    if not (x.device.type == "cpu" and torch.backends.mkldnn.is_available()
+            and hasattr(torch.ops.mkldnn, "_convolution_pointwise")):
+        return False
+    return (dtype or x.dtype) != torch.bfloat16 or onednn_bf16()
 
 
 class _ConvReLU(torch.autograd.Function):

@@ -139,7 +139,7 @@ class ConvEncoder(nn.Module):
         """`in_scale`: x is the input times 1/in_scale (raw 0..255 frame values where the
         model reads [0, 1]): the first convolution's weight is scaled instead, the same
         function at one multiply per weight instead of one per input element."""
-        if self.conv_dtype is not None and fused_available(x):
+        if self.conv_dtype is not None and fused_available(x, self.conv_dtype):
             return self.fc(self._fused(x, in_scale).flatten(1).float())
         with conv_autocast(x, self.conv_dtype):
             if in_scale == 1.0:
@@ -187,7 +187,7 @@ class DeconvDecoder(nn.Module):
         x = F.relu(self.fc(z)).view(-1, self.c0, self.side, self.side)
         if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
-        if self.conv_dtype is not None and fused_available(x):
+        if self.conv_dtype is not None and fused_available(x, self.conv_dtype):
             # the fast path on the CPU: each ReLU fused into its transposed convolution
             dt = self.conv_dtype
             h = x.to(dt)

@@ -7,7 +7,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from shared.fused_convs import conv_relu, deconv_relu, fused_available
+from shared.fused_convs import conv_relu, deconv_relu, fused_available, onednn_bf16
 
 pytestmark = pytest.mark.skipif(not fused_available(torch.zeros(1)),
                                 reason="torch built without oneDNN (mkldnn)")
@@ -57,6 +57,9 @@ def test_fused_equals_unfused_fp32(transposed):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4, msg=name)
 
 
+@pytest.mark.skipif(not fused_available(torch.zeros(1)) or not onednn_bf16(),
+                    reason="this CPU's oneDNN has no bf16 convolutions (the fast path then "
+                           "takes the autocast route, tests/test_fast_update.py)")
 @pytest.mark.parametrize("transposed", [False, True])
 def test_fused_equals_unfused_bf16(transposed):
     """In bf16 (the fast path's dtype, NHWC) the fused call gives what conv + relu give in bf16,

@@ -332,6 +332,12 @@ class TrainingLoop:
         now = time.monotonic()
         if now - win["t"] > 0.5:
             self._report(m, win, now)
+        elif self.learner.step > win["step"]:
+            # the last updates came < 0.5 s after a report: their row still goes to
+            # metrics.csv (its last learner step is the run's), with the last window's rates
+            # (rates over a few milliseconds would read as spikes)
+            self.metrics.write(self._row(m, dict(self._perf)))
+            self.write_status()
 
     def _add_pictures(self, batch: Batch) -> None:
         """TensorBoard pictures of this batch; one that fails is logged, never fatal."""

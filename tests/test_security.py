@@ -215,8 +215,10 @@ seg = Segment(run_id, 0, 0, 0, -1, np.zeros((rows, *spec.frame_shape), spec.fram
               np.full((rows, spec.num_actions), 1 / spec.num_actions, np.float32),
               np.zeros(rows, np.float32), False, False)
 try:
+    # send_timeout 30 s: the HELLO waits for the CURVE handshake, which took over the 10 s
+    # default once with two training runs and the suite on 2 cores
     c = ReplayClient(replay, "actor", cfg.config_hash(), run_id, hello_timeout_ms=5000,
-                     security=sec)
+                     send_timeout_ms=30_000, security=sec)
     c.send_segment(seg)
     out["acks"] = c.recv_acks(5000)
     out["stats"] = {k: v for k, v in c.stats().items() if k in (

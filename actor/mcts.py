@@ -67,6 +67,38 @@ def draw_noise(rng: np.random.Generator, depth: int, noise_dim: int,
     return out
 
 
+def lookahead_logits(model: SearchModel, root_state: torch.Tensor, root_logits: np.ndarray,
+                     rngs: list[np.random.Generator], cfg: SearchConfig, discount: float
+                     ) -> np.ndarray:
+    """`search.root_lookahead`: root logits [T, A] whose softmax is (1 - w) prior + w
+    softmax(scale q1_hat) over K candidate actions per root (all A where K >= A, else K distinct
+    uniform draws from rngs[t]), Q1 = r + gamma v(s') from one batched mean-latent dynamics and
+    prediction call per root, q1_hat its min-max normalisation over the K (all 1 where they are equal).
+    Shared by both search implementations, so they start from the same prior."""
+    T, A = root_logits.shape
+    K = min(cfg.root_lookahead, A)
+    if K >= A:
+        cand = np.tile(np.arange(A), (T, 1))
+    else:
+        cand = np.stack([np.sort(r.choice(A, size=K, replace=False)) for r in rngs])
+    q1 = np.empty((T, K))
+    for t in range(T):  # one call per root: the same products as the one-tree twin's, bit for bit
+        nxt, reward = model.dynamics_inference(root_state[t:t + 1].expand(K, -1),
+                                               torch.from_numpy(np.ascontiguousarray(cand[t])),
+                                               None)
+        _, value = model.prediction_inference(nxt)
+        q1[t] = (reward.double() + discount * value.double()).numpy()
+    lo, hi = q1.min(1, keepdims=True), q1.max(1, keepdims=True)
+    qhat = np.where(hi > lo, (q1 - lo) / np.maximum(hi - lo, 1e-300), 1.0)
+    z = cfg.lookahead_scale * qhat
+    z = np.exp(z - z.max(1, keepdims=True))
+    look = np.zeros((T, A))
+    np.put_along_axis(look, cand, z / z.sum(1, keepdims=True), axis=1)
+    w = cfg.lookahead_weight
+    mixed = (1 - w) * softmax(root_logits) + w * look
+    return np.log(np.maximum(mixed, 1e-30)).astype(np.float32)
+
+
 def softmax(logits: np.ndarray) -> np.ndarray:
     """Priors from policy logits, float64. Both search implementations use this one function, so
     they see bit-identical priors (computed in float32 by torch: 4096-way softmaxes are hot)."""
@@ -405,6 +437,9 @@ class BatchedMCTS:
         """Search T trees from their root states; `rngs[t]` drives tree t's randomness."""
         cfg, C, gamma = self.cfg, self.C, self.discount
         T = root_state.shape[0]
+        if cfg.root_lookahead > 0:  # the one-step lookahead's prior, before any other draw
+            root_logits = lookahead_logits(model, root_state, np.asarray(root_logits), rngs,
+                                           cfg, gamma)
         N = cfg.simulations + 1  # each simulation adds at most one node
         M = T * (N + 1)
         trees = np.arange(T)

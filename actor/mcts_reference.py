@@ -18,6 +18,7 @@ from actor.mcts import (
     considered_visits,
     draw_gumbel,
     draw_noise,
+    lookahead_logits,
     node_candidates,
     noise_sampled_root,
     root_prior,
@@ -69,6 +70,9 @@ def search_one(model: SearchModel, root_state: torch.Tensor, root_logits: np.nda
     grid = (act_dim, bins): a sampled grid; the visits returned are then those of the root's
     candidates, in `root.cands` order."""
     A = root_logits.shape[-1]
+    if cfg.root_lookahead > 0:  # the one-step lookahead's prior, before any other draw
+        root_logits = lookahead_logits(model, root_state, np.asarray(root_logits)[None], [rng],
+                                       cfg, discount)[0]
     root = Node(1.0, 0, float(root_value))
     gumbel = cfg.root == "gumbel"
     acts: list[int] | range = range(A)  # a Gumbel root's action of each of its slots

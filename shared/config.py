@@ -171,6 +171,20 @@ class SearchConfig:
     `mean`: the mixture's mean, the same latent at every visit, so Q differs between actions by
     what the model expects of them and not by which draws their few visits got (20 simulations
     give most candidates one or two). The training unroll samples either way."""
+    root_lookahead: int = 0
+    """One-step lookahead at the root (enumerated action sets: `grid`, `codebook`): before the
+    simulations, K actions (all of them where K >= the action count, else K distinct ones drawn
+    uniformly) are evaluated in one batched model call, Q1(a) = r(a) + gamma v(s'_a) with the
+    dynamics' mean latent, and the root prior becomes (1 - w) prior + w softmax(scale q1_hat)
+    over them (q1_hat: Q1 min-max normalised over the K), w = `lookahead_weight`, scale =
+    `lookahead_scale`. With a peaked prior pUCT's 20 simulations visit the prior's mode and
+    little else (HalfCheetah: 1.3 distinct root actions per search, while the model ranked
+    thousands of the 4096 above the move it played), so the visit target cannot move the
+    policy; the lookahead puts the actions the model rates best among the candidates. 0: off."""
+    lookahead_weight: float = 0.5
+    """`root_lookahead`: w, the lookahead distribution's share of the root prior."""
+    lookahead_scale: float = 10.0
+    """`root_lookahead`: the inverse temperature of softmax(scale q1_hat), q1_hat in [0, 1]."""
     sampled_actions: int = 16
     """`env.action_mode = sampled` only: K, the joint actions drawn per expanded node from the
     factorized policy (Sampled MuZero, Hubert et al. 2021); duplicates merge, and a candidate's
@@ -738,6 +752,14 @@ def validate(cfg: RunConfig) -> RunConfig:
     need(s.gumbel_q_range in ("root", "tree"),
          f"search.gumbel_q_range: {s.gumbel_q_range!r} is not 'root' or 'tree'")
     need(s.gumbel_c_scale >= 0, f"search.gumbel_c_scale: {s.gumbel_c_scale} must be >= 0")
+    need(s.latent in ("sample", "mean"), f"search.latent: {s.latent!r} is not 'sample' or 'mean'")
+    need(s.root_lookahead >= 0, f"search.root_lookahead: {s.root_lookahead} must be >= 0")
+    need(0 <= s.lookahead_weight <= 1,
+         f"search.lookahead_weight: {s.lookahead_weight} must be in [0, 1]")
+    need(s.lookahead_scale >= 0, f"search.lookahead_scale: {s.lookahead_scale} must be >= 0")
+    need(s.root_lookahead == 0 or e.action_mode != "sampled",
+         "search.root_lookahead needs an enumerated action set (env.action_mode grid or "
+         "codebook): a sampled grid has no per-action root prior to mix into")
     need(s.sampled_actions >= 1,
          f"search.sampled_actions: {s.sampled_actions} must be at least 1")
     need(s.sampled_rule in ("sample", "top"),

@@ -13,7 +13,14 @@ import numpy as np
 import pytest
 import torch
 
-from actor.mcts import BatchedMCTS, SearchResult, considered_visits, select_action, softmax
+from actor.mcts import (
+    BatchedMCTS,
+    SearchResult,
+    considered_visits,
+    lookahead_logits,
+    select_action,
+    softmax,
+)
 from actor.mcts_reference import search_one
 from shared.config import EnvConfig, ModelConfig, SearchConfig
 from shared.envs import make_spec
@@ -645,3 +652,91 @@ def test_gumbel_root_range_is_the_completed_q_of_the_root():
         sig = (50.0 + res.visits[t].max()) * 0.1
         want = softmax(logits.numpy()[t] + sig * (q - q.min()) / (q.max() - q.min()))
         np.testing.assert_allclose(res.improved_policy[t], want, rtol=1e-9, atol=1e-12)
+
+
+# ----------------------------------------------------------------------------------------------
+# search.root_lookahead: the one-step lookahead's root prior
+# ----------------------------------------------------------------------------------------------
+
+
+def test_lookahead_prior_by_hand_on_a_real_model():
+    spec, model = _real_model("lucid", "twohot")
+    obs = torch.as_tensor(np.random.default_rng(3).standard_normal((2, *spec.stacked_shape)),
+                          dtype=torch.float32)
+    state, logits, _ = model.initial_inference(obs)
+    A, w, scale = logits.shape[-1], 0.3, 4.0
+    cfg = _cfg(8, root_lookahead=A, lookahead_weight=w, lookahead_scale=scale)
+    out = lookahead_logits(model, state, logits.numpy(), _rngs([0, 1]), cfg, GAMMA)
+    for t in range(2):
+        q1 = []
+        for a in range(A):  # one action at a time, through the training-side calls
+            with torch.no_grad():
+                nxt, r, _ = model.transition(state[t:t + 1], torch.tensor([a]), None)
+                _, v = model.predict(nxt)
+            q1.append(float(model.real_units(r)[0]) + GAMMA * float(model.real_units(v)[0]))
+        q1 = np.array(q1)
+        qhat = (q1 - q1.min()) / (q1.max() - q1.min())
+        want = (1 - w) * softmax(logits.numpy()[t]) + w * np.exp(scale * qhat) / np.exp(
+            scale * qhat).sum()
+        np.testing.assert_allclose(np.exp(out[t].astype(np.float64)), want, rtol=1e-4,
+                                   atol=1e-6)
+
+
+def test_lookahead_over_a_subset_puts_mass_on_its_candidates_only():
+    spec, model = _real_model("lucid", "scalar")
+    obs = torch.as_tensor(np.random.default_rng(4).standard_normal((3, *spec.stacked_shape)),
+                          dtype=torch.float32)
+    state, logits, _ = model.initial_inference(obs)
+    A = logits.shape[-1]
+    cfg = _cfg(8, root_lookahead=2, lookahead_weight=1.0)  # the prior's share 0
+    out = np.exp(lookahead_logits(model, state, logits.numpy(), _rngs([5, 6, 7]), cfg, GAMMA)
+                 .astype(np.float64))
+    assert ((out > 1e-6).sum(1) == 2).all(), out  # 2 of the 5 actions, distinct
+    np.testing.assert_allclose(out.sum(1), 1.0, atol=1e-5)
+    assert A == 5
+
+
+@pytest.mark.parametrize("add_noise", [False, True])
+def test_lookahead_finds_the_one_step_best_action_the_prior_hides(add_noise):
+    # 64 actions, the prior all on action 0, 8 simulations: pUCT alone visits the prior's
+    # choices and plays 0; with the lookahead every action is rated first, and the search
+    # plays the one that pays
+    A, best, T = 64, 37, 3
+    logits = np.full((T, A), -10.0)
+    logits[:, 0] = 10.0
+    roots = (torch.zeros(T, 1, dtype=torch.float64), logits, np.zeros(T))
+    plain = BatchedMCTS(_cfg(8), A, GAMMA).run(OneStepBest(A, best), *roots,
+                                               _rngs(range(T)), False)
+    assert (plain.visits.argmax(-1) == 0).all() and (plain.visits[:, best] == 0).all()
+    cfg = _cfg(8, root_lookahead=A)
+    res = BatchedMCTS(cfg, A, GAMMA).run(OneStepBest(A, best), *roots, _rngs(range(T)),
+                                         add_noise)
+    assert (res.visits.argmax(-1) == best).all(), res.visits
+    # w = 0.5 of the prior went to the best (e^10 / (e^10 + 63) of it), Dirichlet noise then
+    # takes its exploration_fraction 0.25 of the whole
+    assert (res.root_prior[:, best] > (0.37 if add_noise else 0.49)).all(), res.root_prior
+
+
+@pytest.mark.parametrize("K", [3, 5])
+@pytest.mark.parametrize("root", ["puct", "gumbel"])
+@pytest.mark.parametrize("add_noise", [False, True])
+def test_lookahead_batched_equals_reference(K, root, add_noise):
+    spec, model = _real_model("lucid", "twohot")
+    T = 4
+    obs = torch.as_tensor(np.random.default_rng(8).standard_normal((T, *spec.stacked_shape)),
+                          dtype=torch.float32)
+    state, logits, value = model.initial_inference(obs)
+    cfg = _cfg(20, max_depth=6, latent="mean", root=root, gumbel_considered=4,
+               root_lookahead=K)
+    compare = _compare_gumbel_with_reference if root == "gumbel" else _compare_with_reference
+    compare(model, state, logits.numpy(), value.numpy(), cfg,
+            seeds=[13 * t + 1 for t in range(T)], add_noise=add_noise, atol=1e-5)
+
+
+def test_lookahead_is_refused_on_a_sampled_grid():
+    from shared.config import ConfigError, RunConfig, validate
+    cfg = RunConfig(env=EnvConfig(env_id="Humanoid-v5", action_mode="sampled", bins=3),
+                    model=ModelConfig(policy_head="factorized"),
+                    search=SearchConfig(root_lookahead=16))
+    with pytest.raises(ConfigError, match="root_lookahead"):
+        validate(cfg)

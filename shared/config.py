@@ -183,8 +183,11 @@ class SearchConfig:
     policy; the lookahead puts the actions the model rates best among the candidates. 0: off."""
     lookahead_weight: float = 0.5
     """`root_lookahead`: w, the lookahead distribution's share of the root prior."""
-    lookahead_scale: float = 10.0
-    """`root_lookahead`: the inverse temperature of softmax(scale q1_hat), q1_hat in [0, 1]."""
+    lookahead_scale: float = 50.0
+    """`root_lookahead`: the inverse temperature of softmax(scale q1_hat), q1_hat in [0, 1].
+    Over hundreds of candidates many lie near the top: at 10 the share w spread over dozens
+    of them, each below the prior's own top actions, and the search visited the prior's
+    choices as before (a HalfCheetah checkpoint); at 50 it goes to the best few."""
     sampled_actions: int = 16
     """`env.action_mode = sampled` only: K, the joint actions drawn per expanded node from the
     factorized policy (Sampled MuZero, Hubert et al. 2021); duplicates merge, and a candidate's

@@ -688,7 +688,7 @@ def test_lookahead_over_a_subset_puts_mass_on_its_candidates_only():
                           dtype=torch.float32)
     state, logits, _ = model.initial_inference(obs)
     A = logits.shape[-1]
-    cfg = _cfg(8, root_lookahead=2, lookahead_weight=1.0)  # the prior's share 0
+    cfg = _cfg(8, root_lookahead=2, lookahead_weight=1.0, lookahead_scale=1.0)  # no prior
     out = np.exp(lookahead_logits(model, state, logits.numpy(), _rngs([5, 6, 7]), cfg, GAMMA)
                  .astype(np.float64))
     assert ((out > 1e-6).sum(1) == 2).all(), out  # 2 of the 5 actions, distinct

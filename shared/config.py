@@ -431,9 +431,12 @@ def _pixel_locomotion(name: str, state: RunConfig) -> RunConfig:
     # of 1 was no better on pixels (run pxd-hopper-r1, distributed: 48 at 25k env steps where
     # the preset had 98), and at the 14-16 updates/s the learner then made (a pixel update is
     # ~45 ms on a free core, `lucidzero bench learner`) 100k env steps do not fit in 2 hours.
+    # The search keeps the paper's sampled latents: the state preset's mixture mean
+    # (halfcheetah-state) has not been measured from pixels.
     return replace(
         state, preset=name,
         env=replace(state.env, obs_mode="pixels", image_size=64, frame_stack=2),
+        search=replace(state.search, latent="sample"),
         model=replace(state.model, decode_stack=True, normalize_state=False),
         train=replace(state.train, pretrain_steps=2000, root_latent="sample",
                       recon_loss_weight=0.01, kl_weight=state.train.kl_weight * 0.01,
@@ -499,8 +502,12 @@ def _preset_halfcheetah_state() -> RunConfig:
     # State components standardised (model.normalize_state): run hc-norm doubled what the
     # preset reached in raw units (537.6 at 100k; README, "Does it learn?"). A replay ratio
     # of 1 changed nothing in raw units (540 at 35k) and costs twice the wall time.
+    # The search's dynamics at their mixture mean (search.latent=mean): seeds 0, 1, 2 gave
+    # 409, 622 and -392 at 40k env steps where the sampled latents gave 177 and -161 (seeds 0
+    # and 1, runs hc-mean-s* against hc-base*; README, "Does it learn?").
     cfg = _state_locomotion("halfcheetah-state", _HALFCHEETAH)
-    return replace(cfg, model=replace(cfg.model, normalize_state=True))
+    return replace(cfg, model=replace(cfg.model, normalize_state=True),
+                   search=replace(cfg.search, latent="mean"))
 
 
 def _preset_humanoid_state() -> RunConfig:

@@ -75,6 +75,7 @@ def search_one(model: SearchModel, root_state: torch.Tensor, root_logits: np.nda
                                        cfg, discount)[0]
     root = Node(1.0, 0, float(root_value))
     gumbel = cfg.root == "gumbel"
+    sample = cfg.latent == "sample"  # `mean`: the dynamics' mixture mean, no draw
     acts: list[int] | range = range(A)  # a Gumbel root's action of each of its slots
     if grid and gumbel:
         # m distinct sampled actions with a uniform prior; Gumbel MuZero over their slots
@@ -143,7 +144,6 @@ def search_one(model: SearchModel, root_state: torch.Tensor, root_logits: np.nda
                 break
 
         # open loop: re-sample the latents from the root along the action sequence
-        sample = cfg.latent == "sample"  # `mean`: the mixture's mean, no draw
         noise = draw_noise(rng, len(actions), model.noise_dim) if sample else None
         state, rewards = root_state, []
         for level, a in enumerate(actions):

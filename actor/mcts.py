@@ -193,13 +193,25 @@ def node_candidates(logp: np.ndarray, rngs: list[np.random.Generator], cfg: Sear
 
 
 def sample_distinct(logp: np.ndarray, rng: np.random.Generator, m: int, act_dim: int, bins: int,
-                    mode_first: bool = False) -> np.ndarray:
+                    mode_first: bool = False, widen: int = 0, widen_temperature: float = 1.0
+                    ) -> np.ndarray:
     """The m distinct root actions of a Gumbel root over a sampled grid, int64 [m] ascending:
-    m draws from the factorized policy logp [act_dim * bins] (`sample_candidates`), and where
-    they repeat, uniformly random joint actions not drawn yet until there are m (EfficientZero V2
-    widens part of its root samples for exploration the same way). Needs m <= bins**act_dim."""
-    cand, _ = sample_candidates(logp[None], rng.random((1, m, act_dim)), bins, mode_first)
-    got = [int(a) for a in cand[0] if a >= 0]
+    m draws from the factorized policy logp [act_dim * bins] (`sample_candidates`), the last
+    `widen` of them from the policy tempered by widen_temperature (each actuator's
+    softmax(logp / tau): `search.widened_actions`), and where they repeat, uniformly random
+    joint actions not drawn yet until there are m (EfficientZero V2 widens part of its root
+    samples for exploration the same way). Needs m <= bins**act_dim."""
+    u = rng.random((1, m, act_dim))
+    got: list[int] = []
+    if m > widen:
+        cand, _ = sample_candidates(logp[None], u[:, : m - widen], bins, mode_first)
+        got = [int(a) for a in cand[0] if a >= 0]
+    if widen > 0:
+        lt = np.asarray(logp, dtype=np.float64).reshape(act_dim, bins) / widen_temperature
+        lt = lt - lt.max(-1, keepdims=True)
+        lt = lt - np.log(np.exp(lt).sum(-1, keepdims=True))
+        wc, _ = sample_candidates(lt.reshape(1, -1), u[:, m - widen:], bins)
+        got = sorted(set(got) | {int(a) for a in wc[0] if a >= 0})
     seen, A = set(got), bins**act_dim
     while len(got) < m:
         a = int(rng.integers(A))
@@ -240,10 +252,22 @@ def considered_visits(m: int, n: int) -> tuple[int, ...]:
     return tuple(seq[:n])
 
 
-def draw_gumbel(rng: np.random.Generator, num_actions: int, add_noise: bool) -> np.ndarray:
-    """The Gumbel(0) draw g [A] float64 of one Gumbel root; zeros when not exploring (evaluation).
-    Drawn before any simulation, where a pUCT root draws its Dirichlet noise."""
-    return rng.gumbel(size=num_actions) if add_noise else np.zeros(num_actions)
+def draw_gumbel(rng: np.random.Generator, num_actions: int, add_noise: bool,
+                cfg: SearchConfig | None = None) -> np.ndarray:
+    """The Gumbel(0) draw g [A] float64 of one Gumbel root; zeros when not exploring (evaluation)
+    or with `search.gumbel_noise` off. Drawn before any simulation, where a pUCT root draws its
+    Dirichlet noise."""
+    if add_noise and (cfg is None or cfg.gumbel_noise):
+        return rng.gumbel(size=num_actions)
+    return np.zeros(num_actions)
+
+
+def best_target(improved: np.ndarray, slot: np.ndarray) -> np.ndarray:
+    """`search.gumbel_target = best`: the policy target [T, A] that puts all of its mass on the
+    slot each root plays (slot [T]), in place of the improved policy [T, A]."""
+    out = np.zeros_like(improved)
+    out[np.arange(out.shape[0]), slot] = 1.0
+    return out
 
 
 def select_action(visits: np.ndarray, temperature: float, rng: np.random.Generator) -> int:
@@ -471,16 +495,17 @@ class BatchedMCTS:
             rcand = cand_f[M * C:].reshape(T, m)
             rchild = child_f[M * C:].reshape(T, m)
             rcand[:] = np.stack([sample_distinct(root_logits[t], rngs[t], m, act_dim, bins,
-                                                 cfg.sampled_mode_first) for t in range(T)])
+                                                 cfg.sampled_mode_first, cfg.widened_actions,
+                                                 cfg.widen_temperature) for t in range(T)])
             logits64 = np.zeros((T, m))
             full_root_prior = np.full((T, m), 1.0 / m)
-            gl = np.stack([draw_gumbel(r, m, add_noise) for r in rngs]) + logits64
+            gl = np.stack([draw_gumbel(r, m, add_noise, cfg) for r in rngs]) + logits64
             prior_f[M * C:] = 1.0 / m
             root_slot0 = M * C + trees * m
         elif self.gumbel:
             full_root_prior = softmax(root_logits)  # no Dirichlet noise: g is the exploration
             logits64 = np.asarray(root_logits, dtype=np.float64)
-            gl_full = np.stack([draw_gumbel(r, self.A, add_noise) for r in rngs]) + logits64
+            gl_full = np.stack([draw_gumbel(r, self.A, add_noise, cfg) for r in rngs]) + logits64
             rcand = cand_f[M * C:].reshape(T, m)
             rchild = child_f[M * C:].reshape(T, m)
             rcand[:] = top_candidates(gl_full, m)
@@ -686,7 +711,10 @@ class BatchedMCTS:
         improved = softmax(logits64 + sig * ((completed - lo[:, None]) / den))
         qc = (np.where(vis, q, v_mix[:, None]) - lo[:, None]) / den
         score = np.where(cv == cv.max(1, keepdims=True), gl + sig * qc, -np.inf)
-        return improved, rcand[np.arange(T), score.argmax(axis=1)]
+        action = rcand[np.arange(T), score.argmax(axis=1)]
+        if cfg.gumbel_target == "best":
+            improved = best_target(improved, action)
+        return improved, action
 
     def _select(self, tr: _Trees, ids: np.ndarray, nd: np.ndarray, dm: np.ndarray
                 ) -> np.ndarray:

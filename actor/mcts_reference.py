@@ -81,11 +81,12 @@ def search_one(model: SearchModel, root_state: torch.Tensor, root_logits: np.nda
         # m distinct sampled actions with a uniform prior; Gumbel MuZero over their slots
         m = min(cfg.gumbel_considered, cfg.sampled_actions, grid[1] ** grid[0])
         acts = [int(a) for a in sample_distinct(root_logits, rng, m, grid[0], grid[1],
-                                                cfg.sampled_mode_first)]
+                                                cfg.sampled_mode_first, cfg.widened_actions,
+                                                cfg.widen_temperature)]
         root.cands, root.cand_priors = list(acts), [1.0 / m] * m
         root.child_priors = np.full(m, 1.0 / m)
         logits64 = np.zeros(m)
-        gl = draw_gumbel(rng, m, add_noise) + logits64
+        gl = draw_gumbel(rng, m, add_noise, cfg) + logits64
         considered = list(range(m))
         schedule = considered_visits(m, cfg.simulations)
     elif grid:
@@ -98,7 +99,7 @@ def search_one(model: SearchModel, root_state: torch.Tensor, root_logits: np.nda
     elif gumbel:
         root.child_priors = softmax(root_logits)  # no Dirichlet noise
         logits64 = np.asarray(root_logits, dtype=np.float64)
-        gl = draw_gumbel(rng, A, add_noise) + logits64  # g + logits
+        gl = draw_gumbel(rng, A, add_noise, cfg) + logits64  # g + logits
         m = min(cfg.gumbel_considered, A)
         # top-m of g + logits, ties to the lower action; kept in ascending action order
         considered = sorted(sorted(range(A), key=lambda a: (-gl[a], a))[:m])
@@ -267,3 +268,6 @@ def _gumbel_final(root: Node, considered: list[int], gl: np.ndarray, logits: np.
             best, best_a = score, a
     root.action = acts[best_a]
     root.considered = [acts[a] for a in considered]
+    if cfg.gumbel_target == "best":  # all of the target on the slot played
+        root.improved_policy = np.zeros(A)
+        root.improved_policy[best_a] = 1.0

@@ -164,6 +164,24 @@ class SearchConfig:
     range pUCT uses below the root, which at depth spans far more than the root's choices
     differ by: sigma then hardly moves the improved policy off the prior (run hc-gs, tree:
     the policy's entropy stayed at 7.4 of 8.3 nats for 40k env steps)."""
+    gumbel_noise: bool = True
+    """Gumbel root: draw g ~ Gumbel(0) in training play (Gumbel MuZero). False: g = 0 in
+    training too, the root plays the searched best action and exploration comes from the
+    candidates themselves (a sampled grid's draws, `widened_actions`): EfficientZero V2's
+    released setting for continuous control (`use_gumble_noise` off)."""
+    gumbel_target: Literal["improved", "best"] = "improved"
+    """Gumbel root: the policy target. `improved`: pi' = softmax(logits + sigma(completed Q))
+    (Gumbel MuZero). `best`: all of the target on the action the root plays (a sampled grid:
+    each actuator's bin of it), EfficientZero V2's loss -log pi(a_best) for action dimensions
+    above 1: over a sampled root's m candidates the improved policy's per-actuator marginals
+    stay near the proposal's, and the policy hardly sharpens (run hc-gs: 7.4 of 8.3 nats)."""
+    widened_actions: int = 0
+    """Gumbel root over a sampled grid: how many of its m candidates are drawn from the
+    policy tempered by `widen_temperature` (each actuator's softmax(log pi / tau)) instead of
+    the policy itself, so the root keeps trying actions the policy has left (EfficientZero V2
+    draws 12 of its 16 root samples with the Gaussian's sigma x 3). 0: off."""
+    widen_temperature: float = 3.0
+    """`widened_actions`: tau of the tempered draws (1: the policy itself)."""
     latent: Literal["sample", "mean"] = "sample"
     """Which next latent the search's dynamics steps give (the `lucid` model). `sample`: a
     draw from the MDN, fresh at every simulation along the node's action sequence (the paper's
@@ -762,6 +780,16 @@ def validate(cfg: RunConfig) -> RunConfig:
     need(s.gumbel_q_range in ("root", "tree"),
          f"search.gumbel_q_range: {s.gumbel_q_range!r} is not 'root' or 'tree'")
     need(s.gumbel_c_scale >= 0, f"search.gumbel_c_scale: {s.gumbel_c_scale} must be >= 0")
+    need(s.gumbel_target in ("improved", "best"),
+         f"search.gumbel_target: {s.gumbel_target!r} is not 'improved' or 'best'")
+    need(0 <= s.widened_actions <= min(s.gumbel_considered, s.sampled_actions),
+         f"search.widened_actions: {s.widened_actions} must be in [0, min(gumbel_considered, "
+         f"sampled_actions)]: they are part of a sampled Gumbel root's candidates")
+    need(s.widen_temperature > 0,
+         f"search.widen_temperature: {s.widen_temperature} must be > 0")
+    need(s.widened_actions == 0 or (s.root == "gumbel" and e.action_mode == "sampled"),
+         "search.widened_actions needs a Gumbel root over a sampled grid (search.root=gumbel, "
+         "env.action_mode=sampled): other roots do not draw their candidates")
     need(s.latent in ("sample", "mean"), f"search.latent: {s.latent!r} is not 'sample' or 'mean'")
     need(s.root_lookahead >= 0, f"search.root_lookahead: {s.root_lookahead} must be >= 0")
     need(0 <= s.lookahead_weight <= 1,

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from actor.mcts import BatchedMCTS, grid_marginals, sample_candidates, top_joint
+from actor.mcts import BatchedMCTS, grid_marginals, sample_candidates, sample_distinct, top_joint
 from actor.mcts_reference import search_one
 from shared.config import ConfigError, EnvConfig, SearchConfig, load_config
 from shared.envs import EnvError, make_spec
@@ -229,10 +229,16 @@ def _count(node) -> int:
 @pytest.mark.parametrize("add_noise", [False, True])
 @pytest.mark.parametrize("max_depth,k,m,simulations", [(50, 8, 8, 20), (3, 16, 6, 32),
                                                        (50, 4, 16, 10)])
-def test_sampled_gumbel_batched_equals_reference(add_noise, max_depth, k, m, simulations):
+@pytest.mark.parametrize("ez", [False, True])
+def test_sampled_gumbel_batched_equals_reference(add_noise, max_depth, k, m, simulations, ez):
+    """ez: EfficientZero V2's continuous-control root (no Gumbel noise, half the candidates
+    widened, the best action as the target, the mode among the candidates)."""
     D, bins, T = 3, 5, 3
     model = GridToy(D, bins, seed=k + m)
-    cfg = _scfg(simulations, k, max_depth=max_depth, root="gumbel", gumbel_considered=m)
+    extra = dict(gumbel_noise=False, gumbel_target="best", widened_actions=min(k, m) // 2,
+                 widen_temperature=3.0, sampled_mode_first=True) if ez else {}
+    cfg = _scfg(simulations, k, max_depth=max_depth, root="gumbel", gumbel_considered=m,
+                **extra)
     g = torch.Generator().manual_seed(11)
     root_state = torch.randn(T, 4, generator=g, dtype=torch.float64)
     root_logits, root_value = (t.numpy() for t in model.prediction_inference(root_state))
@@ -255,6 +261,58 @@ def test_sampled_gumbel_batched_equals_reference(add_noise, max_depth, k, m, sim
         assert int(res.num_nodes[t]) == _count(root)
     pol = res.marginal_policy(D, bins)
     np.testing.assert_allclose(pol.sum(1), 1.0)
+    if ez:  # the target is the played action, bin by bin
+        radix = bins ** np.arange(D - 1, -1, -1)
+        for t in range(T):
+            a = int(res.action[t])
+            want = np.zeros((D, bins))
+            want[np.arange(D), (a // radix) % bins] = 1.0 / D
+            np.testing.assert_array_equal(pol[t], want.ravel())
+
+
+def test_widened_candidates_follow_the_tempered_policy():
+    """A policy with 0.997 on one bin per actuator: a widened draw at tau = 3 takes each bin
+    with softmax(log p / 3) (0.73 on the mode, 0.067 on each other bin), and a root of 16 with
+    12 widened holds 16 distinct actions, the mode among them."""
+    D, bins = 3, 5
+    p = np.full((D, bins), 0.00075)
+    p[:, 2] = 0.997
+    logp = np.log(p).ravel()
+    pt = p ** (1 / 3)
+    pt /= pt.sum(1, keepdims=True)
+    radix = bins ** np.arange(D - 1, -1, -1)
+    share = np.zeros((D, bins))
+    n = 20000
+    for s in range(n):  # m = 1, all of it widened: one tempered draw, no mode, no filler
+        a = int(sample_distinct(logp, np.random.default_rng(s), 1, D, bins, True, 1, 3.0)[0])
+        share[np.arange(D), (a // radix) % bins] += 1.0 / n
+    np.testing.assert_allclose(share, pt, atol=0.01)
+    mode = int(2 * radix.sum())
+    for s in range(50):
+        c = sample_distinct(logp, np.random.default_rng(s), 16, D, bins, True, 12, 3.0)
+        assert len(set(c.tolist())) == 16 and (np.diff(c) > 0).all() and mode in c
+
+
+def test_gumbel_noise_off_plays_the_searched_best_action():
+    """A Gumbel root over all 16 actions of a 4 x 4 grid (uniform policy, deterministic
+    one-step payoffs, 32 simulations): with g = 0 in training it plays the best-paying action
+    on every seed; with g on, Sequential Halving's first round is ordered by g, and the action
+    played varies between seeds."""
+    D, bins = 2, 4
+    model = ContinuousTarget([0.3, -0.3], bins)  # best bins: 1/3 and -1/3
+    root = torch.zeros(1, 1, dtype=torch.float64)
+    logits = model.prediction_inference(root)[0].numpy()
+    best = 2 * bins + 1
+    plays = {True: [], False: []}
+    for noise in plays:
+        cfg = _scfg(32, 16, root="gumbel", gumbel_considered=16, gumbel_noise=noise)
+        for s in range(12):
+            res = BatchedMCTS(cfg, bins**D, GAMMA, grid=(D, bins)).run(
+                model, root, logits, np.zeros(1), [np.random.default_rng(s)], True)
+            assert sorted(res.root_actions[0].tolist()) == list(range(16))  # all 16 actions
+            plays[noise].append(int(res.action[0]))
+    assert plays[False] == [best] * 12
+    assert len(set(plays[True])) > 1
 
 
 def test_sampled_gumbel_and_marginal_targets_find_a_continuous_optimum():
@@ -508,3 +566,20 @@ def test_inline_training_runs_on_a_sampled_grid(tmp_path):
     assert (run / "eval.csv").read_text().count("\n") >= 2
     spec = json.loads((run / "env_spec.json").read_text())
     assert spec["action_table"] is None and spec["num_actions"] == 3**17
+
+
+@pytest.mark.parametrize("search, text", [
+    (dict(root="puct", widened_actions=4), "needs a Gumbel root over a sampled grid"),
+    (dict(root="gumbel", widened_actions=17), "widened_actions: 17 must be in"),
+    (dict(root="gumbel", widened_actions=4, widen_temperature=0.0), "widen_temperature"),
+    (dict(root="gumbel", gumbel_target="argmax"), "gumbel_target"),
+])
+def test_bad_widened_root_settings_are_refused_naming_the_field(search, text):
+    from shared.config import ModelConfig, RunConfig, validate
+    cfg = RunConfig(env=EnvConfig(env_id="Humanoid-v5", action_mode="sampled", bins=3),
+                    model=ModelConfig(policy_head="factorized"),
+                    search=SearchConfig(sampled_actions=16, gumbel_considered=16, **search))
+    with pytest.raises(ConfigError, match=text):
+        validate(cfg)
+    validate(replace(cfg, search=SearchConfig(sampled_actions=16, gumbel_considered=16,
+                                              root="gumbel", widened_actions=12)))

@@ -3,6 +3,7 @@
     lucidzero explain latent  --run-dir D [--checkpoint F] [--samples 8] [--steps 200]
     lucidzero explain imagine --run-dir D [--horizon 10] [--dyn-samples 3] [--start T]
     lucidzero explain tree    --run-dir D [--step K] [--simulations 300] [--top-k 3]
+    lucidzero explain ranking --run-dir D [--samples 10] [--candidates 24] [--horizon 20]
     lucidzero explain curves  --run-dir A [--run-dir B ...] [--label L ...] [--out DIR]
     lucidzero explain report  --run-dir D [--gather-only] [--steps 200]
 
@@ -27,7 +28,7 @@ from pathlib import Path
 # explain/ and torch are imported inside the functions: launch.cli's parser imports this module
 # for every `lucidzero` command, and explain/ loads matplotlib, torch and MuJoCo.
 
-WHAT = ("latent", "imagine", "tree", "curves", "report")
+WHAT = ("latent", "imagine", "tree", "ranking", "curves", "report")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -43,8 +44,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, default=200,
                    help="latent/imagine: environment steps played to pick states from; "
                         "report: most steps of the episode video when it is made")
-    p.add_argument("--samples", type=int, default=8, help="latent: states shown")
-    p.add_argument("--horizon", type=int, default=10, help="imagine: dynamics steps")
+    p.add_argument("--samples", type=int, default=None,
+                   help="latent: states shown (default 8); ranking: states probed (default 10)")
+    p.add_argument("--horizon", type=int, default=None,
+                   help="imagine: dynamics steps (default 10); ranking: simulator steps of the "
+                        "policy's mode after each candidate (default 20)")
+    p.add_argument("--candidates", type=int, default=24,
+                   help="ranking: random actions per state besides the played one and its "
+                        "single-actuator deviations")
     p.add_argument("--dyn-samples", type=int, default=3,
                    help="imagine: samples of the stochastic dynamics (extra rows)")
     p.add_argument("--start", type=int, default=0, help="imagine: first step of the segment")
@@ -66,12 +73,21 @@ def _makers(args, loaded) -> dict:
     from explain.curves import run_curves
     from explain.imagine import run_imagine
     from explain.latent import run_latent
+    from explain.ranking import run_ranking
     from explain.tree import run_tree
 
+    samples = args.samples
+    horizon = args.horizon
+
     return {
-        "latent": lambda: run_latent(loaded, args.samples, args.steps, args.policy, args.seed),
-        "imagine": lambda: run_imagine(loaded, args.horizon, args.dyn_samples, args.steps,
-                                       args.start, args.policy, args.seed),
+        "latent": lambda: run_latent(loaded, 8 if samples is None else samples, args.steps,
+                                     args.policy, args.seed),
+        "imagine": lambda: run_imagine(loaded, 10 if horizon is None else horizon,
+                                       args.dyn_samples, args.steps, args.start, args.policy,
+                                       args.seed),
+        "ranking": lambda: run_ranking(loaded, 10 if samples is None else samples,
+                                       args.candidates, 20 if horizon is None else horizon,
+                                       args.steps, args.policy, args.seed),
         "tree": lambda: run_tree(loaded, args.step, args.simulations, args.top_k,
                                  args.max_nodes, args.policy, args.seed,
                                  max_depth=args.max_depth),
@@ -128,6 +144,9 @@ def run(args) -> int:
             makers = None
             if not args.gather_only:
                 makers = _makers(args, loaded)
+                # the ranking check runs the simulator for every candidate (minutes on a
+                # locomotion task): its own command, not part of the report
+                makers.pop("ranking")
                 if loaded is None:
                     makers = {"curves": makers["curves"]}
             paths = run_report(loaded, run_dir, makers, notes)

@@ -566,6 +566,16 @@ class LucidEnv:
                            f"[{self._model.nv}], got {qpos.shape} and {qvel.shape}")
         self._env.set_state(qpos, qvel)
 
+    def restore(self, qpos: np.ndarray, qvel: np.ndarray, step: int) -> None:
+        """Put the simulator back to (qpos, qvel) as at decision `step` of an episode, which then
+        goes on from there (what-if rollouts from a recorded state: `explain ranking`); the time
+        limit counts from `step`. Needs a reset() first."""
+        if not self._seeded:
+            raise EnvError("restore() before the first reset(); call reset()")
+        self.set_state(qpos, qvel)
+        self._t = int(step)
+        self._done = False
+
     def close(self) -> None:
         """Free the GL contexts and the env."""
         for renderer in self._renderers.values():

@@ -311,3 +311,82 @@ def test_report_loads_in_headless_chromium(smoke_run, capsys):
     body = out.stdout[out.stdout.find("<body"):].split(">", 1)[0]
     assert 'data-images-ok="4/4"' in body, body
     assert 'data-images-failed=""' in body and "data-js-error" not in body, body
+
+
+# -- explain ranking ----------------------------------------------------------------------------
+
+
+def test_spearman_and_deviations_by_hand():
+    from explain.ranking import deviations, spearman
+    from shared.config import EnvConfig
+    from shared.envs import make_spec
+
+    assert spearman([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
+    assert spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
+    # ties take their mean rank: ranks (0, 1.5, 1.5, 3) against (0, 1, 2, 3)
+    ra, rb = np.array([0, 1.5, 1.5, 3]), np.arange(4.0)
+    assert spearman([1, 5, 5, 9], [1, 2, 3, 4]) == pytest.approx(np.corrcoef(ra, rb)[0, 1])
+    assert np.isnan(spearman([1, 1, 1], [1, 2, 3]))
+    spec = make_spec(EnvConfig(env_id="Hopper-v5", obs_mode="state", bins=4))
+    a = 1 * 16 + 2 * 4 + 3  # bins (1, 2, 3)
+    devs = deviations(spec, a)
+    assert len(devs) == 3 * 3 and a not in devs and len(set(devs)) == 9
+    for d in devs:  # exactly one actuator's bin differs
+        assert (spec.action_bins(d) != spec.action_bins(a)).sum() == 1
+
+
+def test_restored_simulator_replays_the_recorded_episode_and_the_rollout_values_add_up(tmp_path):
+    """restore() puts the simulator back so that the recorded actions give the recorded rewards
+    again; with horizon 0 the true value of a candidate is r + gamma v(o'), the oracle's."""
+    from explain.common import load_run, play_episodes
+    from explain.ranking import Prober
+
+    run = _untrained_run(tmp_path / "st", ["env.env_id=Hopper-v5", "env.obs_mode=state",
+                                          "env.frame_stack=1", "env.max_episode_steps=60"])
+    loaded = load_run(run)
+    ep = play_episodes(loaded, 40, "random", seed=3)[0]
+    assert ep.length >= 10
+    prober = Prober(loaded, horizon=0, seed=0)
+    try:
+        t = 5
+        prober.env.restore(ep.qpos[t], ep.qvel[t], t)
+        for i in range(t, min(t + 5, ep.length)):
+            _, r, _, _ = prober.env.step(int(ep.actions[i]))
+            assert r == pytest.approx(float(ep.rewards[i]), abs=1e-6)  # stored as float32
+        true, oracle = prober.simulate(ep.qpos[t], ep.qvel[t], t, [ep.frames[t]],
+                                       int(ep.actions[t]))
+        assert true == pytest.approx(oracle)
+        assert float(ep.rewards[t]) + prober.gamma * prober.mode(ep.stacks[t + 1])[1] == \
+            pytest.approx(oracle, abs=1e-6)
+        prober.horizon = 3  # r_t + gamma r_{t+1}' ... with the policy's mode after the first
+        true3, _ = prober.simulate(ep.qpos[t], ep.qvel[t], t, [ep.frames[t]], int(ep.actions[t]))
+        prober.env.restore(ep.qpos[t], ep.qvel[t], t)
+        obs, r, term, _ = prober.env.step(int(ep.actions[t]))
+        want, disc = r, 1.0
+        for _ in range(3):
+            a, _ = prober.mode(obs)
+            disc *= prober.gamma
+            obs, r, term, _ = prober.env.step(a)
+            want += disc * r
+            if term:
+                break
+        if not term:
+            want += disc * prober.gamma * prober.mode(obs)[1]
+        assert true3 == pytest.approx(want, abs=1e-6)
+    finally:
+        prober.close()
+
+
+def test_explain_ranking_writes_its_picture_and_numbers(smoke_run, capsys):
+    rc, paths, err = explain(capsys, "ranking", "--run-dir", str(smoke_run), "--steps", "30",
+                             "--samples", "3", "--candidates", "5", "--horizon", "4")
+    assert rc == 0, err
+    assert_image(by_suffix(paths, "ranking.png"))
+    data = json.loads(by_suffix(paths, "ranking.json").read_text())
+    assert data["horizon"] == 4 and 1 <= len(data["states"]) <= 3
+    for row in data["states"]:
+        # smoke: InvertedPendulum with 3 bins: the played action, its 2 one-bin changes, and
+        # no other action left to draw
+        assert row["deviations"] == 2 and row["candidates"] == 3
+        assert 0.0 <= row["beat_played"] <= 1.0
+        assert row["best_true_gain"] >= 0.0 and row["best_true_gain"] >= row["model_pick_true_gain"]

@@ -239,8 +239,8 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
     L = model.latent_dim
     for k in range(1, K1):
         state = scale_gradient(state, 0.5)
-        noise = None
-        if lucid:
+        noise = None  # muzero: deterministic; lucid with unroll_latent=mean: the mixture mean
+        if lucid and cfg.unroll_latent == "sample":
             noise = torch.cat([torch.rand(B, 1, device=state.device),
                                torch.randn(B, L, device=state.device)], -1)
         state, r, mix = model.transition(state, b.actions[:, k - 1], noise)

@@ -278,6 +278,14 @@ class TrainConfig:
     """Which latent of o_t the unroll (heads and dynamics) starts from in training: a
     reparametrised `sample` of q(z|o) (the VAE's own, also what l_h decodes), or its `mean`,
     the latent the search starts from when acting. The reconstruction always decodes a sample."""
+    unroll_latent: Literal["sample", "mean"] = "sample"
+    """Which next latent the training unroll carries on from at steps 1..K (the `lucid`
+    model; the MDN's likelihood of the encoder's next latent is its loss either way): a `sample`
+    of the mixture, or its `mean`, what the search's `search.latent=mean` steps through. The
+    heads at steps >= 1 are trained on these latents: on samples, a value head learns a
+    function blurred by the MDN's spread, which on HalfCheetah is as wide as one step's change
+    of the latent, so it cannot tell the next states of two nearby actions apart (`lucidzero
+    explain ranking`)."""
     reanalyse_fraction: float = 0.0
     """Share of each batch whose value targets are reanalysed (MuZero Reanalyse, EfficientZero):
     z = the stored rewards' n-step sum + gamma^n v(s_{t+n}) with v from the target network
@@ -790,6 +798,8 @@ def validate(cfg: RunConfig) -> RunConfig:
     need(s.widened_actions == 0 or (s.root == "gumbel" and e.action_mode == "sampled"),
          "search.widened_actions needs a Gumbel root over a sampled grid (search.root=gumbel, "
          "env.action_mode=sampled): other roots do not draw their candidates")
+    need(t.unroll_latent in ("sample", "mean"),
+         f"train.unroll_latent: {t.unroll_latent!r} is not 'sample' or 'mean'")
     need(s.latent in ("sample", "mean"), f"search.latent: {s.latent!r} is not 'sample' or 'mean'")
     need(s.root_lookahead >= 0, f"search.root_lookahead: {s.root_lookahead} must be >= 0")
     need(0 <= s.lookahead_weight <= 1,

@@ -407,6 +407,35 @@ def test_unroll_starts_from_the_configured_root_latent(root_latent, pixel_data, 
         assert noise.abs().max() > 0.1 and abs(float(noise.std()) - 1.0) < 0.2
 
 
+@pytest.mark.parametrize("unroll_latent", ["sample", "mean"])
+def test_unroll_carries_on_from_the_configured_next_latent(unroll_latent, pixel_data, smoke_cfg):
+    # train.unroll_latent=mean: every step of the unroll goes on from the mixture's mean, what
+    # the search's search.latent=mean steps through; sample: from a draw of the mixture
+    spec, _, b = pixel_data
+    cfg = replace(smoke_cfg.train, unroll_latent=unroll_latent, root_latent="mean")
+    model = _model(smoke_cfg, spec)
+    steps = []
+    original = model.transition
+
+    def spy(state, action, noise):
+        out = original(state, action, noise)
+        steps.append((noise, out[0].detach().clone(), out[2]))
+        return out
+
+    model.transition = spy
+    compute_losses(model, TorchBatch.from_batch(b), cfg)
+    assert len(steps) == smoke_cfg.train.unroll_steps
+    L = model.latent_dim
+    for noise, nxt, mix in steps:
+        z = nxt[:, :L]
+        if unroll_latent == "mean":
+            assert noise is None
+            torch.testing.assert_close(z, mix.mean().detach())
+        else:
+            assert noise is not None and noise.shape == (z.shape[0], 1 + L)
+            assert (z - mix.mean().detach()).abs().max() > 1e-3
+
+
 # ----------------------------------------------------------------------------------------------
 # Value and reward heads: scalar (Huber) and two-hot (cross-entropy on the symlog support)
 # ----------------------------------------------------------------------------------------------

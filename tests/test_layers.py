@@ -163,6 +163,7 @@ LAZY_IMPORTS: dict[tuple[str, str], str] = {
     ("launch/explain.py", "explain.imagine"): _EXPLAIN_CMD,
     ("launch/explain.py", "explain.latent"): _EXPLAIN_CMD,
     ("launch/explain.py", "explain.tree"): _EXPLAIN_CMD,
+    ("launch/explain.py", "explain.ranking"): _EXPLAIN_CMD,
     ("launch/explain.py", "explain.play"): _EXPLAIN_CMD,
     ("launch/explain.py", "explain.report"): _EXPLAIN_CMD,
     ("launch/play.py", "torch"): _EXPLAIN_CMD,

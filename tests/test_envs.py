@@ -363,3 +363,30 @@ def test_mujoco_warnings_reach_the_log_once_each(caplog):
     assert len(warned) == len(set(warned)) >= 1
     assert any("settotalmass" in m for m in warned)
     assert any(lvl == "DEBUG" for lvl, _ in got)
+
+
+def test_restore_goes_on_from_a_recorded_step_with_its_time_limit():
+    """restore(qpos, qvel, t): the episode goes on from decision t (its rewards are those of the
+    recorded play), and the time limit counts from t; before any reset() it is refused."""
+    cfg = EnvConfig(env_id="HalfCheetah-v5", obs_mode="state", bins=3, max_episode_steps=12)
+    spec = make_spec(cfg)
+    env = LucidEnv(cfg, spec, seed=0)
+    try:
+        with pytest.raises(EnvError, match="reset"):
+            env.restore(np.zeros(9), np.zeros(9), 0)  # HalfCheetah: nq = nv = 9
+        env.reset()
+        states, rewards = [], []
+        for i in range(12):
+            states.append(env.get_state())
+            _, r, _, trunc = env.step(i % spec.num_actions)
+            rewards.append(r)
+        assert trunc
+        env.restore(*states[7], 7)
+        got = []
+        for i in range(7, 12):
+            _, r, _, trunc = env.step(i % spec.num_actions)
+            got.append(r)
+        np.testing.assert_allclose(got, rewards[7:], rtol=0, atol=1e-9)
+        assert trunc  # 12 decisions in all, counted from the restored step
+    finally:
+        env.close()

@@ -525,6 +525,26 @@ def test_gumbel_batched_equals_reference(T, simulations, A, m, uniform, add_nois
     assert res.policy() is res.improved_policy
 
 
+@pytest.mark.parametrize("add_noise", [False, True])
+def test_gumbel_best_target_without_noise_equals_reference_and_is_the_played_action(add_noise):
+    # search.gumbel_noise=false, search.gumbel_target=best on an enumerated grid: g = 0 even in
+    # training, and the policy target is one-hot on the action played
+    A, T = 30, 3
+    model = RandomNetToy(A, S=3, seed=4)
+    rs = torch.randn(T, 3, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    logits, value = model.prediction_inference(rs)
+    cfg = _gcfg(16, 8, gumbel_noise=False, gumbel_target="best")
+    res = _compare_gumbel_with_reference(model, rs, logits.numpy(), value.numpy(), cfg,
+                                         seeds=[70 + t for t in range(T)], add_noise=add_noise,
+                                         atol=0)
+    want = np.zeros((T, A))
+    want[np.arange(T), res.action] = 1.0
+    np.testing.assert_array_equal(res.policy(), want)
+    # with g = 0 the considered set is the top-8 logits, with or without exploring
+    top = np.sort(np.argsort(-logits.numpy(), axis=1, kind="stable")[:, :8], axis=1)
+    np.testing.assert_array_equal(res.considered, top)
+
+
 @pytest.mark.parametrize("max_depth", [1, 3])
 def test_gumbel_batched_equals_reference_depth_capped(max_depth):
     A, T = 7, 4

@@ -147,7 +147,9 @@ def policy_terms(model: LucidModel, logits_t: torch.Tensor, policy_target: torch
     the sum of its factors' entropies."""
     if model.sampled or model.factorized:
         Bn, K1, _ = logits_t.shape
-        if not model.sampled:  # an enumerated grid's joint target: its actuator marginals
+        if not model.sampled and policy_target.shape[-1] != model.act_dim * model.bins:
+            # an enumerated grid's joint target (the replay sends the marginals themselves,
+            # replay.buffer.marginal_bins_for): its actuator marginals
             policy_target = model.actuator_marginals(policy_target)
         per = policy_target.view(Bn, K1, -1, model.bins)
         target = per / per.sum(-1, keepdim=True).clamp_min(1e-12)

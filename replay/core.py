@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from replay.buffer import ReplayBuffer, policy_entries_for
+from replay.buffer import ReplayBuffer, marginal_bins_for, policy_entries_for
 from replay.client import BATCH_FIELDS
 from replay.dedupe import SeqDedupe
 from replay.limiter import limiter_for
@@ -104,7 +104,8 @@ class ReplayCore:
         self.buffer = ReplayBuffer(t.replay_capacity, spec.frame_shape, spec.frame_dtype,
                                    spec.policy_width,
                                    policy_entries=policy_entries_for(cfg, spec.policy_width),
-                                   frame_stack=spec.frame_stack)
+                                   frame_stack=spec.frame_stack,
+                                   marginals=marginal_bins_for(cfg, spec))
         self.priority = np.zeros(self.buffer.capacity, dtype=np.float64)
         self._max_priority = 1.0
 

@@ -318,12 +318,27 @@ class SearchResult:
         return self.visits / np.maximum(self.visits.sum(-1, keepdims=True), 1)
 
     def marginal_policy(self, act_dim: int, bins: int) -> np.ndarray:
-        """The policy target of a sampled grid [T, act_dim * bins]: the per-actuator marginals
-        of the root's visit distribution (a Gumbel root: of its improved policy over its sampled
+        """The policy target of a factorized head [T, act_dim * bins] (shared.envs.
+        marginal_targets): the per-actuator marginals of `policy()`, the root's visit
+        distribution or a Gumbel root's improved policy (on a sampled grid: over its sampled
         actions), each actuator's `bins` columns summing to 1 / act_dim (so a row sums to 1 like
         any policy row; the loss renormalises per actuator)."""
+        if self.visits is not None:  # an enumerated grid: dense over its A = bins^act_dim
+            return dense_grid_marginals(self.policy(), act_dim, bins)
         w = self.root_visits if self.improved_policy is None else self.improved_policy
         return grid_marginals(self.root_actions, w, act_dim, bins)
+
+
+def dense_grid_marginals(p: np.ndarray, act_dim: int, bins: int) -> np.ndarray:
+    """Per-actuator marginals [T, act_dim * bins] of distributions p [T, bins**act_dim] over an
+    enumerated grid (index order: the first actuator slowest, shared.envs), scaled to sum to 1
+    per row as `grid_marginals` does."""
+    T = p.shape[0]
+    g = np.asarray(p, dtype=np.float64).reshape(T, *([bins] * act_dim))
+    g = g / np.maximum(g.reshape(T, -1).sum(-1), 1e-12).reshape(T, *([1] * act_dim)) / act_dim
+    axes = tuple(range(1, act_dim + 1))
+    return np.concatenate([g.sum(tuple(a for a in axes if a != 1 + i)) for i in range(act_dim)],
+                          -1)
 
 
 def grid_marginals(actions: np.ndarray, visits: np.ndarray, act_dim: int, bins: int

@@ -56,11 +56,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def reanalyse_batch(model, mcts: BatchedMCTS, spec, obs0: np.ndarray, seed: int
                     ) -> tuple[np.ndarray, np.ndarray]:
-    """(root values [B], policy rows [B, policy_width]) of a fresh search at each observation."""
+    """(root values [B], policy rows [B, policy_width_for]) of a fresh search at each
+    observation: per-actuator marginals for a factorized head, as self-play writes them."""
     rngs = [np.random.default_rng([seed, i]) for i in range(obs0.shape[0])]
     state, logits, value = model.initial_inference(torch.as_tensor(obs0))
     res = mcts.run(model, state, logits.numpy(), value.numpy(), rngs, add_noise=False)
-    pol = res.marginal_policy(spec.act_dim, spec.bins) if spec.sampled else res.policy()
+    pol = res.marginal_policy(spec.act_dim, spec.bins) if model.factorized else res.policy()
     return res.root_value.astype(np.float32), pol.astype(np.float32)
 
 

@@ -20,7 +20,14 @@ import torch
 
 from actor.mcts import BatchedMCTS, SearchResult, select_action
 from shared.config import RunConfig
-from shared.envs import EnvSpec, FrameStacker, LucidEnv, grid_index
+from shared.envs import (
+    EnvSpec,
+    FrameStacker,
+    LucidEnv,
+    grid_index,
+    marginal_targets,
+    policy_width_for,
+)
 from shared.types import Segment
 
 Mode = Literal["train", "eval", "random"]
@@ -57,6 +64,9 @@ class SelfPlay:
         self.cfg, self.spec, self.model, self.mode = cfg, spec, model, mode
         self.actor_run_id = actor_run_id
         self.num_envs = num_envs
+        # per-actuator marginal targets for a factorized head (shared.envs.marginal_targets)
+        self.marginals = marginal_targets(spec, cfg.model.policy_head)
+        self.policy_width = policy_width_for(spec, cfg.model.policy_head)
         self.envs = [LucidEnv(cfg.env, spec, seed=seed + i) for i in range(num_envs)]
         self.stackers = [FrameStacker(spec.frame_stack) for _ in range(num_envs)]
         self.rngs = [np.random.default_rng([seed, i]) for i in range(num_envs)]
@@ -97,7 +107,7 @@ class SelfPlay:
 
     def play_move(self) -> tuple[MoveStats, list[Segment]]:
         """One decision in every environment; returns stats and the segments completed."""
-        A, W = self.spec.num_actions, self.spec.policy_width
+        A, W = self.spec.num_actions, self.policy_width
         t0 = time.perf_counter()
         res = None
         if self.mode == "random":
@@ -121,7 +131,7 @@ class SelfPlay:
             if train and eps > 0:
                 actions = [explore_action(self.spec, a, eps, r)
                            for a, r in zip(actions, self.rngs, strict=True)]
-            if self.spec.sampled:
+            if self.marginals:
                 policies = res.marginal_policy(self.spec.act_dim, self.spec.bins)
             else:
                 policies = res.policy()
@@ -161,7 +171,7 @@ class SelfPlay:
         current = rows.frames[n]
         actions = rows.actions + ([-1] if ends else [])
         rewards = rows.rewards + ([0.0] if ends else [])
-        pol = rows.policies + ([np.zeros(self.spec.policy_width, dtype=np.float32)] if ends
+        pol = rows.policies + ([np.zeros(self.policy_width, dtype=np.float32)] if ends
                                else [])
         rv = rows.root_values + ([float("nan")] if ends else [])
         seg = Segment(

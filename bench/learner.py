@@ -37,10 +37,9 @@ import torch  # noqa: E402
 
 from learner.losses import SectionClock  # noqa: E402
 from learner.trainer import Learner  # noqa: E402
-from replay.buffer import marginal_bins_for  # noqa: E402
 from shared.config import RunConfig, load_config  # noqa: E402
 from shared.device import cpu_has_native_bf16, cuda_available  # noqa: E402
-from shared.envs import make_spec  # noqa: E402
+from shared.envs import make_spec, policy_width_for  # noqa: E402
 from shared.types import Batch  # noqa: E402
 
 SECTIONS = ("batch", "encode", "decode", "unroll", "backward", "optimizer")
@@ -55,10 +54,8 @@ def synthetic_batch(cfg: RunConfig, spec, seed: int) -> Batch:
         obs = rng.integers(0, 256, (B, K + 1, *spec.stacked_shape), dtype=np.uint8)
     else:
         obs = rng.standard_normal((B, K + 1, *spec.stacked_shape)).astype(np.float32)
-    # the columns the replay sends: per-actuator marginals for a factorized head on a grid
-    marg = marginal_bins_for(cfg, spec)
-    width = spec.policy_width if marg is None else marg[0] * marg[1]
-    pol = rng.random((B, K + 1, width)).astype(np.float32)
+    # the columns a run's batches carry: per-actuator marginals for a factorized head
+    pol = rng.random((B, K + 1, policy_width_for(spec, cfg.model.policy_head))).astype(np.float32)
     ones = lambda *s: np.ones(s, np.float32)  # noqa: E731
     # the fields reanalysis reads (train.reanalyse_fraction > 0): every value target
     # bootstraps from an observation n steps on

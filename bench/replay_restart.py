@@ -28,7 +28,7 @@ from replay.client import ReplayClient
 from replay.log import SegmentLog
 from shared import wire
 from shared.config import load_config
-from shared.envs import make_spec
+from shared.envs import make_spec, policy_width_for
 from shared.types import Segment
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -48,7 +48,7 @@ def write_log(run_dir: Path, preset: str = "hopper", sets: list[str] | None = No
     log = SegmentLog(run_dir / "replay", 64 << 20, fsync="none")
     list(log.replay())  # open for appends, as the server does
     written = segments = 0
-    width = spec.policy_width
+    width = policy_width_for(spec, cfg.model.policy_head)
     policies = np.full((seg_len + 1, width), 1.0 / width, dtype=np.float32)
     while written < total:
         n = min(seg_len, total - written)

@@ -17,6 +17,7 @@ import hashlib
 import numpy as np
 
 from replay.targets import nstep_value_parts
+from shared.envs import policy_width_for
 from shared.types import Batch, Segment
 
 
@@ -25,27 +26,13 @@ def policy_entries_for(cfg, num_actions: int) -> int:
     visit distribution has at most `search.simulations` non-zero entries, so those are all of
     it; a Gumbel root's improved policy is dense over every action, so its largest
     max(64, simulations) entries are kept (all of them for up to 64 actions) and the loss
-    renormalises what is kept. With `env.action_mode=sampled` num_actions is the policy width
-    (EnvSpec.policy_width) and the per-actuator marginals are kept whole."""
+    renormalises what is kept. With a factorized policy head num_actions is the policy width
+    (shared.envs.policy_width_for) and the per-actuator marginals are kept whole."""
     s = cfg.search
-    if cfg.env.action_mode == "sampled":  # per-actuator marginals: every column counts
+    if cfg.model.policy_head == "factorized":  # per-actuator marginals: every column counts
         return max(1, int(num_actions))
     keep = s.simulations if s.root == "puct" else max(64, s.simulations)
     return max(1, min(int(keep), int(num_actions)))
-
-
-def marginal_bins_for(cfg, spec) -> tuple[int, int] | None:
-    """(act_dim, bins) when the learner reads per-actuator marginals of an enumerated grid's
-    joint policy targets (cfg: RunConfig, spec: EnvSpec): a factorized policy head on
-    `env.action_mode=grid` with two or more actuators. The replay then sums each sampled row's
-    sparse joint entries into act_dim * bins columns, so a batch carries those (24 floats a row
-    for HalfCheetah's 4 bins) instead of the bins ** act_dim dense joint row (4096) that the
-    learner reduced itself: less to gather, send and reduce. None otherwise: a sampled grid's
-    rows are the marginals already, and a joint head reads the joint row."""
-    if cfg.model.policy_head != "factorized" or spec.sampled or not spec.bins \
-            or spec.act_dim < 2:
-        return None
-    return int(spec.act_dim), int(spec.bins)
 
 
 def episode_key(actor_run_id: str, episode_id: int) -> int:
@@ -58,26 +45,13 @@ class ReplayBuffer:
     """Ring of transition rows with per-episode links; samples `Batch`es."""
 
     def __init__(self, capacity: int, frame_shape: tuple[int, ...], frame_dtype: np.dtype,
-                 num_actions: int, policy_entries: int, frame_stack: int,
-                 marginals: tuple[int, int] | None = None) -> None:
+                 num_actions: int, policy_entries: int, frame_stack: int) -> None:
         self.capacity = int(capacity)
         self.frame_shape = tuple(frame_shape)
         self.frame_dtype = np.dtype(frame_dtype)
         self.num_actions = int(num_actions)
         self.P = max(1, min(int(policy_entries), self.num_actions))
         self.frame_stack = int(frame_stack)
-        # marginals (act_dim, bins; marginal_bins_for): `sample` returns each row's per-actuator
-        # marginals; _marginal_col[a, i] is the column of action a's bin of actuator i
-        self.marginals = None if marginals is None else (int(marginals[0]), int(marginals[1]))
-        self._marginal_col = None
-        if self.marginals is not None:
-            n, nb = self.marginals
-            if nb**n != self.num_actions:
-                raise ValueError(f"marginals of {n} actuators x {nb} bins need {nb**n} joint "
-                                 f"actions, the ring has {self.num_actions}")
-            radix = nb ** np.arange(n - 1, -1, -1, dtype=np.int64)
-            digits = (np.arange(self.num_actions, dtype=np.int64)[:, None] // radix) % nb
-            self._marginal_col = (digits + nb * np.arange(n)).astype(np.int64)  # [A, n]
         cap = self.capacity
         # np.zeros maps untouched pages lazily: a 1.2 GiB ring costs only what is filled.
         self.frames = np.zeros((cap, *self.frame_shape), dtype=self.frame_dtype)
@@ -397,21 +371,11 @@ class ReplayBuffer:
 
         # policies
         pol_ok = exists & (act >= 0) & self.has_policy[safe]
+        policy = np.zeros((B, K + 1, A), dtype=np.float32)
         bi, ki = np.nonzero(pol_ok)
         rr = safe[bi, ki]
-        if self.marginals is None:
-            policy = np.zeros((B, K + 1, A), dtype=np.float32)
-            dense = np.zeros((bi.size, A), dtype=np.float32)
-            np.put_along_axis(dense, self.policy_idx[rr].astype(np.int64), self.policy_p[rr],
-                              axis=1)
-        else:  # each actuator's marginal: the sum of the kept entries over its bin's actions
-            n, nb = self.marginals
-            policy = np.zeros((B, K + 1, n * nb), dtype=np.float32)
-            cols = self._marginal_col[self.policy_idx[rr]]  # [N, P, n]
-            flat = cols + (n * nb) * np.arange(bi.size, dtype=np.int64)[:, None, None]
-            w = np.broadcast_to(self.policy_p[rr][..., None], cols.shape)
-            dense = np.bincount(flat.ravel(), weights=w.ravel().astype(np.float64),
-                                minlength=bi.size * n * nb).reshape(bi.size, n * nb)
+        dense = np.zeros((bi.size, A), dtype=np.float32)
+        np.put_along_axis(dense, self.policy_idx[rr].astype(np.int64), self.policy_p[rr], axis=1)
         policy[bi, ki] = dense
         policy_mask = pol_ok.astype(np.float32)
 
@@ -426,7 +390,7 @@ class ReplayBuffer:
 
 def make_replay(cfg, spec) -> ReplayBuffer:
     """The ring of a run (cfg: shared.config.RunConfig, spec: shared.envs.EnvSpec)."""
-    return ReplayBuffer(cfg.train.replay_capacity, spec.frame_shape, spec.frame_dtype,
-                        spec.policy_width,
-                        policy_entries=policy_entries_for(cfg, spec.policy_width),
-                        frame_stack=spec.frame_stack, marginals=marginal_bins_for(cfg, spec))
+    width = policy_width_for(spec, cfg.model.policy_head)
+    return ReplayBuffer(cfg.train.replay_capacity, spec.frame_shape, spec.frame_dtype, width,
+                        policy_entries=policy_entries_for(cfg, width),
+                        frame_stack=spec.frame_stack)

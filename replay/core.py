@@ -23,14 +23,14 @@ from typing import Any
 
 import numpy as np
 
-from replay.buffer import ReplayBuffer, marginal_bins_for, policy_entries_for
+from replay.buffer import ReplayBuffer, policy_entries_for
 from replay.client import BATCH_FIELDS
 from replay.dedupe import SeqDedupe
 from replay.limiter import limiter_for
 from replay.log import SegmentLog
 from shared import wire
 from shared.config import RunConfig
-from shared.envs import EnvSpec
+from shared.envs import EnvSpec, policy_width_for
 from shared.files import atomic_write
 from shared.logs import say
 from shared.types import Batch, Segment
@@ -101,11 +101,12 @@ class ReplayCore:
         self.prioritized = cfg.replay.prioritized if prioritized is None else bool(prioritized)
         self.rng = np.random.default_rng(seed)
         t = cfg.train
+        # policy columns: per-actuator marginals for a factorized head (shared.envs)
+        self.policy_width = policy_width_for(spec, cfg.model.policy_head)
         self.buffer = ReplayBuffer(t.replay_capacity, spec.frame_shape, spec.frame_dtype,
-                                   spec.policy_width,
-                                   policy_entries=policy_entries_for(cfg, spec.policy_width),
-                                   frame_stack=spec.frame_stack,
-                                   marginals=marginal_bins_for(cfg, spec))
+                                   self.policy_width,
+                                   policy_entries=policy_entries_for(cfg, self.policy_width),
+                                   frame_stack=spec.frame_stack)
         self.priority = np.zeros(self.buffer.capacity, dtype=np.float64)
         self._max_priority = 1.0
 
@@ -149,7 +150,7 @@ class ReplayCore:
                 seg = wire.decode_segment(rec.frames, restore_limits,
                                           expected_obs_shape=self.spec.frame_shape,
                                           expected_num_actions=self.spec.num_actions,
-                                          expected_policy_width=self.spec.policy_width)
+                                          expected_policy_width=self.policy_width)
                 if seg.num_rows > self.buffer.capacity:
                     raise WireError("bad_segment", "segment longer than the replay capacity")
             except WireError as e:
@@ -277,9 +278,9 @@ class ReplayCore:
         cap = self.buffer.capacity
         if idx.size and idx.max() >= cap:
             raise WireError("bad_payload", f"TARGETS index {idx.max()} >= capacity {cap}")
-        if pol.shape[1] != self.spec.policy_width:
+        if pol.shape[1] != self.policy_width:
             raise WireError("bad_shape", f"TARGETS policies have {pol.shape[1]} columns, this "
-                                         f"run's env has {self.spec.policy_width}")
+                                         f"run's targets have {self.policy_width}")
         fresh = self._fresh(idx, msg.seq, "targets")
         self.counters["targets_updated"] += self.buffer.set_targets(idx[fresh], rv[fresh],
                                                                     pol[fresh])

@@ -64,7 +64,7 @@ from replay.limiter import RateLimiter
 from replay.log import SegmentLog
 from shared import sockets, wire
 from shared.config import RunConfig
-from shared.envs import EnvSpec
+from shared.envs import EnvSpec, policy_width_for
 from shared.security import (
     NO_SECURITY,
     SecurityConfig,
@@ -102,7 +102,7 @@ def segment_limits(cfg: RunConfig, spec: EnvSpec) -> tuple[wire.Limits, int]:
     """
     rows = max(cfg.actor.segment_length, cfg.env.max_episode_steps) + 1
     frame_bytes = math.prod(spec.frame_shape) * np.dtype(spec.frame_dtype).itemsize
-    policy_bytes = spec.policy_width * 4
+    policy_bytes = policy_width_for(spec, cfg.model.policy_head) * 4
     largest = rows * max(frame_bytes, policy_bytes)
     total = rows * (frame_bytes + policy_bytes + 12)
     limits = wire.Limits(max_frames=16, max_header_bytes=64 * 1024,
@@ -149,7 +149,8 @@ class ReplayServer:
         # whatever it is not sure of goes through the full decode (and its precise errors).
         self._segment_decoder = wire.SegmentDecoder(
             self.limits, config_hash=self.config_hash, expected_obs_shape=spec.frame_shape,
-            expected_num_actions=spec.num_actions, expected_policy_width=spec.policy_width)
+            expected_num_actions=spec.num_actions,
+            expected_policy_width=policy_width_for(spec, cfg.model.policy_head))
         self.rejects = wire.RejectCounter("replay", logger=_log)
         self._peers: dict[bytes, _Peer] = {}
         self._stop = threading.Event()
@@ -373,7 +374,7 @@ class ReplayServer:
         wire.check_config_hash(self.config_hash, msg.config_hash)
         self.core.counters["segments_received"] += 1
         seg = wire.segment_from_message(msg, self.spec.frame_shape, self.spec.num_actions,
-                                        self.spec.policy_width)
+                                        self.core.policy_width)
         self.core.take_segment(ident, seg, frames, sum(memoryview(f).nbytes for f in frames),
                            seg.num_transitions)
 

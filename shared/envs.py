@@ -121,9 +121,9 @@ class EnvSpec:
 
     @property
     def policy_width(self) -> int:
-        """Columns of a policy target: one per action, or for `sampled` one per (actuator, bin):
-        the per-actuator marginals of the search's visit distribution, which is all the
-        factorized policy's cross-entropy reads (learner.losses)."""
+        """Columns of a policy target the env alone decides: one per action, or for `sampled`
+        one per (actuator, bin). A run's width also depends on its policy head:
+        `policy_width_for`."""
         return self.act_dim * self.bins if self.sampled else self.num_actions
 
     def action_bins(self, index) -> np.ndarray:
@@ -153,6 +153,22 @@ class EnvSpec:
             h, w, c = self.frame_shape
             return (self.frame_stack * c, h, w)
         return self.frame_shape
+
+
+def marginal_targets(spec: EnvSpec, policy_head: str) -> bool:
+    """True when a run's policy targets are per-actuator marginals, one column per (actuator,
+    bin), each actuator's columns summing to 1 / act_dim: with a factorized policy head
+    (model.policy_head), whose cross-entropy reads nothing else (learner.losses.policy_terms:
+    sum_a pi(a) log p(a) = sum_i sum_b pi_i(b) log p_i(b)). A sampled grid needs that head; on
+    an enumerated grid it makes HalfCheetah's target over 4096 joint actions 24 numbers on the
+    wire, in the replay's log and ring, and in every batch."""
+    return policy_head == "factorized" and spec.bins > 0
+
+
+def policy_width_for(spec: EnvSpec, policy_head: str) -> int:
+    """Columns of a run's policy targets (segments, the replay, batches): act_dim * bins with
+    marginal targets (`marginal_targets`), else one per action."""
+    return spec.act_dim * spec.bins if marginal_targets(spec, policy_head) else spec.num_actions
 
 
 def registered_mujoco_ids() -> list[str]:

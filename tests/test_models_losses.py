@@ -15,9 +15,9 @@ from torch import distributions as td
 from actor.self_play import SelfPlay
 from learner.losses import TorchBatch, compute_losses, policy_terms, random_shift
 from learner.trainer import Learner
-from replay.buffer import ReplayBuffer, marginal_bins_for
+from replay.buffer import ReplayBuffer
 from shared.config import RunConfig, preset
-from shared.envs import make_spec
+from shared.envs import make_spec, marginal_targets, policy_width_for
 from shared.models import MixtureOut, build_model
 from shared.types import Batch
 
@@ -83,16 +83,13 @@ def test_mixture_mean_is_weighted_component_mean():
 # ----------------------------------------------------------------------------------------------
 
 
-def _fill_replay(cfg: RunConfig, random_moves: int, search_moves: int, seed: int = 0,
-                 marginals: bool = False):
+def _fill_replay(cfg: RunConfig, random_moves: int, search_moves: int, seed: int = 0):
     """Random play (the bootstrap phase) then a few searched moves with an untrained model, so
-    the batch has value and policy targets too. `marginals`: the ring sends per-actuator
-    marginals as a run's does (replay.buffer.marginal_bins_for); otherwise dense joint rows."""
+    the batch has value and policy targets too."""
     spec = make_spec(cfg.env)
     buf = ReplayBuffer(cfg.train.replay_capacity, spec.frame_shape, spec.frame_dtype,
                        spec.num_actions, policy_entries=cfg.search.simulations,
-                       frame_stack=spec.frame_stack,
-                       marginals=marginal_bins_for(cfg, spec) if marginals else None)
+                       frame_stack=spec.frame_stack)
     for mode, moves, model in (("random", random_moves, None),
                                ("train", search_moves, build_model(spec, cfg.model).eval())):
         if moves == 0:
@@ -149,34 +146,36 @@ def test_replay_batch_from_self_play_has_every_kind_of_target(pixel_data, smoke_
     np.testing.assert_allclose(pol.sum(-1), 1.0, atol=1e-5)
 
 
-def test_replay_marginals_give_the_joint_targets_loss():
-    """A factorized head on an enumerated grid: the ring's per-actuator marginals (summed from
-    its sparse rows) are the dense joint rows' marginals, and the loss on them is the loss on
-    the joint rows, term for term."""
-    cfg = preset("hopper-state")  # 3 actuators x 4 bins, factorized head
-    K = cfg.train.unroll_steps
-    torch.manual_seed(0)  # the same untrained model plays both fills
-    spec, joint_buf = _fill_replay(cfg, random_moves=20, search_moves=40, seed=3)
-    torch.manual_seed(0)
-    _, marg_buf = _fill_replay(cfg, random_moves=20, search_moves=40, seed=3, marginals=True)
-    assert marginal_bins_for(cfg, spec) == (3, 4) and joint_buf.marginals is None
-    draw = lambda buf: buf.sample(64, K, cfg.train.td_steps, cfg.train.discount,  # noqa: E731
-                                  np.random.default_rng(5))
-    bj, bm = draw(joint_buf), draw(marg_buf)
-    assert bj.policy_target.shape == (64, K + 1, 64) and bm.policy_target.shape == (64, K + 1, 12)
-    assert bm.policy_mask.sum() > 20
-    np.testing.assert_array_equal(bj.policy_mask, bm.policy_mask)
-    grid = bj.policy_target.reshape(64, K + 1, 4, 4, 4)  # first actuator slowest
-    by_hand = np.concatenate([grid.sum((3, 4)), grid.sum((2, 4)), grid.sum((2, 3))], -1)
-    np.testing.assert_allclose(bm.policy_target, by_hand, atol=1e-6)
-    model = _model(cfg, spec)
-    terms = []
-    for b in (bj, bm):
-        torch.manual_seed(0)
-        terms.append(compute_losses(model, TorchBatch.from_batch(b), cfg.train))
-    torch.testing.assert_close(terms[1].policy, terms[0].policy, rtol=1e-5, atol=1e-5)
-    torch.testing.assert_close(terms[1].total, terms[0].total, rtol=1e-5, atol=1e-5)
-    assert terms[0].policy > 0
+def test_factorized_targets_are_marginals_of_the_search_policy():
+    """A factorized head on an enumerated grid (hopper-state: 3 actuators x 4 bins): self-play
+    writes the per-actuator marginals of the search's joint policy, 12 columns instead of 64,
+    and the loss on them is the joint cross-entropy -sum_a pi(a) log p(a) of a factorized p."""
+    cfg = preset("hopper-state")
+    spec = make_spec(cfg.env)
+    assert marginal_targets(spec, cfg.model.policy_head)
+    assert policy_width_for(spec, cfg.model.policy_head) == 12 and spec.num_actions == 64
+    model = _model(cfg, spec).eval()
+    sp = SelfPlay(cfg, spec, model, num_envs=3, seed=0, mode="train")
+    sp.set_model(model, 1)
+    joint, marg = [], []
+    for _ in range(4):
+        stats, _ = sp.play_move()
+        joint.append(stats.search.policy())
+        marg.append(np.stack([rows.policies[-1] for rows in sp.rows]))
+    sp.close()
+    joint, marg = np.concatenate(joint).astype(np.float32), np.concatenate(marg)  # [12, 64], [12, 12]
+    grid = joint.reshape(-1, 4, 4, 4)  # the first actuator slowest
+    by_hand = np.concatenate([grid.sum((2, 3)), grid.sum((1, 3)), grid.sum((1, 2))], -1) / 3
+    np.testing.assert_allclose(marg, by_hand, atol=1e-6)
+    with torch.no_grad():
+        state = model.root_from_latent(torch.randn(joint.shape[0], model.latent_dim))
+        per_logp, _ = model.predict(state, per_actuator=True)
+        joint_logp, _ = model.predict(state)
+        ce, _ = policy_terms(model, per_logp[:, None], torch.as_tensor(marg)[:, None])
+        ce_joint, _ = policy_terms(model, per_logp[:, None], torch.as_tensor(joint)[:, None])
+    want = -(torch.as_tensor(joint) * joint_logp).sum(-1)
+    torch.testing.assert_close(ce[:, 0], want, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(ce_joint[:, 0], want, rtol=1e-5, atol=1e-5)
 
 
 def _model(cfg: RunConfig, spec, seed: int = 0):

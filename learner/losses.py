@@ -148,8 +148,8 @@ def policy_terms(model: LucidModel, logits_t: torch.Tensor, policy_target: torch
     if model.sampled or model.factorized:
         Bn, K1, _ = logits_t.shape
         if not model.sampled and policy_target.shape[-1] != model.act_dim * model.bins:
-            # an enumerated grid's joint target (the replay sends the marginals themselves,
-            # replay.buffer.marginal_bins_for): its actuator marginals
+            # a joint target over an enumerated grid (a run's rows are the marginals already:
+            # shared.envs.marginal_targets): its actuator marginals
             policy_target = model.actuator_marginals(policy_target)
         per = policy_target.view(Bn, K1, -1, model.bins)
         target = per / per.sum(-1, keepdim=True).clamp_min(1e-12)

@@ -17,22 +17,23 @@ import hashlib
 import numpy as np
 
 from replay.targets import nstep_value_parts
-from shared.envs import policy_width_for
+from shared.envs import marginal_targets, policy_width_for
 from shared.types import Batch, Segment
 
 
-def policy_entries_for(cfg, num_actions: int) -> int:
-    """Entries kept of each row's policy target (cfg: shared.config.RunConfig). A pUCT search's
-    visit distribution has at most `search.simulations` non-zero entries, so those are all of
-    it; a Gumbel root's improved policy is dense over every action, so its largest
-    max(64, simulations) entries are kept (all of them for up to 64 actions) and the loss
-    renormalises what is kept. With a factorized policy head num_actions is the policy width
-    (shared.envs.policy_width_for) and the per-actuator marginals are kept whole."""
+def policy_entries_for(cfg, spec) -> int:
+    """Entries kept of each row's policy target (cfg: shared.config.RunConfig, spec:
+    shared.envs.EnvSpec). A pUCT search's visit distribution has at most `search.simulations`
+    non-zero entries, so those are all of it; a Gumbel root's improved policy is dense over
+    every action, so its largest max(64, simulations) entries are kept (all of them for up to
+    64 actions) and the loss renormalises what is kept. Per-actuator marginal targets (a
+    factorized head, shared.envs.marginal_targets) are kept whole."""
+    width = policy_width_for(spec, cfg.model.policy_head)
+    if marginal_targets(spec, cfg.model.policy_head):  # every column counts
+        return max(1, width)
     s = cfg.search
-    if cfg.model.policy_head == "factorized":  # per-actuator marginals: every column counts
-        return max(1, int(num_actions))
     keep = s.simulations if s.root == "puct" else max(64, s.simulations)
-    return max(1, min(int(keep), int(num_actions)))
+    return max(1, min(int(keep), width))
 
 
 def episode_key(actor_run_id: str, episode_id: int) -> int:
@@ -392,5 +393,5 @@ def make_replay(cfg, spec) -> ReplayBuffer:
     """The ring of a run (cfg: shared.config.RunConfig, spec: shared.envs.EnvSpec)."""
     width = policy_width_for(spec, cfg.model.policy_head)
     return ReplayBuffer(cfg.train.replay_capacity, spec.frame_shape, spec.frame_dtype, width,
-                        policy_entries=policy_entries_for(cfg, width),
+                        policy_entries=policy_entries_for(cfg, spec),
                         frame_stack=spec.frame_stack)

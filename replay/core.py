@@ -105,7 +105,7 @@ class ReplayCore:
         self.policy_width = policy_width_for(spec, cfg.model.policy_head)
         self.buffer = ReplayBuffer(t.replay_capacity, spec.frame_shape, spec.frame_dtype,
                                    self.policy_width,
-                                   policy_entries=policy_entries_for(cfg, self.policy_width),
+                                   policy_entries=policy_entries_for(cfg, spec),
                                    frame_stack=spec.frame_stack)
         self.priority = np.zeros(self.buffer.capacity, dtype=np.float64)
         self._max_priority = 1.0

@@ -7,7 +7,9 @@ l_g: negative log-likelihood of the next latent (the encoder's mean of the next 
      -log g(s_{t+1}, r_t | s_t, a_t); the reward's part is a Huber loss, the NLL of a Laplace-like
      density that stays robust to rare large rewards.
 l_v: Huber to the n-step bootstrapped target z_t.   l_p: cross-entropy to the search's visits
-(less train.policy_entropy_weight x the prior's entropy, where that weight is set).
+(less train.policy_entropy_weight x the prior's entropy, where that weight is set; plus
+train.cmpo_weight x the cross-entropy to per-actuator CMPO targets from the model's one-step
+Q, where that is set: Muesli's policy improvement beside the search's).
 With model.value_head=twohot the reward and value parts are instead the cross-entropy between
 the head's softmax and the target's two-hot on the symlog support (shared/support.py), the NLL
 of a categorical, in real units: no value_scale.
@@ -72,6 +74,7 @@ class LossTerms:
     kl: torch.Tensor  # l_h, KL part
     consistency: torch.Tensor  # optional latent MSE (0 weight by default)
     entropy: torch.Tensor  # H of the policy head's prior, nats (over steps with a policy target)
+    cmpo: torch.Tensor | None = None  # the CMPO term (train.cmpo_weight), None where off
     # [B] |v_0 - z_0| in real units (NaN: no target), for a batch with importance weights only
     value_error: torch.Tensor | None = None
 
@@ -80,6 +83,8 @@ class LossTerms:
                for k in ("total", "latent_nll", "reward", "value", "policy", "recon", "kl",
                          "consistency")}
         out["learner/policy_entropy"] = float(self.entropy.detach())
+        if self.cmpo is not None:
+            out["learner/loss/cmpo"] = float(self.cmpo.detach())
         return out
 
 
@@ -161,6 +166,34 @@ def policy_terms(model: LucidModel, logits_t: torch.Tensor, policy_target: torch
     return -(target * logp).sum(-1), -(logp.exp() * logp).sum(-1)
 
 
+def single_actuator_q(model: LucidModel, state: torch.Tensor, drawn: torch.Tensor,
+                      discount: float) -> torch.Tensor:
+    """The model's one-step Q = r + gamma v(s') [B, act_dim, bins] of every single-actuator
+    change of the joint actions `drawn` (per-actuator bins [B, act_dim], long): entry (i, b)
+    is row's action with actuator i's bin set to b, the others held. The next latent is the
+    mixture mean (deterministic)."""
+    B, D = drawn.shape
+    nb = model.bins
+    own = torch.eye(D, dtype=torch.bool, device=state.device).view(1, D, 1, D)
+    bins = torch.arange(nb, device=state.device).view(1, 1, nb, 1)
+    cand = torch.where(own, bins, drawn.view(B, 1, 1, D))  # [B, D, nb, D]
+    actions = model.action_of_bins(cand.reshape(-1, D))
+    nxt, r, _ = model.transition(state.repeat_interleave(D * nb, 0), actions, None)
+    _, v = model.predict(nxt, per_actuator=True)
+    q = model.real_units(r).float() + discount * model.real_units(v).float()
+    return q.view(B, D, nb)
+
+
+def cmpo_targets(per_logp: torch.Tensor, q: torch.Tensor, clip: float) -> torch.Tensor:
+    """Per-actuator CMPO targets (Muesli): pi_i(b) exp(clip(A_i(b) / sigma, -c, c)),
+    normalised over b, with A_i(b) = q_i(b) - sum_b' pi_i(b') q_i(b') and sigma the std of A
+    over the whole batch (not per row: a row whose bins the model rates alike keeps its
+    prior instead of having its noise stretched to the full clip). [B, act_dim, bins]."""
+    adv = q - (per_logp.exp() * q).sum(-1, keepdim=True)
+    sigma = adv.std().clamp_min(1e-6)
+    return (per_logp + (adv / sigma).clamp(-clip, clip)).softmax(-1)
+
+
 class SectionClock:
     """Wall time per named section of an update, for `lucidzero bench learner`: mark(name)
     charges the time since the previous mark to `name`. On CUDA it synchronises first, so a
@@ -229,6 +262,7 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
         clock.mark("decode")
     # the heads and the dynamics start from the sample or from the mean the search acts on
     state = model.root_from_latent(mu0 if cfg.root_latent == "mean" else z0)
+    state0 = state
 
     # f on each step's state: one call per step (the plain path), or one call on the K+1
     # states stacked (batched_heads: the same rows through the same layers, 6x fewer ops)
@@ -274,6 +308,16 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
     p_loss = _masked_mean(ce, b.policy_mask, w)
     entropy = _masked_mean(ent, b.policy_mask, w)
 
+    cmpo = None
+    if cfg.cmpo_weight > 0 and not pretrain:
+        per_logp0 = logits_t[:, 0].reshape(B, model.act_dim, model.bins)
+        with torch.no_grad():  # one joint action drawn from the prior per row
+            drawn = torch.multinomial(per_logp0.detach().exp().reshape(-1, model.bins), 1)
+            q = single_actuator_q(model, state0.detach(), drawn.view(B, model.act_dim),
+                                  cfg.discount)
+            target = cmpo_targets(per_logp0.detach(), q, cfg.cmpo_clip)
+        cmpo = _masked_mean(-(target * per_logp0).sum((-1, -2)), b.obs_mask[:, 0], w)
+
     mean_or_zero = lambda xs: torch.stack(xs).mean() if xs else zero  # noqa: E731
     latent_t, reward_t, cons_t = mean_or_zero(latent_nll), mean_or_zero(reward_loss), mean_or_zero(consistency)
     l_g = cfg.dynamics_loss_weight * (latent_t + cfg.reward_loss_weight * reward_t)
@@ -283,6 +327,8 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
         total = total + cfg.value_loss_weight * v_loss + cfg.policy_loss_weight * p_loss
         if cfg.policy_entropy_weight:
             total = total - cfg.policy_entropy_weight * entropy
+        if cmpo is not None:
+            total = total + cfg.cmpo_weight * cmpo
     if clock is not None:
         clock.mark("unroll")
     value_error = None
@@ -293,4 +339,4 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
                                       torch.full_like(v0, float("nan")))
     return LossTerms(total=total, latent_nll=latent_t, reward=reward_t, value=v_loss,
                      policy=p_loss, recon=recon_loss, kl=kl, consistency=cons_t, entropy=entropy,
-                     value_error=value_error)
+                     cmpo=cmpo, value_error=value_error)

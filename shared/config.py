@@ -262,6 +262,19 @@ class TrainConfig:
     uses one for MuJoCo). With 20 simulations over a peaked prior nearly every visit goes to
     the prior's mode, the visit target is the mode again, and a played move explores nothing.
     0: the paper's loss."""
+    cmpo_weight: float = 0.0
+    """Weight of a model-based policy-improvement term beside the visit target (Muesli's CMPO,
+    Hessel et al. 2021, in a per-actuator form; factorized and sampled-grid heads only). For
+    each batch row, one joint action is drawn from the prior; every actuator's every bin is
+    then tried in it with the other actuators held (act_dim x bins candidates), each scored by
+    the model's one-step Q = r + gamma v(s') at the mixture-mean next latent. The target of
+    actuator i is pi_i(b) exp(clip(A_i(b) / sigma, -c, c)), normalised, with A the advantage
+    over pi_i's mean Q and sigma the batch's std of A; the loss is its cross-entropy to
+    pi_i. It moves probability toward bins the model rates higher even where the search spent
+    no visits (a peaked prior gets ~1 distinct root action per move from 20 simulations), by
+    at most exp(2c) per target. 0: off."""
+    cmpo_clip: float = 1.0
+    """c of cmpo_weight: the normalised advantage's clip (Muesli's 1)."""
     dynamics_loss_weight: float = 1.0
     """Weight of l_g (latent NLL + reward NLL)."""
     recon_loss_weight: float = 1.0
@@ -822,6 +835,10 @@ def validate(cfg: RunConfig) -> RunConfig:
     need(0 <= t.reanalyse_fraction <= 1,
          f"train.reanalyse_fraction: {t.reanalyse_fraction} must be in [0, 1]")
     need(t.target_update_every >= 1, "train.target_update_every must be at least 1")
+    need(t.cmpo_weight >= 0, f"train.cmpo_weight: {t.cmpo_weight} must be >= 0")
+    need(t.cmpo_clip > 0, f"train.cmpo_clip: {t.cmpo_clip} must be > 0")
+    need(t.cmpo_weight == 0 or m.policy_head == "factorized",
+         "train.cmpo_weight needs model.policy_head=factorized: its targets are per actuator")
     need(0 < t.discount <= 1, f"train.discount: {t.discount} must be in (0, 1]")
     need(t.unroll_steps >= 1, "train.unroll_steps must be at least 1")
     need(t.td_steps >= 1, "train.td_steps must be at least 1")

@@ -589,6 +589,15 @@ class LucidModel(nn.Module):
         return torch.stack([grid.sum(tuple(a for a in axes if a != d + i)) for i in range(n)],
                            -2).reshape(*lead, n * self.bins)
 
+    def action_of_bins(self, bins: torch.Tensor) -> torch.Tensor:
+        """Per-actuator bins [..., act_dim] (long) -> the action index the dynamics and the
+        search take [...] (a factorized head's grid or a sampled grid)."""
+        radix = self.bins ** torch.arange(self.act_dim - 1, -1, -1, device=bins.device)
+        product = (bins * radix).sum(-1)  # position in the product-order enumeration
+        if self.sampled or self.product_order:
+            return product
+        return torch.argsort(self.joint_order)[product]
+
     def transition(self, state: torch.Tensor, action: torch.Tensor, noise: torch.Tensor | None
                    ) -> tuple[torch.Tensor, torch.Tensor, MixtureOut | None]:
         """g: (next state, the reward head's raw output as in predict(), mixture or None).

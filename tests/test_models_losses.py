@@ -13,12 +13,20 @@ import torch
 from torch import distributions as td
 
 from actor.self_play import SelfPlay
-from learner.losses import TorchBatch, compute_losses, policy_terms, random_shift
+from learner.losses import (
+    TorchBatch,
+    cmpo_targets,
+    compute_losses,
+    policy_terms,
+    random_shift,
+    single_actuator_q,
+)
 from learner.trainer import Learner
 from replay.buffer import ReplayBuffer
-from shared.config import RunConfig, preset
+from shared.config import ConfigError, RunConfig, load_config, preset
 from shared.envs import make_spec, marginal_targets, policy_width_for
-from shared.models import MixtureOut, build_model
+from shared.models import MixtureOut, build_model, grid_bins
+from shared.support import twohot
 from shared.types import Batch
 
 # ----------------------------------------------------------------------------------------------
@@ -616,3 +624,109 @@ def test_state_standardisation_is_set_from_the_first_batch_and_travels_with_the_
     with torch.no_grad():
         torch.testing.assert_close(actor.initial_inference(obs0)[2],
                                    learner.model.eval().initial_inference(obs0)[2])
+
+
+# ----------------------------------------------------------------------------------------------
+# CMPO (train.cmpo_weight)
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["hopper-state", "humanoid-state"])
+def test_single_actuator_q_equals_a_plain_loop_over_the_search_calls(name):
+    """Every single-actuator change of a drawn joint action, scored in one batch, equals the
+    search's own calls (dynamics_inference at the mixture mean, then the value head) made one
+    action at a time, with the action index found in the grid's table (hopper-state, an
+    enumerated grid) or from its base-3 digits (humanoid-state, a sampled grid)."""
+    cfg = preset(name)
+    spec = make_spec(cfg.env)
+    model = _model(cfg, spec, seed=3).eval()
+    g = torch.Generator().manual_seed(0)
+    B, D, nb, gamma = 3, model.act_dim, model.bins, 0.97
+    state = model.root_from_latent(torch.randn(B, model.latent_dim, generator=g))
+    drawn = torch.randint(0, nb, (B, D), generator=g)
+    with torch.no_grad():
+        q = single_actuator_q(model, state, drawn, gamma)
+    table = None if spec.action_table is None else grid_bins(spec.action_table)[0].tolist()
+    want = torch.empty(B, D, nb)
+    for r in range(B):
+        for i in range(D):
+            for b in range(nb):
+                bins = drawn[r].tolist()
+                bins[i] = b
+                a = table.index(bins) if table is not None else \
+                    sum(x * nb ** (D - 1 - j) for j, x in enumerate(bins))
+                nxt, reward = model.dynamics_inference(state[r:r + 1], torch.tensor([a]), None)
+                _, value = model.prediction_inference(nxt)
+                want[r, i, b] = reward[0] + gamma * value[0]
+    torch.testing.assert_close(q, want, rtol=1e-4, atol=1e-4)
+
+
+def test_cmpo_targets_move_each_actuator_toward_its_better_bins_within_the_clip():
+    logp = torch.log(torch.tensor([[[0.7, 0.1, 0.1, 0.1], [0.25, 0.25, 0.25, 0.25]]]))
+    # alike Q everywhere: the prior is the target
+    torch.testing.assert_close(cmpo_targets(logp, torch.full((1, 2, 4), 3.0), 1.0), logp.exp())
+    # actuator 0: bin 2 better by far; actuator 1: Q rises with the bin
+    q = torch.tensor([[[0.0, 0.0, 50.0, 0.0], [0.0, 1.0, 2.0, 3.0]]])
+    t = cmpo_targets(logp, q, 1.0)
+    adv = q - (logp.exp() * q).sum(-1, keepdim=True)
+    by_hand = logp.exp() * (adv / adv.std()).clamp(-1, 1).exp()
+    torch.testing.assert_close(t, by_hand / by_hand.sum(-1, keepdim=True))
+    assert t[0, 0, 2] > 0.25 and t[0, 0, 0] < 0.6  # the better bin gains mass ...
+    assert t[0, 0, 2] / t[0, 0, 0] <= math.e ** 2 * (0.1 / 0.7) + 1e-6  # ... by exp(2c) at most
+    assert (t[0, 1].diff() > 0).all()
+    assert torch.allclose(t.sum(-1), torch.ones(1, 2))
+
+
+def test_cmpo_term_trains_the_prior_toward_the_bins_the_model_rates_higher():
+    """On hopper-state with the model's reward head set to pay only actuator 0's top bin
+    (value head at 0), updates on the CMPO term alone raise that bin's prior probability."""
+    cfg = preset("hopper-state")
+    cfg = replace(cfg, train=replace(cfg.train, cmpo_weight=1.0, value_loss_weight=0.0,
+                                     policy_loss_weight=0.0, dynamics_loss_weight=0.0,
+                                     recon_loss_weight=0.0, kl_weight=0.0))
+    spec = make_spec(cfg.env)
+    model = _model(cfg, spec)
+    B, nb = 16, model.bins
+    obs = torch.randn(B, 2, *spec.stacked_shape)
+
+    def paying_transition(state, action, noise, _orig=model.transition):
+        nxt, r, mix = _orig(state, action, noise)
+        top = (model.action_inputs(action)[:, 0] > 0.99).float()  # actuator 0 at its top bin
+        logits = torch.log(twohot(top * 5.0, model.cfg.support_bins, model.cfg.support_limit)
+                           + 1e-9)
+        return nxt, logits, mix
+
+    model.transition = paying_transition
+    with torch.no_grad():  # the value head says 0 everywhere
+        out = model.prediction.out
+        out.weight[-model.value_width:] = 0
+        out.bias[-model.value_width:] = torch.log(twohot_zero(model))
+    tb = TorchBatch(obs=obs, obs_mask=torch.ones(B, 2), actions=torch.zeros(B, 1, dtype=torch.long),
+                    reward_target=torch.zeros(B, 1), reward_mask=torch.zeros(B, 1),
+                    value_target=torch.zeros(B, 2), value_mask=torch.zeros(B, 2),
+                    policy_target=torch.full((B, 2, 12), 0.25), policy_mask=torch.zeros(B, 2))
+    opt = torch.optim.Adam(model.prediction.parameters(), lr=1e-2)
+
+    def top_prob() -> float:
+        with torch.no_grad():
+            mu, _ = model.representation.encode(obs[:, 0])
+            logp, _ = model.predict(model.root_from_latent(mu), per_actuator=True)
+        return float(logp.view(B, -1, nb)[:, 0, nb - 1].exp().mean())
+
+    before = top_prob()
+    for _ in range(30):
+        terms = compute_losses(model, tb, cfg.train)
+        assert terms.cmpo is not None and torch.isfinite(terms.cmpo)
+        opt.zero_grad()
+        terms.total.backward()
+        opt.step()
+    assert top_prob() > before + 0.3, (before, top_prob())
+
+
+def twohot_zero(model) -> torch.Tensor:
+    return twohot(torch.zeros(1), model.cfg.support_bins, model.cfg.support_limit)[0] + 1e-9
+
+
+def test_cmpo_needs_a_factorized_head():
+    with pytest.raises(ConfigError, match="cmpo_weight needs model.policy_head=factorized"):
+        load_config("hopper-state", sets=["train.cmpo_weight=1", "model.policy_head=joint"])

@@ -184,14 +184,18 @@ def single_actuator_q(model: LucidModel, state: torch.Tensor, drawn: torch.Tenso
     return q.view(B, D, nb)
 
 
-def cmpo_targets(per_logp: torch.Tensor, q: torch.Tensor, clip: float) -> torch.Tensor:
+def cmpo_targets(per_logp: torch.Tensor, q: torch.Tensor, clip: float,
+                 base: str = "prior") -> torch.Tensor:
     """Per-actuator CMPO targets (Muesli): pi_i(b) exp(clip(A_i(b) / sigma, -c, c)),
     normalised over b, with A_i(b) = q_i(b) - sum_b' pi_i(b') q_i(b') and sigma the std of A
     over the whole batch (not per row: a row whose bins the model rates alike keeps its
-    prior instead of having its noise stretched to the full clip). [B, act_dim, bins]."""
+    prior instead of having its noise stretched to the full clip). [B, act_dim, bins].
+    base="uniform": exp(clip(A_i(b) / sigma, -c, c)) alone, a Boltzmann target whose bins
+    differ by exp(2c) at most, so that repeated updates cannot collapse the prior."""
     adv = q - (per_logp.exp() * q).sum(-1, keepdim=True)
     sigma = adv.std().clamp_min(1e-6)
-    return (per_logp + (adv / sigma).clamp(-clip, clip)).softmax(-1)
+    logits = (adv / sigma).clamp(-clip, clip)
+    return (logits if base == "uniform" else per_logp + logits).softmax(-1)
 
 
 class SectionClock:
@@ -315,7 +319,7 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
             drawn = torch.multinomial(per_logp0.detach().exp().reshape(-1, model.bins), 1)
             q = single_actuator_q(model, state0.detach(), drawn.view(B, model.act_dim),
                                   cfg.discount)
-            target = cmpo_targets(per_logp0.detach(), q, cfg.cmpo_clip)
+            target = cmpo_targets(per_logp0.detach(), q, cfg.cmpo_clip, cfg.cmpo_base)
         cmpo = _masked_mean(-(target * per_logp0).sum((-1, -2)), b.obs_mask[:, 0], w)
 
     mean_or_zero = lambda xs: torch.stack(xs).mean() if xs else zero  # noqa: E731

@@ -275,6 +275,10 @@ class TrainConfig:
     at most exp(2c) per target. 0: off."""
     cmpo_clip: float = 1.0
     """c of cmpo_weight: the normalised advantage's clip (Muesli's 1)."""
+    cmpo_base: Literal["prior", "uniform"] = "prior"
+    """What cmpo_weight's target reweights: the `prior` (Muesli's CMPO; updated against its
+    own target again and again it can only sharpen) or `uniform` (a Boltzmann target over
+    the clipped advantages, whose entropy stays bounded below)."""
     dynamics_loss_weight: float = 1.0
     """Weight of l_g (latent NLL + reward NLL)."""
     recon_loss_weight: float = 1.0
@@ -837,6 +841,8 @@ def validate(cfg: RunConfig) -> RunConfig:
     need(t.target_update_every >= 1, "train.target_update_every must be at least 1")
     need(t.cmpo_weight >= 0, f"train.cmpo_weight: {t.cmpo_weight} must be >= 0")
     need(t.cmpo_clip > 0, f"train.cmpo_clip: {t.cmpo_clip} must be > 0")
+    need(t.cmpo_base in ("prior", "uniform"),
+         f"train.cmpo_base: {t.cmpo_base!r} is not 'prior' or 'uniform'")
     need(t.cmpo_weight == 0 or m.policy_head == "factorized",
          "train.cmpo_weight needs model.policy_head=factorized: its targets are per actuator")
     need(0 < t.discount <= 1, f"train.discount: {t.discount} must be in (0, 1]")

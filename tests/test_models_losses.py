@@ -675,6 +675,11 @@ def test_cmpo_targets_move_each_actuator_toward_its_better_bins_within_the_clip(
     assert t[0, 0, 2] / t[0, 0, 0] <= math.e ** 2 * (0.1 / 0.7) + 1e-6  # ... by exp(2c) at most
     assert (t[0, 1].diff() > 0).all()
     assert torch.allclose(t.sum(-1), torch.ones(1, 2))
+    # base=uniform: the prior drops out, bins differ by exp(2c) at most
+    u = cmpo_targets(logp, q, 1.0, base="uniform")
+    by_hand = (adv / adv.std()).clamp(-1, 1).exp()
+    torch.testing.assert_close(u, by_hand / by_hand.sum(-1, keepdim=True))
+    assert float(u.max(-1).values.div(u.min(-1).values).max()) <= math.e ** 2 + 1e-4
 
 
 def test_cmpo_term_trains_the_prior_toward_the_bins_the_model_rates_higher():

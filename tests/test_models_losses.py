@@ -705,7 +705,8 @@ def test_cmpo_term_trains_the_prior_toward_the_bins_the_model_rates_higher():
     with torch.no_grad():  # the value head says 0 everywhere
         out = model.prediction.out
         out.weight[-model.value_width:] = 0
-        out.bias[-model.value_width:] = torch.log(twohot_zero(model))
+        out.bias[-model.value_width:] = torch.log(
+            twohot(torch.zeros(1), model.cfg.support_bins, model.cfg.support_limit)[0] + 1e-9)
     tb = TorchBatch(obs=obs, obs_mask=torch.ones(B, 2), actions=torch.zeros(B, 1, dtype=torch.long),
                     reward_target=torch.zeros(B, 1), reward_mask=torch.zeros(B, 1),
                     value_target=torch.zeros(B, 2), value_mask=torch.zeros(B, 2),
@@ -726,10 +727,6 @@ def test_cmpo_term_trains_the_prior_toward_the_bins_the_model_rates_higher():
         terms.total.backward()
         opt.step()
     assert top_prob() > before + 0.3, (before, top_prob())
-
-
-def twohot_zero(model) -> torch.Tensor:
-    return twohot(torch.zeros(1), model.cfg.support_bins, model.cfg.support_limit)[0] + 1e-9
 
 
 def test_cmpo_needs_a_factorized_head():

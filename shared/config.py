@@ -109,6 +109,14 @@ class ModelConfig:
     frozen after; part of the weights, so actors and checkpoints carry them). MuJoCo state
     vectors mix angles of ~0.1 with velocities of ~10: in raw units the reconstruction loss
     is all velocities. Ignored for pixels."""
+    state_symlog: bool = False
+    """State observations: the encoder reads, and the decoder rebuilds, each component through
+    symlog(x) = sign(x) ln(1 + |x|) (DreamerV3's squashing of vector inputs; before the
+    standardisation where `normalize_state` is on too). It needs no statistics, so it suits
+    states whose components differ by orders of magnitude where random play leaves some
+    constant: Humanoid-v5's 348 components reach +-4300 (the contact forces, cfrc_ext) beside
+    angles of ~0.1, and in raw units its reconstruction loss is those forces. Ignored for
+    pixels."""
     support_bins: int = 101
     """Bins of the `twohot` support (an odd count puts a bin centre on 0)."""
     support_limit: float = 10.0

@@ -32,7 +32,7 @@ from torch import nn
 
 from shared.config import ModelConfig
 from shared.fused_convs import conv_relu, deconv_relu, fused_available
-from shared.support import centres, decode_on
+from shared.support import centres, decode_on, symexp, symlog
 
 
 @dataclass(frozen=True)
@@ -226,6 +226,7 @@ class Representation(nn.Module):
             (d,) = shapes.stacked_shape
             w = cfg.state_hidden
             self.normalize = bool(cfg.normalize_state)
+            self.symlog = bool(cfg.state_symlog)
             if self.normalize:  # set once by set_state_stats; 0 in obs_stats_set until then
                 self.register_buffer("obs_mean", torch.zeros(d))
                 self.register_buffer("obs_std", torch.ones(d))
@@ -243,6 +244,10 @@ class Representation(nn.Module):
         return obs / 255.0  # the same float32 numbers as .float() / 255.0
 
     def _standardise(self, x: torch.Tensor) -> torch.Tensor:
+        """State vectors in the model's units: symlog'd (model.state_symlog), then
+        standardised (model.normalize_state); each step only where it is on."""
+        if self.symlog:
+            x = symlog(x)
         return (x - self.obs_mean) / self.obs_std if self.normalize else x
 
     @property
@@ -256,6 +261,8 @@ class Representation(nn.Module):
         component's mean and std (at least `min_std`: a component random play hardly moves
         must not blow up)."""
         flat = obs.reshape(-1, obs.shape[-1]).float()
+        if self.symlog:  # the statistics of what the encoder reads
+            flat = symlog(flat)
         self.obs_mean.copy_(flat.mean(0))
         self.obs_std.copy_(flat.std(0, unbiased=False).clamp_min(min_std))
         self.obs_stats_set.fill_(1)
@@ -312,7 +319,9 @@ class Representation(nn.Module):
         the observation's own units: standardisation undone)."""
         out = self.decode_raw(z)
         if not self.pixels:
-            return out * self.obs_std + self.obs_mean if self.normalize else out
+            if self.normalize:
+                out = out * self.obs_std + self.obs_mean
+            return symexp(out) if self.symlog else out
         return out[:, -self.frame_channels:].clamp(0.0, 1.0)
 
 

@@ -626,6 +626,40 @@ def test_state_standardisation_is_set_from_the_first_batch_and_travels_with_the_
                                    learner.model.eval().initial_inference(obs0)[2])
 
 
+@pytest.mark.parametrize("normalize", [False, True])
+def test_state_symlog_squashes_what_the_encoder_reads_and_decode_undoes_it(
+        state_data, state_cfg, normalize):
+    """model.state_symlog: the encoder reads sign(x) ln(1 + |x|) of each component (then
+    standardised by the statistics of those squashed values where normalize_state is on too),
+    the reconstruction target is in those units, and decode() gives raw units back; a
+    component of 4000 (Humanoid's contact forces) reaches the encoder as ~8.3."""
+    spec, _, b = state_data
+    cfg = replace(state_cfg, model=replace(state_cfg.model, state_symlog=True,
+                                           normalize_state=normalize))
+    learner = Learner(cfg, spec)
+    rep = learner.model.representation
+    learner.update(b, pretrain=True)
+    obs0 = torch.as_tensor(b.obs[:, 0]).float()
+    obs0[:, 0] = 4000.0
+    obs0[:, 1] = -0.5
+    squashed = torch.sign(obs0) * torch.log1p(obs0.abs())
+    assert math.isclose(squashed[0, 0].item(), math.log(4001.0), rel_tol=1e-6)
+    if normalize:
+        valid = torch.as_tensor(b.obs[b.obs_mask > 0]).double()
+        want_mean = (torch.sign(valid) * torch.log1p(valid.abs())).mean(0)
+        torch.testing.assert_close(rep.obs_mean.double(), want_mean, rtol=1e-5, atol=1e-6)
+        squashed = (squashed - rep.obs_mean) / rep.obs_std
+    torch.testing.assert_close(rep.recon_target(obs0), squashed)
+    torch.testing.assert_close(rep.prepare(obs0), squashed)
+    with torch.no_grad():
+        z = rep.encode(obs0)[0]
+        torch.testing.assert_close(rep.encode(obs0)[0], rep.encoder(squashed).chunk(2, -1)[0])
+        raw = rep.decode_raw(z)
+        if normalize:
+            raw = raw * rep.obs_std + rep.obs_mean
+        torch.testing.assert_close(rep.decode(z), torch.sign(raw) * torch.expm1(raw.abs()))
+
+
 # ----------------------------------------------------------------------------------------------
 # CMPO (train.cmpo_weight)
 # ----------------------------------------------------------------------------------------------

@@ -79,7 +79,10 @@ class Procs:
         p = self.procs[name]
         assert p.poll() is None, f"{name} exited early:\n{self.log(name)[-3000:]}"
         p.send_signal(signal.SIGKILL)
-        p.wait(10)
+        # SIGKILL cannot be caught, but the kernel still has to tear the process down: with
+        # four training runs beside a test suite on 2 cores an actor took over 10 s to be
+        # reaped once. What the fault tests check is what survives the kill, not its latency.
+        p.wait(60)
 
     def stop(self, names: list[str], timeout_s: float = 30) -> dict[str, int | None]:
         """SIGTERM each of `names`, then wait; exit codes (None: still running at the timeout)."""

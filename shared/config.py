@@ -488,7 +488,7 @@ def _pixel_locomotion(name: str, state: RunConfig) -> RunConfig:
         state, preset=name,
         env=replace(state.env, obs_mode="pixels", image_size=64, frame_stack=2),
         search=replace(state.search, latent="sample"),
-        model=replace(state.model, decode_stack=True, normalize_state=False),
+        model=replace(state.model, decode_stack=True, normalize_state=False, state_symlog=False),
         train=replace(state.train, pretrain_steps=2000, root_latent="sample",
                       recon_loss_weight=0.01, kl_weight=state.train.kl_weight * 0.01,
                       updates_per_env_step=0.25),
@@ -566,7 +566,13 @@ def _preset_humanoid_state() -> RunConfig:
     # 440.5 at 99k env steps; pUCT over 16 sampled per node, run hum-sampled: 317.2). Measured
     # with q_hat normalised over the whole tree's range, which the preset keeps until a run
     # with the root's range (mctx, the default) has measured it.
+    # Symlog'd state inputs (model.state_symlog): Humanoid's contact forces reach +-4300 in
+    # raw units, and the reconstruction loss was theirs. Seeds 0, 1, 2 on one host gave
+    # 198.8 (at 55k), 179.1 and 298.1 where raw units gave 301.1, 80.5 and 76.2 (runs
+    # hum-sl-s* against hum-preset-s*; README, "Does it learn?"): a lower best seed, but no
+    # seed falling within ~16 steps as two of three did in raw units.
     cfg = _state_locomotion("humanoid-state", _HUMANOID)
+    cfg = replace(cfg, model=replace(cfg.model, state_symlog=True))
     return replace(cfg, search=replace(cfg.search, root="gumbel", sampled_actions=16,
                                        gumbel_considered=16, sampled_mode_first=True,
                                        gumbel_q_range="tree"))

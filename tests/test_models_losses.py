@@ -653,7 +653,7 @@ def test_state_symlog_squashes_what_the_encoder_reads_and_decode_undoes_it(
     torch.testing.assert_close(rep.prepare(obs0), squashed)
     with torch.no_grad():
         z = rep.encode(obs0)[0]
-        torch.testing.assert_close(rep.encode(obs0)[0], rep.encoder(squashed).chunk(2, -1)[0])
+        torch.testing.assert_close(z, rep.encoder(squashed).chunk(2, -1)[0])
         raw = rep.decode_raw(z)
         if normalize:
             raw = raw * rep.obs_std + rep.obs_mean

@@ -73,7 +73,8 @@ def lookahead_logits(model: SearchModel, root_state: torch.Tensor, root_logits: 
     """`search.root_lookahead`: root logits [T, A] whose softmax is (1 - w) prior + w
     softmax(scale q1_hat) over K candidate actions per root (all A where K >= A, else K distinct
     uniform draws from rngs[t]), Q1 = r + gamma v(s') from one batched mean-latent dynamics and
-    prediction call per root, q1_hat its min-max normalisation over the K (all 1 where they are equal).
+    prediction call per root (or Q(s, a) from one Q head call: `search.lookahead_source=q`),
+    q1_hat its min-max normalisation over the K (all 1 where they are equal).
     Shared by both search implementations, so they start from the same prior."""
     T, A = root_logits.shape
     K = min(cfg.root_lookahead, A)
@@ -83,6 +84,11 @@ def lookahead_logits(model: SearchModel, root_state: torch.Tensor, root_logits: 
         cand = np.stack([np.sort(r.choice(A, size=K, replace=False)) for r in rngs])
     q1 = np.empty((T, K))
     for t in range(T):  # one call per root: the same products as the one-tree twin's, bit for bit
+        if cfg.lookahead_source == "q":
+            q1[t] = model.q_inference(root_state[t:t + 1].expand(K, -1),
+                                      torch.from_numpy(np.ascontiguousarray(cand[t]))
+                                      ).double().numpy()
+            continue
         nxt, reward = model.dynamics_inference(root_state[t:t + 1].expand(K, -1),
                                                torch.from_numpy(np.ascontiguousarray(cand[t])),
                                                None)

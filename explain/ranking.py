@@ -10,6 +10,7 @@ random actions. For each candidate a at state s it computes three numbers:
   mean latent (the search's `search.latent=mean`);
 - oracle: r(s, a) + gamma v(h(o')), the true reward and the value head at the true next
   observation: the value head alone, with perfect dynamics;
+- Q head: Q(s, a) read off the state and the action (models with model.q_head only);
 - true:   the simulator's return of playing a, then `horizon` steps of the policy head's mode,
   discounted, plus gamma^(horizon+1) v at the observation reached (the simulator is put back
   into s with set_state before each candidate).
@@ -110,6 +111,16 @@ class Prober:
         _, v = self.model.prediction_inference(nxt)
         return (r.double() + self.gamma * v.double()).numpy()
 
+    @torch.no_grad()
+    def q_head(self, stack: np.ndarray, actions: np.ndarray) -> np.ndarray | None:
+        """Q(s, a) of the Q head per action (None: the model has none)."""
+        if self.model.q_net is None:
+            return None
+        s, _, _ = self.model.initial_inference(torch.as_tensor(stack[None]))
+        acts = torch.as_tensor(np.asarray(actions, np.int64))
+        raw = self.model.q_raw(s.expand(len(acts), -1), acts)
+        return self.model.real_units(raw).double().numpy()
+
     def simulate(self, qpos, qvel, t: int, frames: list[np.ndarray], action: int
                  ) -> tuple[float, float]:
         """(true, oracle) of one candidate from the simulator state (qpos, qvel) at episode step
@@ -165,6 +176,7 @@ def run_ranking(loaded: Loaded, samples: int, candidates: int, horizon: int, ste
             cands = np.array([played, *devs, *rnd], dtype=np.int64)
             frames = [ep.frames[max(0, i)] for i in range(t - k + 1, t + 1)]
             mq = prober.model_q1(ep.stacks[t], cands)
+            qq = prober.q_head(ep.stacks[t], cands)
             sim = [prober.simulate(ep.qpos[t], ep.qvel[t], t, frames, int(a)) for a in cands]
             tq = np.array([s[0] for s in sim])
             oq = np.array([s[1] for s in sim])
@@ -176,6 +188,11 @@ def run_ranking(loaded: Loaded, samples: int, candidates: int, horizon: int, ste
                 "rho_model": spearman(mq, tq), "rho_oracle": spearman(oq, tq),
                 "rho_model_deviations": spearman(mq[:nd], tq[:nd]) if devs else None,
                 "rho_oracle_deviations": spearman(oq[:nd], tq[:nd]) if devs else None,
+                "rho_q": spearman(qq, tq) if qq is not None else None,
+                "rho_q_deviations": spearman(qq[:nd], tq[:nd]) if qq is not None and devs
+                else None,
+                "q_pick_true_gain": float(tq[int(np.argmax(qq))] - tq[0]) if qq is not None
+                else None,
                 "beat_played": float((tq[1:] > tq[0]).mean()) if cands.size > 1 else 0.0,
                 "true_played": float(tq[0]), "model_played": float(mq[0]),
                 "best_true_gain": float(tq.max() - tq[0]),
@@ -191,8 +208,9 @@ def run_ranking(loaded: Loaded, samples: int, candidates: int, horizon: int, ste
         return float(np.mean(vals)) if vals else None
 
     summary = {key: mean(key) for key in ("rho_model", "rho_oracle", "rho_model_deviations",
-                                          "rho_oracle_deviations", "beat_played",
-                                          "best_true_gain", "model_pick_true_gain")}
+                                          "rho_oracle_deviations", "rho_q", "rho_q_deviations",
+                                          "beat_played", "best_true_gain",
+                                          "model_pick_true_gain", "q_pick_true_gain")}
     fig = ranking_figure(scatter, rows, summary, loaded.describe(), horizon)
     out = explain_dir(loaded.run_dir)
     paths = save_figure(fig, out / "ranking", svg=False)
@@ -218,10 +236,15 @@ def ranking_figure(scatter, rows, summary, describe: str, horizon: int) -> Figur
     ax.set_title("each point a candidate (triangles: one actuator changed)", fontsize=8)
     ax2 = fig.add_subplot(1, 2, 2)
     x = np.arange(len(rows))
-    w = 0.38
-    ax2.bar(x - w / 2, [np.nan_to_num(r["rho_model"]) for r in rows], w, label="model Q1")
-    ax2.bar(x + w / 2, [np.nan_to_num(r["rho_oracle"]) for r in rows], w,
+    has_q = summary.get("rho_q") is not None
+    w = 0.27 if has_q else 0.38
+    left = -w if has_q else -w / 2
+    ax2.bar(x + left, [np.nan_to_num(r["rho_model"]) for r in rows], w, label="model Q1")
+    ax2.bar(x + left + w, [np.nan_to_num(r["rho_oracle"]) for r in rows], w,
             label="oracle: true r + gamma v(true s')")
+    if has_q:
+        ax2.bar(x + left + 2 * w, [np.nan_to_num(r["rho_q"]) for r in rows], w,
+                label="Q head Q(s, a)")
     ax2.axhline(0, color="k", lw=0.6)
     ax2.set_xticks(x, [str(r["t"]) for r in rows], fontsize=7)
     ax2.set_xlabel("episode step")
@@ -235,7 +258,10 @@ def ranking_figure(scatter, rows, summary, describe: str, horizon: int) -> Figur
     ax2.set_title(wrap(f"mean rho: model {f(summary['rho_model'])}, oracle "
                        f"{f(summary['rho_oracle'])}; among one-actuator changes: model "
                        f"{f(summary['rho_model_deviations'])}, oracle "
-                       f"{f(summary['rho_oracle_deviations'])}; candidates beating the "
+                       f"{f(summary['rho_oracle_deviations'])}"
+                       + (f"; Q head {f(summary['rho_q'])} (one-actuator changes "
+                          f"{f(summary['rho_q_deviations'])})" if has_q else "")
+                       + "; candidates beating the "
                        f"played action: {summary['beat_played']:.0%}", 4.6), fontsize=7)
     fig.suptitle(f"Does the model rank actions as the simulator does? -- {describe}",
                  fontsize=9)

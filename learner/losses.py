@@ -75,6 +75,7 @@ class LossTerms:
     consistency: torch.Tensor  # optional latent MSE (0 weight by default)
     entropy: torch.Tensor  # H of the policy head's prior, nats (over steps with a policy target)
     cmpo: torch.Tensor | None = None  # the CMPO term (train.cmpo_weight), None where off
+    q: torch.Tensor | None = None  # the Q head's term (model.q_head), None where off
     # [B] |v_0 - z_0| in real units (NaN: no target), for a batch with importance weights only
     value_error: torch.Tensor | None = None
 
@@ -85,6 +86,8 @@ class LossTerms:
         out["learner/policy_entropy"] = float(self.entropy.detach())
         if self.cmpo is not None:
             out["learner/loss/cmpo"] = float(self.cmpo.detach())
+        if self.q is not None:
+            out["learner/loss/q"] = float(self.q.detach())
         return out
 
 
@@ -184,6 +187,20 @@ def single_actuator_q(model: LucidModel, state: torch.Tensor, drawn: torch.Tenso
     return q.view(B, D, nb)
 
 
+def single_actuator_q_head(model: LucidModel, state: torch.Tensor, drawn: torch.Tensor
+                           ) -> torch.Tensor:
+    """single_actuator_q's [B, act_dim, bins] from the Q head instead of a dynamics step:
+    entry (i, b) is Q(s, row's action with actuator i's bin set to b), in real units."""
+    B, D = drawn.shape
+    nb = model.bins
+    own = torch.eye(D, dtype=torch.bool, device=state.device).view(1, D, 1, D)
+    bins = torch.arange(nb, device=state.device).view(1, 1, nb, 1)
+    cand = torch.where(own, bins, drawn.view(B, 1, 1, D))  # [B, D, nb, D]
+    raw = model.q_raw(state.repeat_interleave(D * nb, 0),
+                      model.action_of_bins(cand.reshape(-1, D)))
+    return model.real_units(raw).float().view(B, D, nb)
+
+
 def cmpo_targets(per_logp: torch.Tensor, q: torch.Tensor, clip: float,
                  base: str = "prior") -> torch.Tensor:
     """Per-actuator CMPO targets (Muesli): pi_i(b) exp(clip(A_i(b) / sigma, -c, c)),
@@ -271,6 +288,7 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
     # f on each step's state: one call per step (the plain path), or one call on the K+1
     # states stacked (batched_heads: the same rows through the same layers, 6x fewer ops)
     states, logits, values = [state], [], []
+    q_states = [state]  # the Q head's inputs, steps 0..K-1
     if not batched_heads:
         lg, lv = model.predict(state, per_actuator=True)
         logits.append(lg)
@@ -293,6 +311,8 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
             pred = model.latent_of(state)
             tz = target_z if lucid else model.root_from_latent(target_z)
             consistency.append(_masked_mean((pred - tz).pow(2).mean(-1), b.obs_mask[:, k], w))
+        if k < K:
+            q_states.append(state)
         if batched_heads:
             states.append(state)
         else:
@@ -312,13 +332,25 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
     p_loss = _masked_mean(ce, b.policy_mask, w)
     entropy = _masked_mean(ent, b.policy_mask, w)
 
+    q_loss = None
+    if model.q_net is not None and not pretrain and K > 0:
+        # Q(s_k, a_k) against z_k, the n-step return that starts with a_k's reward: steps
+        # with a stored action (or absorbing, where z is 0 whatever the action)
+        raw_q = model.q_raw(torch.cat(q_states, 0), b.actions.transpose(0, 1).reshape(-1))
+        raw_q = raw_q.view(K, B, *raw_q.shape[1:]).transpose(0, 1)
+        q_mask = b.value_mask[:, :K] * b.reward_mask
+        q_loss = _masked_mean(head_loss(model, raw_q, b.value_target[:, :K]), q_mask, w)
+
     cmpo = None
     if cfg.cmpo_weight > 0 and not pretrain:
         per_logp0 = logits_t[:, 0].reshape(B, model.act_dim, model.bins)
         with torch.no_grad():  # one joint action drawn from the prior per row
             drawn = torch.multinomial(per_logp0.detach().exp().reshape(-1, model.bins), 1)
-            q = single_actuator_q(model, state0.detach(), drawn.view(B, model.act_dim),
-                                  cfg.discount)
+            if cfg.cmpo_source == "q":
+                q = single_actuator_q_head(model, state0.detach(), drawn.view(B, model.act_dim))
+            else:
+                q = single_actuator_q(model, state0.detach(), drawn.view(B, model.act_dim),
+                                      cfg.discount)
             target = cmpo_targets(per_logp0.detach(), q, cfg.cmpo_clip, cfg.cmpo_base)
         cmpo = _masked_mean(-(target * per_logp0).sum((-1, -2)), b.obs_mask[:, 0], w)
 
@@ -333,6 +365,8 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
             total = total - cfg.policy_entropy_weight * entropy
         if cmpo is not None:
             total = total + cfg.cmpo_weight * cmpo
+        if q_loss is not None:
+            total = total + cfg.q_loss_weight * q_loss
     if clock is not None:
         clock.mark("unroll")
     value_error = None
@@ -343,4 +377,4 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
                                       torch.full_like(v0, float("nan")))
     return LossTerms(total=total, latent_nll=latent_t, reward=reward_t, value=v_loss,
                      policy=p_loss, recon=recon_loss, kl=kl, consistency=cons_t, entropy=entropy,
-                     cmpo=cmpo, value_error=value_error)
+                     cmpo=cmpo, q=q_loss, value_error=value_error)

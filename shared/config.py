@@ -117,6 +117,12 @@ class ModelConfig:
     constant: Humanoid-v5's 348 components reach +-4300 (the contact forces, cfrc_ext) beside
     angles of ~0.1, and in raw units its reconstruction loss is those forces. Ignored for
     pixels."""
+    q_head: bool = False
+    """A Q head Q(s, a) beside the value head: a residual MLP on the prediction features and
+    the action (actuator values in [-1, 1]), in the value head's units, fitted to the same
+    n-step return as the value of the step it starts (train.q_loss_weight). It rates an action
+    without a dynamics step and the value of the state it leads to, which is what
+    `train.cmpo_source=q` ranks actions with."""
     support_bins: int = 101
     """Bins of the `twohot` support (an odd count puts a bin centre on 0)."""
     support_limit: float = 10.0
@@ -207,6 +213,10 @@ class SearchConfig:
     little else (HalfCheetah: 1.3 distinct root actions per search, while the model ranked
     thousands of the 4096 above the move it played), so the visit target cannot move the
     policy; the lookahead puts the actions the model rates best among the candidates. 0: off."""
+    lookahead_source: Literal["model", "q"] = "model"
+    """`root_lookahead`: what scores the K candidates: `model`, Q1 = r + gamma v(s') through
+    one dynamics step; `q`, the Q head's Q(s, a) (model.q_head), fitted to the stored returns
+    and so not bound by how well the dynamics tell actions apart."""
     lookahead_weight: float = 0.5
     """`root_lookahead`: w, the lookahead distribution's share of the root prior."""
     lookahead_scale: float = 50.0
@@ -281,6 +291,14 @@ class TrainConfig:
     pi_i. It moves probability toward bins the model rates higher even where the search spent
     no visits (a peaked prior gets ~1 distinct root action per move from 20 simulations), by
     at most exp(2c) per target. 0: off."""
+    cmpo_source: Literal["model", "q"] = "model"
+    """Where cmpo_weight's Q comes from: `model`, r + gamma v(s') through one dynamics step;
+    `q`, the Q head (model.q_head), trained on the stored transitions' returns (a critic, as
+    in TD3 or MR.Q) and so not bound by how well the dynamics tell actions apart."""
+    q_loss_weight: float = 1.0
+    """Weight of the Q head's loss (model.q_head): the cross-entropy (two-hot) or Huber
+    (scalar) of Q(s_k, a_k) against the n-step return z_k, over the unroll's steps with a
+    stored action."""
     cmpo_clip: float = 1.0
     """c of cmpo_weight: the normalised advantage's clip (Muesli's 1)."""
     cmpo_base: Literal["prior", "uniform"] = "prior"
@@ -836,6 +854,10 @@ def validate(cfg: RunConfig) -> RunConfig:
     need(0 <= s.lookahead_weight <= 1,
          f"search.lookahead_weight: {s.lookahead_weight} must be in [0, 1]")
     need(s.lookahead_scale >= 0, f"search.lookahead_scale: {s.lookahead_scale} must be >= 0")
+    need(s.lookahead_source in ("model", "q"),
+         f"search.lookahead_source: {s.lookahead_source!r} is not 'model' or 'q'")
+    need(s.lookahead_source != "q" or m.q_head,
+         "search.lookahead_source=q needs model.q_head=true: it scores actions with the Q head")
     need(s.root_lookahead == 0 or e.action_mode != "sampled",
          "search.root_lookahead needs an enumerated action set (env.action_mode grid or "
          "codebook): a sampled grid has no per-action root prior to mix into")
@@ -854,6 +876,11 @@ def validate(cfg: RunConfig) -> RunConfig:
          f"train.reanalyse_fraction: {t.reanalyse_fraction} must be in [0, 1]")
     need(t.target_update_every >= 1, "train.target_update_every must be at least 1")
     need(t.cmpo_weight >= 0, f"train.cmpo_weight: {t.cmpo_weight} must be >= 0")
+    need(t.cmpo_source in ("model", "q"),
+         f"train.cmpo_source: {t.cmpo_source!r} is not 'model' or 'q'")
+    need(t.cmpo_source != "q" or m.q_head,
+         "train.cmpo_source=q needs model.q_head=true: it ranks actions with the Q head")
+    need(t.q_loss_weight >= 0, f"train.q_loss_weight: {t.q_loss_weight} must be >= 0")
     need(t.cmpo_clip > 0, f"train.cmpo_clip: {t.cmpo_clip} must be > 0")
     need(t.cmpo_base in ("prior", "uniform"),
          f"train.cmpo_base: {t.cmpo_base!r} is not 'prior' or 'uniform'")

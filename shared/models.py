@@ -497,6 +497,14 @@ class LucidModel(nn.Module):
                                       cfg.res_blocks)
         if self.twohot:
             start_uniform(self.prediction.out, self.value_width)
+        # Q(s, a): the return of taking action a in s, read off the state and the action
+        # directly (no dynamics step, no value at s'), in the value head's units
+        self.q_net: ResidualMLP | None = None
+        if cfg.q_head:
+            self.q_net = ResidualMLP(feat + shapes.act_dim, cfg.head_hidden, self.value_width,
+                                     cfg.res_blocks)
+            if self.twohot:
+                start_uniform(self.q_net.out, self.value_width)
 
     @property
     def num_actions(self) -> int:
@@ -582,6 +590,14 @@ class LucidModel(nn.Module):
             logits = joint if self.product_order else joint[:, self.joint_order]
         return logits, value
 
+    def q_raw(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """The Q head's raw output (as predict()'s value) for action indices `action` [B] in
+        states [B, S]; model.q_head must be on."""
+        if self.q_net is None:
+            raise ValueError("this model has no Q head (model.q_head=false)")
+        a_in = self.action_inputs(action).to(state.dtype)
+        return self.q_net(torch.cat([self.features(state), a_in], -1))
+
     def actuator_marginals(self, joint: torch.Tensor) -> torch.Tensor:
         """A distribution over the grid's joint actions [..., A] (a factorized head's enumerated
         grid) -> each actuator's marginal [..., act_dim * bins], in predict(per_actuator)'s
@@ -635,6 +651,11 @@ class LucidModel(nn.Module):
         state = self.root_from_latent(mu)
         logits, value = self.prediction_inference(state)  # = predict(), fewer dispatches
         return state, logits, value
+
+    @torch.inference_mode()
+    def q_inference(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """The Q head for the search: (state [B, S], action [B] long) -> Q in real units [B]."""
+        return self.real_units(self.q_raw(state, action))
 
     def dynamics_inference(self, state: torch.Tensor, action: torch.Tensor,
                            noise: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:

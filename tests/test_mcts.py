@@ -298,17 +298,18 @@ def test_batched_equals_reference_with_more_actions_than_simulations(A, simulati
                             seeds=[20 + t for t in range(T)], add_noise=add_noise, atol=1e-9)
 
 
-def _real_model(kind: str, value_head: str):
+def _real_model(kind: str, value_head: str, q_head: bool = False):
     spec = make_spec(EnvConfig(env_id="InvertedPendulum-v5", obs_mode="state", bins=5))
     torch.manual_seed(0)
     mcfg = ModelConfig(kind=kind, latent_dim=6, state_hidden=16, rnn_hidden=12, mixtures=3,
                        head_hidden=16, action_embed=4, value_head=value_head, support_bins=21,
-                       support_limit=3.0)
+                       support_limit=3.0, q_head=q_head)
     model = build_model(spec, mcfg, value_scale=2.0).eval()
     if value_head == "twohot":  # the heads start uniform, every value 0: give them some shape
         out = model.dynamics.mdn if kind == "lucid" else model.dynamics.reward.out
+        layers = (model.prediction.out, out) + ((model.q_net.out,) if q_head else ())
         with torch.no_grad():
-            for layer in (model.prediction.out, out):
+            for layer in layers:
                 layer.weight[-mcfg.support_bins:].normal_()
                 layer.bias[-mcfg.support_bins:].normal_()
     return spec, model
@@ -737,17 +738,49 @@ def test_lookahead_finds_the_one_step_best_action_the_prior_hides(add_noise):
     assert (res.root_prior[:, best] > (0.37 if add_noise else 0.49)).all(), res.root_prior
 
 
+def test_q_head_lookahead_prior_by_hand_on_a_real_model():
+    """search.lookahead_source=q: the candidates are scored by the Q head, one action at a
+    time through the training-side call, and mixed into the prior as with the model's Q1."""
+    spec, model = _real_model("lucid", "twohot", q_head=True)
+    obs = torch.as_tensor(np.random.default_rng(5).standard_normal((2, *spec.stacked_shape)),
+                          dtype=torch.float32)
+    state, logits, _ = model.initial_inference(obs)
+    A, w, scale = logits.shape[-1], 0.4, 3.0
+    cfg = _cfg(8, root_lookahead=A, lookahead_weight=w, lookahead_scale=scale,
+               lookahead_source="q")
+    out = lookahead_logits(model, state, logits.numpy(), _rngs([0, 1]), cfg, GAMMA)
+    for t in range(2):
+        with torch.no_grad():
+            q = np.array([float(model.real_units(model.q_raw(state[t:t + 1],
+                                                             torch.tensor([a])))[0])
+                          for a in range(A)])
+        assert np.ptp(q) > 1e-3  # the candidates are told apart
+        qhat = (q - q.min()) / (q.max() - q.min())
+        want = (1 - w) * softmax(logits.numpy()[t]) + w * np.exp(scale * qhat) / np.exp(
+            scale * qhat).sum()
+        np.testing.assert_allclose(np.exp(out[t].astype(np.float64)), want, rtol=1e-4,
+                                   atol=1e-6)
+
+
+def test_q_head_lookahead_needs_a_q_head():
+    from shared.config import ConfigError, RunConfig, validate
+    cfg = RunConfig(search=SearchConfig(root_lookahead=4, lookahead_source="q"))
+    with pytest.raises(ConfigError, match="lookahead_source=q needs model.q_head"):
+        validate(cfg)
+
+
 @pytest.mark.parametrize("K", [3, 5])
 @pytest.mark.parametrize("root", ["puct", "gumbel"])
 @pytest.mark.parametrize("add_noise", [False, True])
-def test_lookahead_batched_equals_reference(K, root, add_noise):
-    spec, model = _real_model("lucid", "twohot")
+@pytest.mark.parametrize("source", ["model", "q"])
+def test_lookahead_batched_equals_reference(K, root, add_noise, source):
+    spec, model = _real_model("lucid", "twohot", q_head=source == "q")
     T = 4
     obs = torch.as_tensor(np.random.default_rng(8).standard_normal((T, *spec.stacked_shape)),
                           dtype=torch.float32)
     state, logits, value = model.initial_inference(obs)
     cfg = _cfg(20, max_depth=6, latent="mean", root=root, gumbel_considered=4,
-               root_lookahead=K)
+               root_lookahead=K, lookahead_source=source)
     compare = _compare_gumbel_with_reference if root == "gumbel" else _compare_with_reference
     compare(model, state, logits.numpy(), value.numpy(), cfg,
             seeds=[13 * t + 1 for t in range(T)], add_noise=add_noise, atol=1e-5)

@@ -17,9 +17,11 @@ from learner.losses import (
     TorchBatch,
     cmpo_targets,
     compute_losses,
+    head_loss,
     policy_terms,
     random_shift,
     single_actuator_q,
+    single_actuator_q_head,
 )
 from learner.trainer import Learner
 from replay.buffer import ReplayBuffer
@@ -766,3 +768,122 @@ def test_cmpo_term_trains_the_prior_toward_the_bins_the_model_rates_higher():
 def test_cmpo_needs_a_factorized_head():
     with pytest.raises(ConfigError, match="cmpo_weight needs model.policy_head=factorized"):
         load_config("hopper-state", sets=["train.cmpo_weight=1", "model.policy_head=joint"])
+
+
+# ----------------------------------------------------------------------------------------------
+# The Q head (model.q_head, train.cmpo_source=q)
+# ----------------------------------------------------------------------------------------------
+
+
+def _q_cfg(name: str = "hopper-state", **train):
+    cfg = preset(name)
+    return replace(cfg, model=replace(cfg.model, q_head=True),
+                   train=replace(cfg.train, root_latent="mean", unroll_latent="mean", **train))
+
+
+def test_q_loss_is_each_steps_loss_of_q_of_the_stored_action_against_its_return():
+    """The Q term is head_loss(Q(s_k, a_k), z_k) over steps k = 0..K-1 (the unroll's own
+    states, each step's stored action), masked where z_k or the transition is missing."""
+    cfg = _q_cfg()
+    spec = make_spec(cfg.env)
+    model = _model(cfg, spec, seed=1)
+    g = torch.Generator().manual_seed(2)
+    B, K = 5, 3
+    obs = torch.randn(B, K + 1, *spec.stacked_shape, generator=g)
+    actions = torch.randint(0, spec.num_actions, (B, K), generator=g)
+    z = torch.randn(B, K + 1, generator=g) * 30
+    value_mask = torch.ones(B, K + 1)
+    value_mask[0, 1] = 0
+    reward_mask = torch.ones(B, K)
+    reward_mask[3, 2] = 0
+    tb = TorchBatch(obs=obs, obs_mask=torch.ones(B, K + 1), actions=actions,
+                    reward_target=torch.zeros(B, K), reward_mask=reward_mask,
+                    value_target=z, value_mask=value_mask,
+                    policy_target=torch.full((B, K + 1, spec.policy_width), 0.25),
+                    policy_mask=torch.ones(B, K + 1))
+    with torch.no_grad():
+        terms = compute_losses(model, tb, cfg.train)
+        state = model.root_from_latent(model.representation.encode(obs[:, 0])[0])
+        total, count = 0.0, 0.0
+        for k in range(K):
+            per = head_loss(model, model.q_raw(state, actions[:, k]), z[:, k])
+            m = value_mask[:, k] * reward_mask[:, k]
+            total, count = total + float((per * m).sum()), count + float(m.sum())
+            state, _, _ = model.transition(state, actions[:, k], None)
+    assert terms.q is not None
+    assert float(terms.q) == pytest.approx(total / count, rel=1e-5)
+    assert "learner/loss/q" in terms.metrics()
+
+
+@pytest.mark.parametrize("name", ["hopper-state", "humanoid-state"])
+def test_single_actuator_q_head_equals_the_q_head_one_action_at_a_time(name):
+    cfg = _q_cfg(name)
+    spec = make_spec(cfg.env)
+    model = _model(cfg, spec, seed=3).eval()
+    g = torch.Generator().manual_seed(0)
+    B, D, nb = 3, model.act_dim, model.bins
+    state = model.root_from_latent(torch.randn(B, model.latent_dim, generator=g))
+    drawn = torch.randint(0, nb, (B, D), generator=g)
+    with torch.no_grad():
+        q = single_actuator_q_head(model, state, drawn)
+        table = None if spec.action_table is None else grid_bins(spec.action_table)[0].tolist()
+        want = torch.empty(B, D, nb)
+        for r in range(B):
+            for i in range(D):
+                for b in range(nb):
+                    bins = drawn[r].tolist()
+                    bins[i] = b
+                    a = table.index(bins) if table is not None else \
+                        sum(x * nb ** (D - 1 - j) for j, x in enumerate(bins))
+                    raw = model.q_raw(state[r:r + 1], torch.tensor([a]))
+                    want[r, i, b] = model.real_units(raw)[0]
+    torch.testing.assert_close(q, want, rtol=1e-4, atol=1e-4)
+
+
+def test_q_head_learns_which_bin_pays_and_cmpo_from_it_moves_the_prior_there():
+    """Returns that pay only for actuator 0 at its top bin: the Q head, fitted to them, rates
+    that bin highest, and the CMPO term with cmpo_source=q raises its prior probability. No
+    reward or value head is patched: the ranking comes from the stored returns alone."""
+    cfg = _q_cfg(cmpo_weight=1.0, cmpo_source="q", value_loss_weight=0.0, policy_loss_weight=0.0,
+                 dynamics_loss_weight=0.0, recon_loss_weight=0.0, kl_weight=0.0)
+    spec = make_spec(cfg.env)
+    model = _model(cfg, spec)
+    B, nb = 64, model.bins
+    g = torch.Generator().manual_seed(4)
+    obs = torch.randn(B, 2, *spec.stacked_shape, generator=g)
+    actions = torch.randint(0, spec.num_actions, (B, 1), generator=g)
+    pays = (model.action_inputs(actions[:, 0])[:, 0] > 0.99).float() * 20.0
+    tb = TorchBatch(obs=obs, obs_mask=torch.ones(B, 2), actions=actions,
+                    reward_target=torch.zeros(B, 1), reward_mask=torch.ones(B, 1),
+                    value_target=torch.stack([pays, torch.zeros(B)], 1),
+                    value_mask=torch.ones(B, 2),
+                    policy_target=torch.full((B, 2, spec.policy_width), 0.25),
+                    policy_mask=torch.zeros(B, 2))
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+
+    def top_prob() -> float:
+        with torch.no_grad():
+            mu, _ = model.representation.encode(obs[:, 0])
+            logp, _ = model.predict(model.root_from_latent(mu), per_actuator=True)
+        return float(logp.view(B, -1, nb)[:, 0, nb - 1].exp().mean())
+
+    before = top_prob()
+    for _ in range(150):
+        terms = compute_losses(model, tb, cfg.train)
+        opt.zero_grad()
+        terms.total.backward()
+        opt.step()
+    with torch.no_grad():
+        state = model.root_from_latent(model.representation.encode(obs[:, 0])[0])
+        q = single_actuator_q_head(model, state, torch.zeros(B, model.act_dim, dtype=torch.long))
+    assert (q[:, 0].argmax(-1) == nb - 1).float().mean() > 0.9
+    assert float(q[:, 0, nb - 1].mean()) == pytest.approx(20.0, abs=4.0)
+    assert top_prob() > before + 0.3, (before, top_prob())
+
+
+def test_cmpo_from_the_q_head_needs_one():
+    with pytest.raises(ConfigError, match="cmpo_source=q needs model.q_head=true"):
+        load_config("hopper-state", sets=["train.cmpo_weight=1", "train.cmpo_source=q"])
+    model = _model(preset("hopper-state"), make_spec(preset("hopper-state").env))
+    with pytest.raises(ValueError, match="no Q head"):
+        model.q_raw(torch.zeros(1, model.state_dim), torch.zeros(1, dtype=torch.long))

@@ -10,6 +10,8 @@ l_v: Huber to the n-step bootstrapped target z_t.   l_p: cross-entropy to the se
 (less train.policy_entropy_weight x the prior's entropy, where that weight is set; plus
 train.cmpo_weight x the cross-entropy to per-actuator CMPO targets from the model's one-step
 Q, where that is set: Muesli's policy improvement beside the search's).
+With model.q_head the Q head's term is added: its loss of Q(s_k, a_k) against z_k for
+k = 0..K-1, weighted by train.q_loss_weight.
 With model.value_head=twohot the reward and value parts are instead the cross-entropy between
 the head's softmax and the target's two-hot on the symlog support (shared/support.py), the NLL
 of a categorical, in real units: no value_scale.
@@ -175,29 +177,32 @@ def single_actuator_q(model: LucidModel, state: torch.Tensor, drawn: torch.Tenso
     change of the joint actions `drawn` (per-actuator bins [B, act_dim], long): entry (i, b)
     is row's action with actuator i's bin set to b, the others held. The next latent is the
     mixture mean (deterministic)."""
-    B, D = drawn.shape
-    nb = model.bins
-    own = torch.eye(D, dtype=torch.bool, device=state.device).view(1, D, 1, D)
-    bins = torch.arange(nb, device=state.device).view(1, 1, nb, 1)
-    cand = torch.where(own, bins, drawn.view(B, 1, 1, D))  # [B, D, nb, D]
-    actions = model.action_of_bins(cand.reshape(-1, D))
-    nxt, r, _ = model.transition(state.repeat_interleave(D * nb, 0), actions, None)
+    B, D, nb = *drawn.shape, model.bins
+    nxt, r, _ = model.transition(state.repeat_interleave(D * nb, 0),
+                                 single_actuator_changes(model, drawn), None)
     _, v = model.predict(nxt, per_actuator=True)
     q = model.real_units(r).float() + discount * model.real_units(v).float()
     return q.view(B, D, nb)
+
+
+def single_actuator_changes(model: LucidModel, drawn: torch.Tensor) -> torch.Tensor:
+    """The action indices [B * act_dim * bins] of every single-actuator change of the joint
+    actions `drawn` (per-actuator bins [B, act_dim], long), row-major over (row, i, b): row's
+    action with actuator i's bin set to b, the others held."""
+    B, D = drawn.shape
+    nb = model.bins
+    own = torch.eye(D, dtype=torch.bool, device=drawn.device).view(1, D, 1, D)
+    bins = torch.arange(nb, device=drawn.device).view(1, 1, nb, 1)
+    cand = torch.where(own, bins, drawn.view(B, 1, 1, D))  # [B, D, nb, D]
+    return model.action_of_bins(cand.reshape(-1, D))
 
 
 def single_actuator_q_head(model: LucidModel, state: torch.Tensor, drawn: torch.Tensor
                            ) -> torch.Tensor:
     """single_actuator_q's [B, act_dim, bins] from the Q head instead of a dynamics step:
     entry (i, b) is Q(s, row's action with actuator i's bin set to b), in real units."""
-    B, D = drawn.shape
-    nb = model.bins
-    own = torch.eye(D, dtype=torch.bool, device=state.device).view(1, D, 1, D)
-    bins = torch.arange(nb, device=state.device).view(1, 1, nb, 1)
-    cand = torch.where(own, bins, drawn.view(B, 1, 1, D))  # [B, D, nb, D]
-    raw = model.q_raw(state.repeat_interleave(D * nb, 0),
-                      model.action_of_bins(cand.reshape(-1, D)))
+    B, D, nb = *drawn.shape, model.bins
+    raw = model.q_raw(state.repeat_interleave(D * nb, 0), single_actuator_changes(model, drawn))
     return model.real_units(raw).float().view(B, D, nb)
 
 

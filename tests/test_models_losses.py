@@ -682,19 +682,28 @@ def test_single_actuator_q_equals_a_plain_loop_over_the_search_calls(name):
     drawn = torch.randint(0, nb, (B, D), generator=g)
     with torch.no_grad():
         q = single_actuator_q(model, state, drawn, gamma)
-    table = None if spec.action_table is None else grid_bins(spec.action_table)[0].tolist()
     want = torch.empty(B, D, nb)
+    for r, i, b, a in _single_actuator_changes(spec, drawn):
+        nxt, reward = model.dynamics_inference(state[r:r + 1], torch.tensor([a]), None)
+        _, value = model.prediction_inference(nxt)
+        want[r, i, b] = reward[0] + gamma * value[0]
+    torch.testing.assert_close(q, want, rtol=1e-4, atol=1e-4)
+
+
+def _single_actuator_changes(spec, drawn: torch.Tensor):
+    """(row, actuator i, bin b, action index) of every single-actuator change of the joint
+    actions `drawn` [B, act_dim], one at a time: the index found in the grid's table (an
+    enumerated grid) or from its base-`bins` digits (a sampled grid)."""
+    B, D = drawn.shape
+    nb = spec.bins
+    table = None if spec.action_table is None else grid_bins(spec.action_table)[0].tolist()
     for r in range(B):
         for i in range(D):
             for b in range(nb):
                 bins = drawn[r].tolist()
                 bins[i] = b
-                a = table.index(bins) if table is not None else \
-                    sum(x * nb ** (D - 1 - j) for j, x in enumerate(bins))
-                nxt, reward = model.dynamics_inference(state[r:r + 1], torch.tensor([a]), None)
-                _, value = model.prediction_inference(nxt)
-                want[r, i, b] = reward[0] + gamma * value[0]
-    torch.testing.assert_close(q, want, rtol=1e-4, atol=1e-4)
+                yield r, i, b, (table.index(bins) if table is not None else
+                                sum(x * nb ** (D - 1 - j) for j, x in enumerate(bins)))
 
 
 def test_cmpo_targets_move_each_actuator_toward_its_better_bins_within_the_clip():
@@ -826,17 +835,9 @@ def test_single_actuator_q_head_equals_the_q_head_one_action_at_a_time(name):
     drawn = torch.randint(0, nb, (B, D), generator=g)
     with torch.no_grad():
         q = single_actuator_q_head(model, state, drawn)
-        table = None if spec.action_table is None else grid_bins(spec.action_table)[0].tolist()
         want = torch.empty(B, D, nb)
-        for r in range(B):
-            for i in range(D):
-                for b in range(nb):
-                    bins = drawn[r].tolist()
-                    bins[i] = b
-                    a = table.index(bins) if table is not None else \
-                        sum(x * nb ** (D - 1 - j) for j, x in enumerate(bins))
-                    raw = model.q_raw(state[r:r + 1], torch.tensor([a]))
-                    want[r, i, b] = model.real_units(raw)[0]
+        for r, i, b, a in _single_actuator_changes(spec, drawn):
+            want[r, i, b] = model.real_units(model.q_raw(state[r:r + 1], torch.tensor([a])))[0]
     torch.testing.assert_close(q, want, rtol=1e-4, atol=1e-4)
 
 

@@ -45,6 +45,10 @@ class TorchBatch:
     policy_target: torch.Tensor
     policy_mask: torch.Tensor
     weight: torch.Tensor | None = None  # [B] importance weights (prioritized replay), or None
+    # the Q head's targets and mask [B, K] where train.q_target is a TD target (set by the
+    # learner from its target network); None: the Q head fits value_target (the n-step z)
+    q_target: torch.Tensor | None = None
+    q_mask: torch.Tensor | None = None
 
     @staticmethod
     def from_batch(b: Batch, device: str | torch.device = "cpu") -> TorchBatch:
@@ -343,8 +347,11 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
         # with a stored action (or absorbing, where z is 0 whatever the action)
         raw_q = model.q_raw(torch.cat(q_states, 0), b.actions.transpose(0, 1).reshape(-1))
         raw_q = raw_q.view(K, B, *raw_q.shape[1:]).transpose(0, 1)
-        q_mask = b.value_mask[:, :K] * b.reward_mask
-        q_loss = _masked_mean(head_loss(model, raw_q, b.value_target[:, :K]), q_mask, w)
+        if b.q_target is not None:  # train.q_target: a one-step TD target
+            q_tgt, q_mask = b.q_target, b.q_mask
+        else:
+            q_tgt, q_mask = b.value_target[:, :K], b.value_mask[:, :K] * b.reward_mask
+        q_loss = _masked_mean(head_loss(model, raw_q, q_tgt), q_mask, w)
 
     cmpo = None
     if cfg.cmpo_weight > 0 and not pretrain:

@@ -43,6 +43,32 @@ def reanalyse_values(target: LucidModel, tb: TorchBatch, batch: Batch, fraction:
     return n
 
 
+def q_td_targets(target: LucidModel, tb: TorchBatch, terminal: np.ndarray, kind: str,
+                 discount: float) -> None:
+    """The Q head's one-step TD targets (train.q_target) for the unroll's K transitions:
+    y_k = r_k + gamma b(o_{k+1}), b the target network's value at the next observation
+    (`td_value`) or its Q head at its policy's mode there (`td_q`), and b = 0 where step k+1
+    is a terminated episode's final row or absorbing after it (`terminal`, the batch's
+    [B, K+1]). Masked where the transition's reward is (a row the replay does not hold yet, a
+    time-limit final row). Writes tb.q_target and tb.q_mask [B, K]."""
+    B, K1 = tb.obs_mask.shape
+    K = K1 - 1
+    dev = tb.reward_target.device
+    term = torch.as_tensor(terminal, device=dev)[:, 1:] > 0 if terminal.size else \
+        torch.zeros(B, K, dtype=torch.bool, device=dev)
+    live = (tb.obs_mask[:, 1:] > 0) & ~term
+    boot = torch.zeros(B * K, device=dev)
+    need = live.reshape(-1)
+    if bool(need.any()):
+        nxt = tb.obs[:, 1:].reshape(B * K, *tb.obs.shape[2:])[need]
+        state, logits, v = target.initial_inference(nxt)
+        if kind == "td_q":
+            v = target.q_inference(state, target.mode_action(logits))
+        boot[need] = v.float()
+    tb.q_target = tb.reward_target + discount * boot.view(B, K)
+    tb.q_mask = tb.reward_mask * (live | term).float()
+
+
 class Learner:
     """Owns the model, the optimiser, the update counter and the weights version.
 
@@ -74,7 +100,7 @@ class Learner:
         # the network reanalysed value targets come from, refreshed every target_update_every
         self.target_model: LucidModel | None = None
         self._target_step = -1  # learner step of its last refresh (-1: before the first)
-        if cfg.train.reanalyse_fraction > 0:
+        if cfg.train.reanalyse_fraction > 0 or cfg.train.q_target != "return":
             self.target_model = build_model(spec, cfg.model, cfg.train.value_scale).to(self.device)
             self.target_model.load_state_dict(self.model.state_dict())
             self.target_model.eval()
@@ -100,13 +126,15 @@ class Learner:
         if clock is not None:
             clock.mark("batch")
         reanalysed = 0
-        if self.target_model is not None and not pretrain and batch.bootstrap_obs.size:
-            if self.step - self._target_step >= self.cfg.train.target_update_every or \
-                    self._target_step < 0:
+        t = self.cfg.train
+        if self.target_model is not None and not pretrain:
+            if self.step - self._target_step >= t.target_update_every or self._target_step < 0:
                 self.target_model.load_state_dict(self.model.state_dict())
                 self._target_step = self.step
-            reanalysed = reanalyse_values(self.target_model, tb, batch,
-                                          self.cfg.train.reanalyse_fraction)
+            if t.reanalyse_fraction > 0 and batch.bootstrap_obs.size:
+                reanalysed = reanalyse_values(self.target_model, tb, batch, t.reanalyse_fraction)
+            if t.q_target != "return" and self.model.q_net is not None:
+                q_td_targets(self.target_model, tb, batch.terminal, t.q_target, t.discount)
         self.model.train()
         terms = compute_losses(self.model, tb, self.cfg.train, pretrain, clock,
                                batched_heads=not self.plain)

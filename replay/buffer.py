@@ -379,6 +379,7 @@ class ReplayBuffer:
         np.put_along_axis(dense, self.policy_idx[rr].astype(np.int64), self.policy_p[rr], axis=1)
         policy[bi, ki] = dense
         policy_mask = pol_ok.astype(np.float32)
+        terminal = absorbing | (exists & (act == -1) & self.terminated[safe])
 
         return Batch(obs=obs, obs_mask=obs_mask, actions=actions.astype(np.int64),
                      reward_target=reward_target, reward_mask=reward_mask,
@@ -386,7 +387,8 @@ class ReplayBuffer:
                      policy_target=policy, policy_mask=policy_mask,
                      weights_version=self.version[rows].astype(np.int64), indices=rows,
                      value_reward_sum=reward_sum, bootstrap_discount=boot_disc,
-                     bootstrap_mask=boot_mask, bootstrap_obs=boot_obs)
+                     bootstrap_mask=boot_mask, bootstrap_obs=boot_obs,
+                     terminal=terminal.astype(np.float32))
 
 
 def make_replay(cfg, spec) -> ReplayBuffer:

@@ -295,6 +295,16 @@ class TrainConfig:
     """Where cmpo_weight's Q comes from: `model`, r + gamma v(s') through one dynamics step;
     `q`, the Q head (model.q_head), trained on the stored transitions' returns (a critic, as
     in TD3 or MR.Q) and so not bound by how well the dynamics tell actions apart."""
+    q_target: Literal["return", "td_value", "td_q"] = "return"
+    """What the Q head (model.q_head) is fitted to at unroll step k. `return`: z_k, the
+    n-step return of the row's play, bootstrapped from the root value stored with the row:
+    four of its five rewards come from the behaviour's later moves and its tail from a stale
+    search, so it says little about a_k itself. `td_value`: the one-step TD target
+    r_k + gamma v_target(o_{k+1}), v_target the target network's value head at the next
+    observation (0 after a termination). `td_q`: r_k + gamma Q_target(o_{k+1}, a'), a' the
+    target network's policy mode there: the greedy policy's Q, learned off-policy from every
+    move stored (TD3's target policy, without its smoothing). The target network is refreshed
+    every `target_update_every` updates."""
     q_loss_weight: float = 1.0
     """Weight of the Q head's loss (model.q_head): the cross-entropy (two-hot) or Huber
     (scalar) of Q(s_k, a_k) against the n-step return z_k, over the unroll's steps with a
@@ -880,6 +890,10 @@ def validate(cfg: RunConfig) -> RunConfig:
          f"train.cmpo_source: {t.cmpo_source!r} is not 'model' or 'q'")
     need(t.cmpo_source != "q" or m.q_head,
          "train.cmpo_source=q needs model.q_head=true: it ranks actions with the Q head")
+    need(t.q_target in ("return", "td_value", "td_q"),
+         f"train.q_target: {t.q_target!r} is not 'return', 'td_value' or 'td_q'")
+    need(t.q_target == "return" or m.q_head,
+         f"train.q_target={t.q_target} needs model.q_head=true: it is the Q head's target")
     need(t.q_loss_weight >= 0, f"train.q_loss_weight: {t.q_loss_weight} must be >= 0")
     need(t.cmpo_clip > 0, f"train.cmpo_clip: {t.cmpo_clip} must be > 0")
     need(t.cmpo_base in ("prior", "uniform"),

@@ -598,6 +598,13 @@ class LucidModel(nn.Module):
         a_in = self.action_inputs(action).to(state.dtype)
         return self.q_net(torch.cat([self.features(state), a_in], -1))
 
+    def mode_action(self, logits: torch.Tensor) -> torch.Tensor:
+        """The policy's most probable action index [B] from predict()'s logits (a sampled
+        grid's per-actuator ones: each actuator's most probable bin)."""
+        if self.sampled:
+            return self.action_of_bins(logits.view(logits.shape[0], -1, self.bins).argmax(-1))
+        return logits.argmax(-1)
+
     def actuator_marginals(self, joint: torch.Tensor) -> torch.Tensor:
         """A distribution over the grid's joint actions [..., A] (a factorized head's enumerated
         grid) -> each actuator's marginal [..., act_dim * bins], in predict(per_actuator)'s

@@ -78,6 +78,9 @@ class Batch:
     # Prioritized replay (replay.prioritized): each sample's importance-sampling weight
     # (N P(i))^-beta / max over the batch, which multiplies its loss; empty [0]: all 1.
     importance_weights: np.ndarray = field(default_factory=_empty)  # float32 [B]
+    # 1 where step k is a terminated episode's final row or absorbing after it: no value follows
+    # (the Q head's TD targets, train.q_target); empty [0]: none known, every step live.
+    terminal: np.ndarray = field(default_factory=_empty)  # float32 [B, K+1]
 
     @property
     def size(self) -> int:

@@ -23,7 +23,7 @@ from learner.losses import (
     single_actuator_q,
     single_actuator_q_head,
 )
-from learner.trainer import Learner
+from learner.trainer import Learner, q_td_targets
 from replay.buffer import ReplayBuffer
 from shared.config import ConfigError, RunConfig, load_config, preset
 from shared.envs import make_spec, marginal_targets, policy_width_for
@@ -888,3 +888,106 @@ def test_cmpo_from_the_q_head_needs_one():
     model = _model(preset("hopper-state"), make_spec(preset("hopper-state").env))
     with pytest.raises(ValueError, match="no Q head"):
         model.q_raw(torch.zeros(1, model.state_dim), torch.zeros(1, dtype=torch.long))
+
+
+def _td_batch(spec, B: int, K: int, seed: int):
+    """Hand-made unrolls with every case of a next step: live, a terminated episode's final
+    row, absorbing after it (no observation), and a row the replay does not hold."""
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(B, K + 1, *spec.stacked_shape, generator=g)
+    obs_mask = torch.ones(B, K + 1)
+    terminal = np.zeros((B, K + 1), dtype=np.float32)
+    reward_mask = torch.ones(B, K)
+    terminal[0, 2:] = 1  # step 2 is the final row of a termination, 3.. absorbing
+    obs_mask[0, 3:] = 0
+    obs_mask[1, 2:] = 0  # the replay holds nothing after step 1
+    reward_mask[1, 1:] = 0
+    tb = TorchBatch(obs=obs, obs_mask=obs_mask,
+                    actions=torch.randint(0, spec.num_actions, (B, K), generator=g),
+                    reward_target=torch.randn(B, K, generator=g) * 3, reward_mask=reward_mask,
+                    value_target=torch.randn(B, K + 1, generator=g), value_mask=torch.ones(B, K + 1),
+                    policy_target=torch.full((B, K + 1, spec.policy_width), 0.25),
+                    policy_mask=torch.ones(B, K + 1))
+    return tb, terminal
+
+
+def _perturbed(model, seed: int):
+    """The model with noise on every weight: the value and Q heads start at a uniform two-hot
+    (0 whatever the input), which would make any target look right."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(torch.randn(p.shape, generator=g) * 0.1)
+    return model
+
+
+@pytest.mark.parametrize("kind", ["td_value", "td_q"])
+@pytest.mark.parametrize("name", ["hopper-state", "humanoid-state"])
+def test_q_td_targets_equal_a_loop_over_the_target_networks_calls(kind, name):
+    """y_k = r_k + gamma b(o_{k+1}): b the target network's value there (td_value) or its Q of
+    its policy's most probable action (td_q; a sampled grid: each actuator's top bin), 0 into a
+    terminated episode's end; masked where no next row is held."""
+    cfg = _q_cfg(name, q_target=kind)
+    spec = make_spec(cfg.env)
+    target = _perturbed(_model(cfg, spec, seed=5), seed=8).eval()
+    B, K, gamma = 4, 4, cfg.train.discount
+    tb, terminal = _td_batch(spec, B, K, seed=6)
+    q_td_targets(target, tb, terminal, kind, gamma)
+    for b in range(B):
+        for k in range(K):
+            r = float(tb.reward_target[b, k])
+            if tb.reward_mask[b, k] == 0:
+                assert tb.q_mask[b, k] == 0
+                continue
+            assert tb.q_mask[b, k] == 1
+            if terminal[b, k + 1]:
+                assert float(tb.q_target[b, k]) == pytest.approx(r, abs=1e-5)
+                continue
+            state, logits, v = target.initial_inference(tb.obs[b:b + 1, k + 1])
+            if kind == "td_q":
+                if spec.sampled:  # each actuator's most probable bin
+                    bins = logits.view(-1, model_bins := target.bins).argmax(-1)
+                    radix = model_bins ** torch.arange(target.act_dim - 1, -1, -1)
+                    a = int((bins * radix).sum())
+                else:
+                    a = int(logits[0].argmax())
+                v = target.q_inference(state, torch.tensor([a]))
+            assert abs(float(v[0])) > 1e-3  # a bootstrap that is there
+            assert float(tb.q_target[b, k]) == pytest.approx(r + gamma * float(v[0]), rel=1e-4,
+                                                             abs=1e-4)
+
+
+def test_learner_fits_the_q_head_to_td_targets_from_its_target_network():
+    """Learner.update with train.q_target=td_q: the Q term it reports is the loss of Q(s_k, a_k)
+    against q_td_targets from a target network that is the model as it was (the first update
+    refreshes it), not against the stored returns."""
+    cfg = _q_cfg("hopper-state", q_target="td_q")
+    spec = make_spec(cfg.env)
+    learner = Learner(cfg, spec)
+    _perturbed(learner.model, seed=9)
+    assert learner.target_model is not None
+    B, K = 6, cfg.train.unroll_steps
+    tb, terminal = _td_batch(spec, B, K, seed=7)
+    batch = Batch(obs=tb.obs.numpy(), obs_mask=tb.obs_mask.numpy(), actions=tb.actions.numpy(),
+                  reward_target=tb.reward_target.numpy(), reward_mask=tb.reward_mask.numpy(),
+                  value_target=tb.value_target.numpy(), value_mask=tb.value_mask.numpy(),
+                  policy_target=tb.policy_target.numpy(), policy_mask=tb.policy_mask.numpy(),
+                  weights_version=np.zeros(B, np.int64), indices=np.arange(B),
+                  terminal=terminal)
+    before = build_model(spec, cfg.model).eval()
+    before.load_state_dict(learner.model.state_dict())
+    want_tb, _ = _td_batch(spec, B, K, seed=7)
+    q_td_targets(before, want_tb, terminal, "td_q", cfg.train.discount)
+    with torch.no_grad():
+        want = compute_losses(before, want_tb, cfg.train).q
+        stored = compute_losses(before, _td_batch(spec, B, K, seed=7)[0], cfg.train).q
+    got = learner.update(batch)["learner/loss/q"]
+    assert got == pytest.approx(float(want), rel=1e-4)
+    assert abs(float(stored) - float(want)) > 1e-3  # the targets did change
+
+
+def test_a_q_target_needs_a_q_head():
+    with pytest.raises(ConfigError, match="q_target=td_q needs model.q_head=true"):
+        load_config("hopper-state", sets=["train.q_target=td_q"])
+    with pytest.raises(ConfigError, match="train.q_target: 'bogus'"):
+        load_config("hopper-state", sets=["model.q_head=true", "train.q_target=bogus"])

@@ -350,6 +350,7 @@ def test_unroll_after_termination_is_absorbing():
     K = 5
     b = _single(ep, K=K, t=1)  # steps 1, 2, 3(final), then absorbing 4, 5, 6
     np.testing.assert_array_equal(b.obs_mask[0], [1, 1, 1, 0, 0, 0])
+    np.testing.assert_array_equal(b.terminal[0], [0, 0, 1, 1, 1, 1])  # final row, absorbing
     np.testing.assert_array_equal(b.reward_mask[0], [1, 1, 1, 1, 1])
     np.testing.assert_allclose(b.reward_target[0], [ep.rewards[1], ep.rewards[2], 0, 0, 0])
     np.testing.assert_array_equal(b.value_mask[0], [1, 1, 1, 1, 1, 1])
@@ -369,6 +370,7 @@ def test_unroll_at_end_of_unfinished_episode_is_masked():
     ep = make_episode(rng, "a", 0, T=4, complete=False, nan_frac=0.0)  # rows 0..3, all decisions
     b = _single(ep, K=4, n=2, t=2)  # steps 2, 3, then nothing held
     np.testing.assert_array_equal(b.obs_mask[0], [1, 1, 0, 0, 0])
+    assert not b.terminal.any()
     np.testing.assert_array_equal(b.reward_mask[0], [1, 0, 0, 0])
     np.testing.assert_allclose(b.reward_target[0, 0], ep.rewards[2])
     np.testing.assert_array_equal(b.value_mask[0], [1, 1, 0, 0, 0])
@@ -384,6 +386,7 @@ def test_unroll_past_truncation_is_masked():
     ep = make_episode(rng, "a", 0, T=2, terminated=False, nan_frac=0.0)  # final row 2, value NaN
     b = _single(ep, K=3, n=5, t=0)  # steps 0, 1, 2(final), then nothing
     np.testing.assert_array_equal(b.obs_mask[0], [1, 1, 1, 0])
+    np.testing.assert_array_equal(b.terminal[0], [0, 0, 0, 0])  # a time limit is no end
     np.testing.assert_array_equal(b.reward_mask[0], [1, 1, 0])
     np.testing.assert_array_equal(b.value_mask[0], [0, 0, 0, 0])  # every window bootstraps NaN
     np.testing.assert_array_equal(b.policy_mask[0], [1, 1, 0, 0])

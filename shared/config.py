@@ -591,8 +591,9 @@ def _preset_halfcheetah_state() -> RunConfig:
     # root noise, the move drawn from visits^(1/0.25), each actuator's bin redrawn with
     # probability 0.05. Seeds 0, 1, 2 (runs hc-bsq-s*, second host) gave 1054.8 and 1449.7 at
     # 100k and -508.2 at 16k (stopped: one pinned posture, as with every lever tried on that
-    # seed); the mean-latent preset had 357.7 at 100k, 622.2 and -391.9 at 40k; batch 256 alone
-    # 1073.8, 721.1, -492.5; quiet play alone -122.3, 915.8, -24.0 (README, "Does it learn?").
+    # seed); seeds 3 and 4, 412.8 and -434.5 at 40k (4 pinned too). For seeds 0, 1, 2 the
+    # mean-latent preset had 357.7 at 100k, 622.2 and -391.9 at 40k; batch 256 alone 1073.8,
+    # 721.1, -492.5; quiet play alone -122.3, 915.8, -24.0 (README, "Does it learn?").
     # 100k env steps took 67-69 min with one other run on the cores.
     cfg = _halfcheetah_state_base("halfcheetah-state")
     return replace(cfg, train=replace(cfg.train, batch_size=256),

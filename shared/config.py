@@ -531,7 +531,7 @@ def _preset_halfcheetah() -> RunConfig:
     # From the state preset's model and search, not its batch 256 and quiet play: a pixel
     # update at batch 256 (~8x the ~45 ms of one at 32) does not fit 100k env steps in 2 hours,
     # and quiet play has not been measured from pixels.
-    return _pixel_locomotion("halfcheetah", _halfcheetah_state_base("halfcheetah-state"))
+    return _pixel_locomotion("halfcheetah", _halfcheetah_state_base())
 
 
 def _preset_humanoid() -> RunConfig:
@@ -581,12 +581,6 @@ def _preset_hopper_state() -> RunConfig:
 
 
 def _preset_halfcheetah_state() -> RunConfig:
-    # State components standardised (model.normalize_state): run hc-norm doubled what the
-    # preset reached in raw units (537.6 at 100k; README, "Does it learn?"). A replay ratio
-    # of 1 changed nothing in raw units (540 at 35k) and costs twice the wall time.
-    # The search's dynamics at their mixture mean (search.latent=mean): seeds 0, 1, 2 gave
-    # 409, 622 and -392 at 40k env steps where the sampled latents gave 177 and -161 (seeds 0
-    # and 1, runs hc-mean-s* against hc-base*; README, "Does it learn?").
     # Batch 256 (8x the unrolls per update and per transition) with quiet training play: no
     # root noise, the move drawn from visits^(1/0.25), each actuator's bin redrawn with
     # probability 0.05. Seeds 0, 1, 2 (runs hc-bsq-s*, second host) gave 1054.8 and 1449.7 at
@@ -595,14 +589,20 @@ def _preset_halfcheetah_state() -> RunConfig:
     # mean-latent preset had 357.7 at 100k, 622.2 and -391.9 at 40k; batch 256 alone 1073.8,
     # 721.1, -492.5; quiet play alone -122.3, 915.8, -24.0 (README, "Does it learn?").
     # 100k env steps took 67-69 min with one other run on the cores.
-    cfg = _halfcheetah_state_base("halfcheetah-state")
+    cfg = _halfcheetah_state_base()
     return replace(cfg, train=replace(cfg.train, batch_size=256),
                    search=replace(cfg.search, exploration_fraction=0.0, temperature=0.25,
                                   actuator_epsilon=0.05))
 
 
-def _halfcheetah_state_base(name: str) -> RunConfig:
-    cfg = _state_locomotion(name, _HALFCHEETAH)
+def _halfcheetah_state_base() -> RunConfig:
+    # State components standardised (model.normalize_state): run hc-norm doubled what the
+    # preset reached in raw units (537.6 at 100k; README, "Does it learn?"). A replay ratio
+    # of 1 changed nothing in raw units (540 at 35k) and costs twice the wall time.
+    # The search's dynamics at their mixture mean (search.latent=mean): seeds 0, 1, 2 gave
+    # 409, 622 and -392 at 40k env steps where the sampled latents gave 177 and -161 (seeds 0
+    # and 1, runs hc-mean-s* against hc-base*; README, "Does it learn?").
+    cfg = _state_locomotion("halfcheetah-state", _HALFCHEETAH)
     return replace(cfg, model=replace(cfg.model, normalize_state=True),
                    search=replace(cfg.search, latent="mean"))
 

@@ -197,4 +197,4 @@ def inline_loop(cfg: RunConfig, run_dir: str | Path, *, log: Callable[[str], Non
         return evaluate(cfg, spec, model, cfg.eval.episodes, seed=10_000 + 97 * i, stop=stop)
     return TrainingLoop(cfg, spec, run_dir, source, ModelCopyPublisher(source), log=log,
                         stop=stop, evaluate=run_evaluation,
-                        eval_video=_eval_video)
+                        eval_video=_eval_video, role="inline")

@@ -41,6 +41,7 @@ from learner.checkpoint import learner_payload, load_latest, restore_learner, sa
 from learner.trainer import Learner
 from shared.config import ConfigError, RunConfig, config_from_dict
 from shared.files import atomic_write_text
+from shared.hostinfo import append_host_record
 from shared.metrics import (
     CSV_COLUMNS,
     EvalRecord,
@@ -149,7 +150,7 @@ class TrainingLoop:
                  publisher: WeightsPublisher, *, log: Callable[[str], None], stop: Stop,
                  evaluate: Evaluate | None = None, pictures: Pictures | None = None,
                  pictures_every: int = 0, steps: int = 0, metrics_every_s: float = 10.0,
-                 eval_video: Callable[..., None] | None = None) -> None:
+                 eval_video: Callable[..., None] | None = None, role: str = "learner") -> None:
         self.cfg, self.spec = cfg, spec
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -164,6 +165,8 @@ class TrainingLoop:
         self.wall_offset = 0.0
         self.phase = "bootstrap"
         self._resume()
+        append_host_record(self.run_dir, role, step=self.learner.step,
+                           config_hash=cfg.config_hash())
         self.tb = TensorBoardWriter(self.run_dir / "tb")
         self.metrics = TeeWriter(MetricsWriter(self.run_dir, columns=LOOP_COLUMNS), self.tb)
         self._eval_rows_seen = 0

@@ -240,6 +240,17 @@ def test_inline_resume_from_checkpoint_continues_training(tmp_path):
     summary = resumed.run()
     assert summary["learner_step"] == 35
     assert list_checkpoints(tmp_path)[-1].name == "ckpt-000000035.pt"
+    # each start appended what it ran on: the step it began from, the packages imported here
+    import mujoco
+
+    hosts = [json.loads(line) for line in (tmp_path / "hosts.jsonl").read_text().splitlines()]
+    assert [(h["role"], h["step"]) for h in hosts] == [("inline", 0), ("inline", 20)]
+    for h, steps in zip(hosts, (20, 35), strict=True):
+        assert h["packages"]["torch"] == torch.__version__
+        assert h["packages"]["mujoco"] == mujoco.__version__
+        assert h["packages"]["numpy"] == np.__version__
+        assert h["config_hash"] == _tiny_inline_cfg(steps).config_hash()
+        assert h["torch_threads"] == torch.get_num_threads() and h["cpu"]["cores"] >= 1
     # a run with another learning config in that directory is refused, naming what differs
     other = _tiny_inline_cfg(40)
     other = replace(other, train=replace(other.train, lr=0.5))

@@ -581,16 +581,19 @@ def _preset_hopper_state() -> RunConfig:
 
 
 def _preset_halfcheetah_state() -> RunConfig:
-    # Batch 256 (8x the unrolls per update and per transition) with quiet training play: no
-    # root noise, the move drawn from visits^(1/0.25), each actuator's bin redrawn with
-    # probability 0.05. Seeds 0, 1, 2 (runs hc-bsq-s*, second host) gave 1054.8 and 1449.7 at
-    # 100k and -508.2 at 16k (stopped: one pinned posture, as with every lever tried on that
-    # seed); seeds 3 and 4, 412.8 and -434.5 at 40k (4 pinned too). For seeds 0, 1, 2 the
-    # mean-latent preset had 357.7 at 100k, 622.2 and -391.9 at 40k; batch 256 alone 1073.8,
-    # 721.1, -492.5; quiet play alone -122.3, 915.8, -24.0 (README, "Does it learn?").
-    # 100k env steps took 67-69 min with one other run on the cores.
+    # Action repeat 2 (each decision held for two simulator steps; 0.5 updates per decision and
+    # 1500 bootstrap decisions keep the updates and the random steps per env step as before)
+    # on batch 256 with quiet training play (no root noise, the move drawn from visits^(1/0.25),
+    # each actuator's bin redrawn with probability 0.05). Seeds 0-4 (runs hc-ar2q-s*, third
+    # host: AMD EPYC with AVX512-BF16) gave 2077.8, 265.5, 461.9, 481.3 and 381.3 at 100k (mean 733.6), 36-43 min each
+    # with one other run on the cores; without the repeat the same seeds gave 1054.8, 1449.7,
+    # -508.2 (16k), 412.8 (40k) and -434.5 (40k), seeds 2 and 4 pinned in one crouched posture,
+    # 67-69 min to 100k (runs hc-bsq-s*, second host: AMD EPYC with AVX2 only). Neither batch 256 nor quiet play alone did as well as
+    # the two together (README, "Does it learn?").
     cfg = _halfcheetah_state_base()
-    return replace(cfg, train=replace(cfg.train, batch_size=256),
+    return replace(cfg, env=replace(cfg.env, action_repeat=2),
+                   train=replace(cfg.train, batch_size=256, updates_per_env_step=0.5,
+                                 bootstrap_samples=1500),
                    search=replace(cfg.search, exploration_fraction=0.0, temperature=0.25,
                                   actuator_epsilon=0.05))
 

@@ -17,6 +17,8 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+import torch
+
 HOSTS_FILE = "hosts.jsonl"
 PACKAGES = ("torch", "mujoco", "gymnasium", "numpy", "pyzmq", "msgpack",
             "opencv-python-headless")
@@ -65,8 +67,6 @@ def _commit() -> str | None:
 
 def host_record(role: str, **extra: Any) -> dict[str, Any]:
     """What this process runs on: commit, CPU, Python, package versions, torch threads."""
-    import torch
-
     return {"time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "role": role,
             "host": platform.node(), "commit": _commit(), "cpu": _cpu(),
             "python": platform.python_version(),

@@ -585,11 +585,12 @@ def _preset_halfcheetah_state() -> RunConfig:
     # 1500 bootstrap decisions keep the updates and the random steps per env step as before)
     # on batch 256 with quiet training play (no root noise, the move drawn from visits^(1/0.25),
     # each actuator's bin redrawn with probability 0.05). Seeds 0-4 (runs hc-ar2q-s*, third
-    # host: AMD EPYC with AVX512-BF16) gave 2077.8, 265.5, 461.9, 481.3 and 381.3 at 100k (mean 733.6), 36-43 min each
-    # with one other run on the cores; without the repeat the same seeds gave 1054.8, 1449.7,
-    # -508.2 (16k), 412.8 (40k) and -434.5 (40k), seeds 2 and 4 pinned in one crouched posture,
-    # 67-69 min to 100k (runs hc-bsq-s*, second host: AMD EPYC with AVX2 only). Neither batch 256 nor quiet play alone did as well as
-    # the two together (README, "Does it learn?").
+    # host: AMD EPYC with AVX512-BF16) gave 2077.8, 265.5, 461.9, 481.3 and 381.3 at 100k
+    # (mean 733.6), 36-43 min each with one other run on the cores; without the repeat the same
+    # seeds gave 1054.8, 1449.7, -508.2 (16k), 412.8 (40k) and -434.5 (40k), seeds 2 and 4
+    # pinned in one crouched posture, 67-69 min to 100k (runs hc-bsq-s*, second host: AMD EPYC
+    # with AVX2 only). Neither batch 256 nor quiet play alone did as well as the two together
+    # (README, "Does it learn?").
     cfg = _halfcheetah_state_base()
     return replace(cfg, env=replace(cfg.env, action_repeat=2),
                    train=replace(cfg.train, batch_size=256, updates_per_env_step=0.5,

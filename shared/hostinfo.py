@@ -1,8 +1,8 @@
 """What a run ran on: one JSON line per start of a training loop, in `<run_dir>/hosts.jsonl`.
 
 A seeded run is repeatable only on the same code, packages and CPU kind: the same preset and
-seed took other courses on two CPUs (README, "How much a rerun varies") and on one CPU kind
-after a fresh install. So each start (a first start and every resume) appends what decides
+seed took other courses on a Xeon and on two AMD EPYCs sold under one model name, one with
+AVX512 and one without (README, "How much a rerun varies"). So each start (a first start and every resume) appends what decides
 that: the code's git commit, the CPU model and its vector extensions, the Python and package
 versions, and the torch thread count. Reading it back needs nothing but `json.loads` per line.
 """

@@ -11,6 +11,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import pytest
 import torch
@@ -241,8 +242,6 @@ def test_inline_resume_from_checkpoint_continues_training(tmp_path):
     assert summary["learner_step"] == 35
     assert list_checkpoints(tmp_path)[-1].name == "ckpt-000000035.pt"
     # each start appended what it ran on: the step it began from, the packages imported here
-    import mujoco
-
     hosts = [json.loads(line) for line in (tmp_path / "hosts.jsonl").read_text().splitlines()]
     assert [(h["role"], h["step"]) for h in hosts] == [("inline", 0), ("inline", 20)]
     for h, steps in zip(hosts, (20, 35), strict=True):

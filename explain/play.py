@@ -120,11 +120,15 @@ class _RecordingEnv:
 
 
 def record_play(p: Player, episodes: int = 1, seed: int = 0, max_steps: int = 0,
-                label: str = "play: playing") -> list[PlayedEpisode]:
-    """Play `episodes` greedy episodes (the evaluation's SelfPlay, mode `eval`), at most
-    `max_steps` decisions in all (0: no limit; the last episode is then cut)."""
+                label: str = "play: playing", mode: str = "eval") -> list[PlayedEpisode]:
+    """Play `episodes` episodes, at most `max_steps` decisions in all (0: no limit; the last
+    episode is then cut). Mode `eval`: greedy, the evaluation's SelfPlay; `train`: the training
+    play's noise as the run's config sets it (root noise, temperature, actuator epsilon), so
+    the return of the policy the replay is filled with can be set beside the greedy one."""
+    if mode not in ("eval", "train"):
+        raise ValueError(f"mode {mode!r}: must be 'eval' or 'train'")
     model, spec = p.model, p.spec
-    sp = SelfPlay(p.cfg, spec, model, num_envs=1, seed=seed, mode="eval")
+    sp = SelfPlay(p.cfg, spec, model, num_envs=1, seed=seed, mode=mode)
     rec = _RecordingEnv(sp.envs[0])
     sp.envs[0] = rec
     lucid = getattr(model, "kind", "lucid") == "lucid"
@@ -349,11 +353,31 @@ def clip_frames(p: Player, episodes: list[PlayedEpisode]) -> np.ndarray:
         drawer.close()
 
 
+def value_summary(ep: PlayedEpisode) -> dict[str, float]:
+    """How the values the agent acts on compare with what it then collected, over one episode:
+    the means of the network's value f(h(o_t)), of the search's root value and of the real
+    discounted return from each step (for an episode cut by max_steps, the return up to the
+    cut: a lower bound), and the two ratios to the real mean (1 = calibrated; below 1 the
+    values underestimate, and a search adding r + gamma v weighs the next reward more than
+    what follows it)."""
+    if not ep.length:
+        return {}
+    net = float(np.mean([s.net_value for s in ep.steps]))
+    root = float(np.mean([s.root_value for s in ep.steps]))
+    real = float(np.mean(ep.real_values)) if ep.real_values is not None else math.nan
+    ok = math.isfinite(real) and abs(real) > 1e-9
+    return {"net_value_mean": net, "root_value_mean": root, "real_value_mean": real,
+            "net_to_real": net / real if ok else math.nan,
+            "root_to_real": root / real if ok else math.nan}
+
+
 def summary_of(episodes: list[PlayedEpisode]) -> dict[str, Any]:
-    """Returns and lengths of played episodes (what `play` prints and writes as JSON)."""
+    """Returns, lengths and value calibration of played episodes (what `play` prints and writes
+    as JSON)."""
     rets = [ep.total_return for ep in episodes]
     return {"episodes": [{"return": ep.total_return, "length": ep.length,
-                          "terminated": ep.terminated, "ended": ep.ended} for ep in episodes],
+                          "terminated": ep.terminated, "ended": ep.ended, **value_summary(ep)}
+                         for ep in episodes],
             "return_mean": float(np.mean(rets)) if rets else math.nan,
             "length_mean": float(np.mean([ep.length for ep in episodes])) if episodes else math.nan,
             "steps": int(sum(ep.length for ep in episodes))}
@@ -364,12 +388,13 @@ def player_of(loaded: Loaded) -> Player:
 
 
 def run_play(loaded: Loaded, episodes: int = 1, seed: int = 0, video: str | Path | None = None,
-             max_steps: int = 0, fps: float = 30.0) -> tuple[Path, Path, dict[str, Any]]:
+             max_steps: int = 0, fps: float = 30.0, mode: str = "eval"
+             ) -> tuple[Path, Path, dict[str, Any]]:
     """Play, write the MP4 (default <run_dir>/explain/play.mp4) and the JSON beside it (same
     name, .json); (video path, JSON path, summary)."""
     p = player_of(loaded)
     path = Path(video) if video is not None else explain_dir(loaded.run_dir) / "play.mp4"
-    played = record_play(p, episodes, seed, max_steps)
+    played = record_play(p, episodes, seed, max_steps, mode=mode)
     summary = summary_of(played)
     n = summary["steps"]
     drawer = FrameDrawer(p)
@@ -388,7 +413,8 @@ def run_play(loaded: Loaded, episodes: int = 1, seed: int = 0, video: str | Path
     summary.update({
         "checkpoint": str(loaded.checkpoint), "checkpoint_step": loaded.step,
         "env_id": loaded.spec.env_id, "obs_mode": loaded.spec.obs_mode,
-        "model_kind": loaded.model.kind, "seed": seed, "video": path.name, "codec": codec,
+        "model_kind": loaded.model.kind, "seed": seed, "mode": mode, "video": path.name,
+        "codec": codec,
         "fps": fps, "frame_width": FRAME_W, "frame_height": FRAME_H, "frames": n,
         "video_bytes": path.stat().st_size, "write_s_per_frame": write_s / max(n, 1)})
     js = write_json(path.with_suffix(".json"), summary)

@@ -2,7 +2,13 @@
 believes and weighs (explain/play.py draws the panels).
 
     lucidzero play --run-dir D [--checkpoint F] [--episodes N] [--video out.mp4]
-                   [--max-steps S] [--seed K] [--fps 30]
+                   [--max-steps S] [--seed K] [--fps 30] [--mode eval|train]
+
+`--mode train` plays with the training play's noise (root noise, temperature, actuator epsilon,
+as the run's config sets them) instead of greedily: the policy whose moves fill the replay and
+whose returns the value targets hold. Each episode's line also gives the mean of the network's
+value, of the search's root value and of the real discounted return from each step: a ratio
+well below 1 says the values underestimate what the agent collects.
 
 The video goes to <run_dir>/explain/play.mp4 unless --video names a file; the returns and lengths
 go beside it as JSON (play.json, or out.json) and are printed at the end. `lucidzero explain
@@ -30,6 +36,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="stop after this many decisions in all (0: whole episodes)")
     p.add_argument("--seed", type=int, default=0, help="seed of the episodes")
     p.add_argument("--fps", type=float, default=30.0, help="frames per second of the video")
+    p.add_argument("--mode", choices=("eval", "train"), default="eval",
+                   help="eval: greedy (the evaluation's episodes); train: the training play's "
+                        "noise")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -59,10 +68,13 @@ def run(args: argparse.Namespace) -> int:
         print(f"lucidzero play: {e}", file=sys.stderr)
         return 2
     video, js, summary = run_play(loaded, args.episodes, args.seed, args.video, args.max_steps,
-                                  args.fps)
+                                  args.fps, args.mode)
     for i, ep in enumerate(summary["episodes"]):
         print(f"[play] episode {i + 1}: return {ep['return']:.2f}, length {ep['length']}"
-              f"{'' if ep['ended'] else ' (cut by --max-steps)'}", flush=True)
+              f"{'' if ep['ended'] else ' (cut by --max-steps)'}; values (mean over its steps):"
+              f" network {ep['net_value_mean']:.1f}, search root {ep['root_value_mean']:.1f},"
+              f" real discounted return {ep['real_value_mean']:.1f}"
+              f" (network / real {ep['net_to_real']:.2f})", flush=True)
     print(f"[play] mean return {summary['return_mean']:.2f}, mean length "
           f"{summary['length_mean']:.1f}; {summary['frames']} frames "
           f"{summary['frame_width']}x{summary['frame_height']} ({summary['codec']}, "

@@ -205,3 +205,45 @@ def test_bad_input_is_named(tmp_path, capsys, runs):
     rc, _, err = cli(capsys, "play", "--run-dir", str(runs["ip-state"]), "--episodes", "0",
                      "--video", str(tmp_path / "x.avi"))
     assert rc == 2 and "--episodes 0" in err and "x.avi" in err
+
+
+def test_train_mode_plays_the_training_noise_and_values_are_summarised(runs, capsys, tmp_path):
+    from dataclasses import replace
+
+    import numpy as np
+
+    from explain.common import load_run
+    from explain.play import Player, record_play, value_summary
+
+    loaded = load_run(runs["ip-state"])
+    # every actuator's bin redrawn at every move: the training play cannot be the greedy one
+    cfg = replace(loaded.cfg, search=replace(loaded.cfg.search, actuator_epsilon=1.0))
+    p = Player(cfg=cfg, spec=loaded.spec, model=loaded.model, title="t")
+    greedy = record_play(p, 4, seed=5, max_steps=25)
+    noisy = record_play(p, 4, seed=5, max_steps=25, mode="train")
+    moves = [[s.action for ep in eps for s in ep.steps] for eps in (greedy, noisy)]
+    n = min(map(len, moves))
+    assert n >= 10 and moves[0][:n] != moves[1][:n]
+    # the summary's means are the steps' own; the real values are the discounted returns
+    ep = noisy[0]
+    gamma = cfg.train.discount
+    rewards = [s.reward for s in ep.steps]
+    real = [sum(gamma ** (k - t) * rewards[k] for k in range(t, len(rewards)))
+            for t in range(len(rewards))]
+    v = value_summary(ep)
+    assert v["real_value_mean"] == pytest.approx(np.mean(real))
+    assert v["net_value_mean"] == pytest.approx(np.mean([s.net_value for s in ep.steps]))
+    assert v["root_value_mean"] == pytest.approx(np.mean([s.root_value for s in ep.steps]))
+    assert v["net_to_real"] == pytest.approx(v["net_value_mean"] / v["real_value_mean"])
+    with pytest.raises(ValueError, match="mode 'greedy'"):
+        record_play(p, 1, mode="greedy")
+    # through the CLI: the mode is in the JSON, the values on each episode's line
+    rc, out, err = cli(capsys, "play", "--run-dir", str(runs["ip-state"]), "--mode", "train",
+                       "--max-steps", "10", "--video", str(tmp_path / "t.mp4"))
+    assert rc == 0, err
+    summary = json.loads((tmp_path / "t.json").read_text())
+    assert summary["mode"] == "train"
+    e = summary["episodes"][0]
+    assert f"network {e['net_value_mean']:.1f}, search root {e['root_value_mean']:.1f}" in out
+    with pytest.raises(SystemExit):
+        cli(capsys, "play", "--run-dir", str(runs["ip-state"]), "--mode", "greedy")

@@ -84,14 +84,16 @@ class InlineReplaySource:
             self._play_move()
         self.limiter.sample(t.batch_size)
         return self.replay.sample(t.batch_size, t.unroll_steps, t.td_steps, t.discount, self.rng,
-                                  bootstrap_obs=t.reanalyse_fraction > 0)
+                                  bootstrap_obs=t.reanalyse_fraction > 0,
+                                  cut_off_policy=t.value_cut)
 
     def env_steps(self) -> float:
         return self.base_env_steps + self.played
 
     def row(self) -> dict[str, float]:
         out = {"actor/episodes": float(self.episodes),
-               "replay/transitions": float(self.replay.num_transitions)}
+               "replay/transitions": float(self.replay.num_transitions),
+               "replay/off_policy_frac": self.replay.off_policy_frac()}
         if self.recent_returns:
             out["actor/episode_return"] = float(np.mean(self.recent_returns[-20:]))
         return out

@@ -239,6 +239,7 @@ class ReplayBatchSource:
         return {"replay/transitions": replay_transitions(self.stats),
                 "replay/size": _stat(self.stats, "replay/rows"),
                 "replay/insert_wait_frac": _stat(self.stats, "replay/insert_wait_frac"),
+                "replay/off_policy_frac": _stat(self.stats, "replay/off_policy_frac"),
                 "learner/prefetch_queue": float(self.prefetcher.q.qsize()
                                                 if self.prefetcher else 0)}
 

@@ -46,7 +46,8 @@ class ReplayBuffer:
     """Ring of transition rows with per-episode links; samples `Batch`es."""
 
     def __init__(self, capacity: int, frame_shape: tuple[int, ...], frame_dtype: np.dtype,
-                 num_actions: int, policy_entries: int, frame_stack: int) -> None:
+                 num_actions: int, policy_entries: int, frame_stack: int,
+                 grid: tuple[int, int] | None = None) -> None:
         self.capacity = int(capacity)
         self.frame_shape = tuple(frame_shape)
         self.frame_dtype = np.dtype(frame_dtype)
@@ -63,6 +64,10 @@ class ReplayBuffer:
         self.policy_p = np.zeros((cap, self.P), dtype=np.float32)
         self.has_policy = np.zeros(cap, dtype=bool)
         self.terminated = np.zeros(cap, dtype=bool)  # on final rows: ended by termination
+        # a move the search would not have played (training play's noise changed it): the
+        # stored policy gives it no probability (`off_policy_moves`)
+        self.grid = grid  # (act_dim, bins) when policies are per-actuator marginals
+        self.off_policy = np.zeros(cap, dtype=bool)
         self.key = np.full(cap, -1, dtype=np.int64)
         self.step = np.full(cap, -1, dtype=np.int64)
         self.next = np.full(cap, -1, dtype=np.int64)
@@ -84,6 +89,11 @@ class ReplayBuffer:
     @property
     def num_transitions(self) -> int:
         return self._transitions
+
+    def off_policy_frac(self) -> float:
+        """Share of the held transitions whose move the training play's noise made."""
+        n = self.size
+        return float(self.off_policy[:n].sum()) / max(self._transitions, 1)
 
     def add(self, seg: Segment, num_transitions: int | None = None) -> np.ndarray:
         """Append a segment's rows; returns the ring indices written. `num_transitions`: the
@@ -114,6 +124,7 @@ class ReplayBuffer:
         self.action[w] = actions
         self.reward[w] = seg.rewards
         self.root_value[w] = seg.root_values
+        self.off_policy[w] = off_policy_moves(actions, seg.policies, seg.root_values, self.grid)
         self.key[w] = key
         self.step[w] = np.arange(seg.start_step, seg.start_step + R)
         self.version[w] = seg.weights_version
@@ -199,6 +210,8 @@ class ReplayBuffer:
         self.reward[w] = np.concatenate([s.rewards for s in segs])
         root = np.concatenate([s.root_values for s in segs])
         self.root_value[w] = root
+        self.off_policy[w] = np.concatenate([
+            off_policy_moves(s.actions, s.policies, s.root_values, self.grid) for s in segs])
         self.key[w] = np.repeat(keys, sizes)
         self.step[w] = rows - np.repeat([a - s.start_step for s, a in zip(segs, starts,
                                                                         strict=True)], sizes)
@@ -317,9 +330,10 @@ class ReplayBuffer:
 
     def sample(self, batch_size: int, unroll_steps: int, td_steps: int, discount: float,
                rng: np.random.Generator, rows: np.ndarray | None = None,
-               bootstrap_obs: bool = False) -> Batch:
+               bootstrap_obs: bool = False, cut_off_policy: bool = False) -> Batch:
         """A batch of K-step unrolls starting at uniformly drawn decision rows (or `rows`);
-        `bootstrap_obs`: also the observations the value targets bootstrap from (reanalysis)."""
+        `bootstrap_obs`: also the observations the value targets bootstrap from (reanalysis);
+        `cut_off_policy`: value targets stop at the first off-policy move (train.value_cut)."""
         if rows is None:
             cand = self.decision_rows()
             if cand.size == 0:
@@ -357,7 +371,8 @@ class ReplayBuffer:
         # (exists[:, k+1] is true there because the final row is stored)
 
         # values
-        acc, boot, bdisc, defined = nstep_value_parts(self, r, td_steps, discount)
+        acc, boot, bdisc, defined = nstep_value_parts(self, r, td_steps, discount,
+                                                      cut_off_policy)
         bv = self.root_value[np.where(boot >= 0, boot, 0)].astype(np.float64)
         stored = (boot >= 0) & np.isfinite(bv)
         vt = acc + bdisc * np.where(stored, bv, 0.0)
@@ -391,9 +406,39 @@ class ReplayBuffer:
                      terminal=terminal.astype(np.float32))
 
 
+def off_policy_moves(actions: np.ndarray, policies: np.ndarray, root_values: np.ndarray,
+                     grid: tuple[int, int] | None) -> np.ndarray:
+    """bool [R]: the rows whose move the search would not have played. Training play draws
+    the move from the root's visits (temperature) and then may change actuators at random
+    (search.actuator_epsilon); a move drawn from the visits has visits, so where the stored
+    policy gives the played move probability 0 the noise made it. With per-actuator marginal
+    policies (`grid` = (act_dim, bins)) the test is per actuator: some actuator's played bin
+    has no visits (a bin changed to one another visited action uses is not caught). Rows
+    without a search (random bootstrap play: NaN root value) and final rows are never off."""
+    actions = np.asarray(actions, np.int64)
+    out = np.zeros(actions.shape[0], dtype=bool)
+    ok = (actions >= 0) & np.isfinite(root_values)
+    if not ok.any():
+        return out
+    a, pol = actions[ok], policies[ok]
+    if grid is not None:
+        act_dim, bins = grid
+        radix = bins ** np.arange(act_dim - 1, -1, -1, dtype=np.int64)
+        cols = (a[:, None] // radix) % bins + bins * np.arange(act_dim, dtype=np.int64)
+        out[ok] = (np.take_along_axis(pol, cols, axis=1) <= 0).any(axis=1)
+    else:
+        out[ok] = np.take_along_axis(pol, a[:, None], axis=1)[:, 0] <= 0
+    return out
+
+
 def make_replay(cfg, spec) -> ReplayBuffer:
     """The ring of a run (cfg: shared.config.RunConfig, spec: shared.envs.EnvSpec)."""
     width = policy_width_for(spec, cfg.model.policy_head)
     return ReplayBuffer(cfg.train.replay_capacity, spec.frame_shape, spec.frame_dtype, width,
                         policy_entries=policy_entries_for(cfg, spec),
-                        frame_stack=spec.frame_stack)
+                        frame_stack=spec.frame_stack, grid=policy_grid(cfg, spec))
+
+
+def policy_grid(cfg, spec) -> tuple[int, int] | None:
+    """(act_dim, bins) where a run's policy targets are per-actuator marginals, else None."""
+    return (spec.act_dim, spec.bins) if marginal_targets(spec, cfg.model.policy_head) else None

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from replay.buffer import ReplayBuffer, policy_entries_for
+from replay.buffer import ReplayBuffer, policy_entries_for, policy_grid
 from replay.client import BATCH_FIELDS
 from replay.dedupe import SeqDedupe
 from replay.limiter import limiter_for
@@ -106,7 +106,7 @@ class ReplayCore:
         self.buffer = ReplayBuffer(t.replay_capacity, spec.frame_shape, spec.frame_dtype,
                                    self.policy_width,
                                    policy_entries=policy_entries_for(cfg, spec),
-                                   frame_stack=spec.frame_stack)
+                                   frame_stack=spec.frame_stack, grid=policy_grid(cfg, spec))
         self.priority = np.zeros(self.buffer.capacity, dtype=np.float64)
         self._max_priority = 1.0
 
@@ -416,7 +416,8 @@ class ReplayCore:
                 rows = cand[chosen]
                 weights = importance_weights(p[chosen] / total, cand.size, r.priority_beta)
         batch = self.buffer.sample(batch_size, t.unroll_steps, t.td_steps, t.discount, self.rng,
-                                   rows=rows, bootstrap_obs=t.reanalyse_fraction > 0)
+                                   rows=rows, bootstrap_obs=t.reanalyse_fraction > 0,
+                                   cut_off_policy=t.value_cut)
         if weights is not None:
             batch = dataclasses.replace(batch, importance_weights=weights)
         return batch
@@ -478,6 +479,7 @@ class ReplayCore:
             "replay/transitions": self.buffer.num_transitions,
             "replay/rows": self.buffer.size,
             "replay/capacity": self.buffer.capacity,
+            "replay/off_policy_frac": self.buffer.off_policy_frac(),
             "replay/segments_received": c["segments_received"],
             "replay/segments_stored": c["segments_stored"],
             "replay/segments_duplicate": c["segments_duplicate"],

@@ -345,6 +345,15 @@ class TrainConfig:
     instead of the root value stored when the row was played (stale, and missing for random
     bootstrap rows). 0: the paper's targets only. Costs one encoder + value-head pass over the
     bootstrap observations per reanalysed sample."""
+    value_cut: bool = False
+    """Value targets stop at the first move the training play's noise made (a move the stored
+    policy gives probability 0: search.actuator_epsilon, or root noise drawing an unvisited
+    action) and bootstrap from the value of the state it was made in, so the rewards summed
+    are the search's own moves' and z estimates the value of the agent that is evaluated, not
+    of its noisy behaviour (Watkins's Q(lambda) cut). Measured: `lucidzero play --mode train`
+    on HalfCheetah checkpoints returned a third to half of the greedy episodes with
+    actuator_epsilon 0.05, and the value head sat at 0.05-0.35 of the greedy return (README,
+    "Does it learn?"). False: the paper's n-step targets."""
     target_update_every: int = 200
     """Learner updates between refreshes of the target network that reanalysed values come
     from (EfficientZero V2 refreshes its reanalysis model every 200 steps)."""

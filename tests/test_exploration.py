@@ -69,3 +69,29 @@ def test_training_play_explores_and_evaluation_does_not():
 def test_epsilon_outside_0_1_is_refused():
     with pytest.raises(ConfigError, match="search.actuator_epsilon"):
         load_config("halfcheetah-state", None, ["search.actuator_epsilon=1.5"])
+
+
+def test_the_replay_finds_the_moves_the_noise_made():
+    """replay.buffer.off_policy_moves on real training play: with 4 simulations each root
+    visits at most 4 joint actions, so an actuator the noise redraws lands on a bin with no
+    visits most of the time; without noise no move is flagged."""
+    from replay.buffer import off_policy_moves, policy_grid
+
+    base = ["search.simulations=4", "search.temperature=0.25"]
+    for eps, low, high in ((0.0, 0.0, 0.0), (1.0, 0.5, 1.0)):
+        cfg = load_config("halfcheetah-state", None, base + [f"search.actuator_epsilon={eps}"])
+        spec = make_spec(cfg.env)
+        grid = policy_grid(cfg, spec)
+        assert grid == (6, 4)
+        sp = SelfPlay(cfg, spec, build_model(spec, cfg.model, 1.0), num_envs=2, seed=3,
+                      mode="train")
+        try:
+            for _ in range(12):
+                sp.play_move()
+            rows = sp.rows[0]
+            actions = np.asarray(rows.actions, np.int32)
+            off = off_policy_moves(actions, np.stack(rows.policies),
+                                   np.asarray(rows.root_values, np.float32), grid)
+        finally:
+            sp.close()
+        assert low <= off.mean() <= high, (eps, off.mean())

@@ -535,3 +535,58 @@ def test_reanalysed_value_targets_equal_plain_loop_with_fresh_values(n, K, seed)
                     continue
                 assert m[b, k] == 1.0, (ep.eid, t, k)
                 np.testing.assert_allclose(z[b, k], want[s], rtol=1e-5, atol=1e-5)
+
+
+# ----------------------------------------------------------------------------------------------
+# the cut at off-policy moves (train.value_cut)
+# ----------------------------------------------------------------------------------------------
+
+
+def test_off_policy_moves_by_hand():
+    from replay.buffer import off_policy_moves
+
+    # joint policies over 5 actions: a move is off where its own entry is 0
+    actions = np.array([0, 3, 3, 2, -1], np.int32)
+    pol = np.full((5, A), 0.2, np.float32)
+    pol[1, 3] = 0.0
+    pol[2, 3] = 0.0
+    roots = np.array([1.0, 1.0, np.nan, 1.0, np.nan], np.float32)  # row 2: random play
+    np.testing.assert_array_equal(off_policy_moves(actions, pol, roots, None),
+                                  [False, True, False, False, False])
+    # per-actuator marginals, 2 actuators x 3 bins: action 5 = bins (1, 2)
+    marg = np.array([[0, .5, 0, 0, 0, .5],    # both played bins visited
+                     [0, .5, 0, .5, 0, 0],    # actuator 1's bin 2 never visited
+                     [.5, 0, 0, 0, 0, .5]],   # actuator 0's bin 1 never visited
+                    np.float32)
+    np.testing.assert_array_equal(
+        off_policy_moves(np.array([5, 5, 5], np.int32), marg, np.ones(3, np.float32), (2, 3)),
+        [False, True, True])
+
+
+@pytest.mark.parametrize("n", [1, 3, 7])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_cut_targets_equal_plain_loop(n, seed):
+    rng = np.random.default_rng(seed)
+    episodes = _random_episodes(rng, 12)
+    for ep in episodes:  # a third of the searched moves get no probability: off-policy
+        hit = (rng.random(ep.R) < 0.33) & (ep.actions >= 0) & np.isfinite(ep.root_values)
+        ep.policies[hit, ep.actions[hit]] = 0.0
+        ep.off = hit
+    buf = _buffer()
+    write_interleaved(buf, episodes, rng)
+    cut_somewhere = False
+    for ep in episodes:
+        np.testing.assert_array_equal(buf.off_policy[ep.rows], ep.off)
+        z, m = nstep_value_targets(buf, ep.rows, n, GAMMA, cut_off_policy=True)
+        r = ep.rewards.astype(np.float64)
+        v = ep.root_values.astype(np.float64)
+        T = ep.R - 1
+        want = np.array(nstep_value_targets_loop(list(r[:T]), list(v[:T + 1]), ep.terminated,
+                                                 n, GAMMA, off_policy=list(ep.off[:T])))
+        _assert_targets_match(z, m, want)
+        plain, _ = nstep_value_targets(buf, ep.rows, n, GAMMA)
+        cut_somewhere |= bool(np.any(np.isfinite(want) & (np.abs(plain - z) > 1e-9)))
+        # an off-policy row's own target is its value: nothing is summed
+        own = ep.off & np.isfinite(want)
+        np.testing.assert_allclose(z[own], v[own])
+    assert cut_somewhere

@@ -352,8 +352,10 @@ class TrainConfig:
     are the search's own moves' and z estimates the value of the agent that is evaluated, not
     of its noisy behaviour (Watkins's Q(lambda) cut). Measured: `lucidzero play --mode train`
     on HalfCheetah checkpoints returned a third to half of the greedy episodes with
-    actuator_epsilon 0.05, and the value head sat at 0.05-0.35 of the greedy return (README,
-    "Does it learn?"). False: the paper's n-step targets."""
+    actuator_epsilon 0.05, and the value head sat at 0.07-0.35 of the greedy return. On the
+    HalfCheetah preset it lifted seed 1 (791.6 at 100k, against 265.5) and not seeds 2 and 3
+    (-302.8 at 50k, -60.3 at 34k, below the preset there; README, "Does it learn?"), so it is
+    off. False: the paper's n-step targets."""
     target_update_every: int = 200
     """Learner updates between refreshes of the target network that reanalysed values come
     from (EfficientZero V2 refreshes its reanalysis model every 200 steps)."""

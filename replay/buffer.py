@@ -17,7 +17,7 @@ import hashlib
 import numpy as np
 
 from replay.targets import nstep_value_parts
-from shared.envs import marginal_targets, policy_width_for
+from shared.envs import grid_bins, marginal_targets, policy_width_for
 from shared.types import Batch, Segment
 
 
@@ -423,8 +423,7 @@ def off_policy_moves(actions: np.ndarray, policies: np.ndarray, root_values: np.
     a, pol = actions[ok], policies[ok]
     if grid is not None:
         act_dim, bins = grid
-        radix = bins ** np.arange(act_dim - 1, -1, -1, dtype=np.int64)
-        cols = (a[:, None] // radix) % bins + bins * np.arange(act_dim, dtype=np.int64)
+        cols = grid_bins(a, act_dim, bins) + bins * np.arange(act_dim, dtype=np.int64)
         out[ok] = (np.take_along_axis(pol, cols, axis=1) <= 0).any(axis=1)
     else:
         out[ok] = np.take_along_axis(pol, a[:, None], axis=1)[:, 0] <= 0

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from replay.buffer import ReplayBuffer, policy_entries_for, policy_grid
+from replay.buffer import make_replay
 from replay.client import BATCH_FIELDS
 from replay.dedupe import SeqDedupe
 from replay.limiter import limiter_for
@@ -103,10 +103,7 @@ class ReplayCore:
         t = cfg.train
         # policy columns: per-actuator marginals for a factorized head (shared.envs)
         self.policy_width = policy_width_for(spec, cfg.model.policy_head)
-        self.buffer = ReplayBuffer(t.replay_capacity, spec.frame_shape, spec.frame_dtype,
-                                   self.policy_width,
-                                   policy_entries=policy_entries_for(cfg, spec),
-                                   frame_stack=spec.frame_stack, grid=policy_grid(cfg, spec))
+        self.buffer = make_replay(cfg, spec)
         self.priority = np.zeros(self.buffer.capacity, dtype=np.float64)
         self._max_priority = 1.0
 

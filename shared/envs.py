@@ -130,9 +130,7 @@ class EnvSpec:
         """int64 [..., act_dim]: the per-actuator bins of grid action index (first slowest)."""
         if not self.bins:
             raise EnvError("a codebook action has no per-actuator bins")
-        idx = np.asarray(index, dtype=np.int64)
-        radix = self.bins ** np.arange(self.act_dim - 1, -1, -1, dtype=np.int64)
-        return (idx[..., None] // radix) % self.bins
+        return grid_bins(index, self.act_dim, self.bins)
 
     def action_values(self, index) -> np.ndarray:
         """float32 [..., act_dim]: the actuator values of discrete action index (int or array)."""
@@ -223,6 +221,14 @@ def grid_action_table(low: np.ndarray, high: np.ndarray, bins: int) -> np.ndarra
     high = np.asarray(high, np.float64)
     per_actuator = [np.linspace(lo, hi, bins) for lo, hi in zip(low, high, strict=True)]
     return np.array(list(itertools.product(*per_actuator)), dtype=np.float32).reshape(-1, len(low))
+
+
+def grid_bins(index, act_dim: int, bins: int) -> np.ndarray:
+    """int64 [..., act_dim]: the per-actuator bins of grid action index (int or array; first
+    actuator slowest), the inverse of `grid_index`."""
+    idx = np.asarray(index, dtype=np.int64)
+    radix = bins ** np.arange(act_dim - 1, -1, -1, dtype=np.int64)
+    return (idx[..., None] // radix) % bins
 
 
 def grid_index(bin_indices: np.ndarray, bins: int) -> int:

@@ -84,6 +84,10 @@ class LossTerms:
     q: torch.Tensor | None = None  # the Q head's term (model.q_head), None where off
     # [B] |v_0 - z_0| in real units (NaN: no target), for a batch with importance weights only
     value_error: torch.Tensor | None = None
+    # means over the batch's step-0 entries with a value target, real units: the value head's
+    # prediction and its target z (target above prediction, run after run: the values lag)
+    value_pred: torch.Tensor | None = None
+    value_target: torch.Tensor | None = None
 
     def metrics(self) -> dict[str, float]:
         out = {f"learner/loss/{k}": float(getattr(self, k).detach())
@@ -94,6 +98,9 @@ class LossTerms:
             out["learner/loss/cmpo"] = float(self.cmpo.detach())
         if self.q is not None:
             out["learner/loss/q"] = float(self.q.detach())
+        if self.value_pred is not None and self.value_target is not None:
+            out["learner/value_pred"] = float(self.value_pred)
+            out["learner/value_target"] = float(self.value_target)
         return out
 
 
@@ -382,11 +389,17 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
     if clock is not None:
         clock.mark("unroll")
     value_error = None
+    with torch.no_grad():
+        v0 = model.real_units(values_t[:, 0]).float()
+        m0 = b.value_mask[:, 0] > 0
+        n0 = m0.sum().clamp_min(1)
+        value_pred = torch.where(m0, v0, torch.zeros_like(v0)).sum() / n0
+        value_tgt = torch.where(m0, b.value_target[:, 0].float(), torch.zeros_like(v0)).sum() / n0
     if w is not None:  # a batch drawn by priority: its new priorities, |v_0 - z_0|
         with torch.no_grad():
-            v0 = model.real_units(values_t[:, 0]).float()
             value_error = torch.where(b.value_mask[:, 0] > 0, (v0 - b.value_target[:, 0]).abs(),
                                       torch.full_like(v0, float("nan")))
     return LossTerms(total=total, latent_nll=latent_t, reward=reward_t, value=v_loss,
                      policy=p_loss, recon=recon_loss, kl=kl, consistency=cons_t, entropy=entropy,
-                     cmpo=cmpo, q=q_loss, value_error=value_error)
+                     cmpo=cmpo, q=q_loss, value_error=value_error, value_pred=value_pred,
+                     value_target=value_tgt)

@@ -178,6 +178,9 @@ def test_inline_smoke_run_end_to_end(tmp_path):
     assert len(evals) >= 2 and all(np.isfinite(e.return_mean) for e in evals)
     assert evals[-1].learner_step == 200 and evals[-1].env_steps > cfg.train.bootstrap_samples
     assert any(r["phase"] == "pretrain" for r in rows)
+    train = [r for r in rows if r["phase"] == "train"]
+    assert train and all(np.isfinite(float(r["learner/value_pred"])) and
+                         np.isfinite(float(r["learner/value_target"])) for r in train)
 
     ckpts = list_checkpoints(run)
     assert ckpts and ckpts[-1].name == "ckpt-000000200.pt"

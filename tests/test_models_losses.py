@@ -559,6 +559,24 @@ def test_value_and_reward_losses_equal_a_per_entry_loop(kind, value_head, value_
     assert float(terms.value.detach()) == pytest.approx(want_value, rel=1e-5, abs=1e-6)
     assert float(terms.reward.detach()) == pytest.approx(want_reward, rel=1e-5, abs=1e-6)
 
+    # the logged value means: step 0's entries with a target, the head decoded by hand
+    def decoded(raw: list[float]) -> float:
+        if value_head == "scalar":
+            return raw[0] * value_scale
+        top = max(raw)
+        e = [math.exp(v - top) for v in raw]
+        step = 2 * m.support_limit / (m.support_bins - 1)
+        y = sum(p * (-m.support_limit + i * step) for i, p in enumerate(e)) / sum(e)
+        return math.copysign(math.expm1(abs(y)), y)
+
+    keep = [i for i in range(b.value_target.shape[0]) if b.value_mask[i, 0] > 0]
+    assert keep
+    want_pred = sum(decoded(raw_list(values[0], i)) for i in keep) / len(keep)
+    want_tgt = sum(float(b.value_target[i, 0]) for i in keep) / len(keep)
+    got = terms.metrics()
+    assert got["learner/value_pred"] == pytest.approx(want_pred, rel=1e-4, abs=1e-5)
+    assert got["learner/value_target"] == pytest.approx(want_tgt, rel=1e-5, abs=1e-6)
+
 
 def test_importance_weights_scale_each_samples_loss_linearly(pixel_data, smoke_cfg):
     # Prioritized replay: the loss with weights w is sum_j w_j (the loss with weight e_j), term

@@ -256,7 +256,8 @@ def test_all_loss_terms_finite_and_named(pixel_data, smoke_cfg):
     m = terms.metrics()
     assert set(m) == {f"learner/loss/{k}" for k in
                       ("total", "latent_nll", "reward", "value", "policy", "recon", "kl",
-                       "consistency")} | {"learner/policy_entropy"}
+                       "consistency")} | {"learner/policy_entropy", "learner/value_pred",
+                                          "learner/value_target"}
     assert all(math.isfinite(v) for v in m.values()), m
     for name in ("latent_nll", "reward", "recon", "kl"):
         assert getattr(terms, name) != 0, name

@@ -355,7 +355,10 @@ class TrainConfig:
     actuator_epsilon 0.05, and the value head sat at 0.07-0.35 of the greedy return. On the
     HalfCheetah preset it lifted seed 1 (791.6 at 100k, against 265.5) and not seeds 2 and 3
     (-302.8 at 50k, -60.3 at 34k, below the preset there; README, "Does it learn?"), so it is
-    off. False: the paper's n-step targets."""
+    off. With train.reanalyse_fraction=1 as well the greedy values came to 0.40-0.68 of the
+    return (0.07-0.35 without), and seeds 1 and 3 ended above the preset (485.6, 619.9) while
+    seeds 0 and 2 held a posture from the start (73.3 at 43k, -437.6 at 50k; runs hc-cutrea-s*).
+    False: the paper's n-step targets."""
     target_update_every: int = 200
     """Learner updates between refreshes of the target network that reanalysed values come
     from (EfficientZero V2 refreshes its reanalysis model every 200 steps)."""

@@ -397,7 +397,7 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
         value_tgt = torch.where(m0, b.value_target[:, 0].float(), torch.zeros_like(v0)).sum() / n0
     if w is not None:  # a batch drawn by priority: its new priorities, |v_0 - z_0|
         with torch.no_grad():
-            value_error = torch.where(b.value_mask[:, 0] > 0, (v0 - b.value_target[:, 0]).abs(),
+            value_error = torch.where(m0, (v0 - b.value_target[:, 0]).abs(),
                                       torch.full_like(v0, float("nan")))
     return LossTerms(total=total, latent_nll=latent_t, reward=reward_t, value=v_loss,
                      policy=p_loss, recon=recon_loss, kl=kl, consistency=cons_t, entropy=entropy,

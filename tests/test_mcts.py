@@ -356,6 +356,46 @@ def test_mean_latent_search_batched_equals_reference_and_ignores_the_draws(root,
         assert not np.allclose(sampled.root_value, runs[0].root_value)
 
 
+class _CountsDynamics:
+    """A real model whose dynamics calls and rows are counted."""
+
+    def __init__(self, model) -> None:
+        self.model, self.calls, self.rows = model, 0, 0
+        self.noise_dim = model.noise_dim
+
+    def dynamics_inference(self, state, action, noise):
+        self.calls += 1
+        self.rows += int(action.shape[0])
+        return self.model.dynamics_inference(state, action, noise)
+
+    def prediction_inference(self, state):
+        return self.model.prediction_inference(state)
+
+
+@pytest.mark.parametrize("root", ["puct", "gumbel"])
+def test_mean_latent_search_keeps_node_states_one_dynamics_step_per_new_leaf(root):
+    # The mean latent is deterministic, so each node keeps its state: a simulation steps the
+    # dynamics once, for its new leaf, where the sampled latents re-run the whole path
+    spec, model = _real_model("lucid", "twohot")
+    T, sims = 4, 25
+    obs = torch.as_tensor(np.random.default_rng(5).standard_normal((T, *spec.stacked_shape)),
+                          dtype=torch.float32)
+    state, logits, value = model.initial_inference(obs)
+    A = logits.shape[-1]
+    counted = {}
+    for latent in ("mean", "sample"):
+        m = _CountsDynamics(model)
+        cfg = _cfg(sims, max_depth=6, latent=latent, root=root, gumbel_considered=4)
+        res = BatchedMCTS(cfg, A, GAMMA).run(m, state, logits.numpy(), value.numpy(),
+                                             _rngs(range(T)), False)
+        counted[latent] = (m.calls, m.rows, int(res.num_nodes.sum()) - T)
+    calls, rows, new_nodes = counted["mean"]
+    assert calls <= sims  # at most one call per simulation
+    assert rows == new_nodes  # one row per node made, none for a path re-run
+    s_calls, s_rows, s_nodes = counted["sample"]
+    assert s_rows > rows and s_calls > calls  # the open loop re-runs every path from the root
+
+
 # ----------------------------------------------------------------------------------------------
 # Tree invariants and action selection
 # ----------------------------------------------------------------------------------------------

@@ -80,7 +80,7 @@ class Learner:
         """`plain`: the fp32 eager reference path (contiguous layout, the foreach Adam), what
         `lucidzero bench learner` and tests/test_fast_update.py compare the fast path with;
         otherwise `train.precision`, `train.channels_last` and a fused Adam apply."""
-        self.cfg, self.plain = cfg, plain
+        self.cfg, self.plain, self.spec = cfg, plain, spec
         self.device = resolve_device(cfg.device)
         torch.manual_seed(cfg.train.seed)
         self.model: LucidModel = build_model(spec, cfg.model, cfg.train.value_scale).to(self.device)
@@ -149,13 +149,37 @@ class Learner:
         if clock is not None:
             clock.mark("optimizer")
         self.step += 1
-        self.update_seconds += time.perf_counter() - t0
         out = terms.metrics()
+        if (not pretrain and t.head_reset_every > 0 and self.step % t.head_reset_every == 0
+                and self.step // t.head_reset_every <= t.head_resets):
+            self.reset_heads()
+            out["learner/heads_reset"] = 1.0
+        self.update_seconds += time.perf_counter() - t0
         out["learner/grad_norm"] = float(gnorm)
         if reanalysed:
             out["learner/reanalysed_frac"] = reanalysed / batch.size
         out["learner/policy_lag"] = float(np.mean(self.weights_version - batch.weights_version))
         return out
+
+    def head_modules(self) -> list[torch.nn.Module]:
+        """What `train.head_reset_every` resets: the prediction heads, and the Q head."""
+        return [m for m in (self.model.prediction, self.model.q_net) if m is not None]
+
+    def reset_heads(self) -> None:
+        """The prediction heads to fresh initial weights (the model's own initialisation, seeded
+        by train.seed and the step, outside the learner's random stream) and their Adam state
+        cleared; copied in place, so every reference to the tensors (the search's gathered
+        parameters, the optimiser's) stays valid."""
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(self.cfg.train.seed * 1_000_003 + self.step)
+            fresh = build_model(self.spec, self.cfg.model,
+                                self.cfg.train.value_scale)
+        news = [m for m in (fresh.prediction, fresh.q_net) if m is not None]
+        with torch.no_grad():
+            for old, new in zip(self.head_modules(), news, strict=True):
+                for p, q in zip(old.parameters(), new.parameters(), strict=True):
+                    p.copy_(q.to(p.device, p.dtype))
+                    self.opt.state.pop(p, None)
 
     def publish(self) -> int:
         """Mark the current weights as a new version (what actors will fetch)."""

@@ -359,6 +359,15 @@ class TrainConfig:
     return (0.07-0.35 without), and seeds 1 and 3 ended above the preset (485.6, 619.9) while
     seeds 0 and 2 held a posture from the start (73.3 at 43k, -437.6 at 50k; runs hc-cutrea-s*).
     False: the paper's n-step targets."""
+    head_reset_every: int = 0
+    """Learner updates between resets of the prediction heads (policy and value, and the Q
+    head where there is one) to freshly initialised weights, their Adam moments cleared; the
+    representation and the dynamics keep theirs, the replay keeps its rows. Periodic resets
+    against the primacy bias (Nikishin et al., ICML 2022; SR-SPR, BBF): at a high replay ratio
+    the heads fit the first gait or posture play found and hold it. 0: never."""
+    head_resets: int = 2
+    """`head_reset_every`: resets at most (at head_reset_every, 2x, ... updates), so that the
+    last one falls well before a run's end."""
     target_update_every: int = 200
     """Learner updates between refreshes of the target network that reanalysed values come
     from (EfficientZero V2 refreshes its reanalysis model every 200 steps)."""
@@ -921,6 +930,8 @@ def validate(cfg: RunConfig) -> RunConfig:
     need(0 <= t.reanalyse_fraction <= 1,
          f"train.reanalyse_fraction: {t.reanalyse_fraction} must be in [0, 1]")
     need(t.target_update_every >= 1, "train.target_update_every must be at least 1")
+    need(t.head_reset_every >= 0, "train.head_reset_every must be 0 (off) or positive")
+    need(t.head_resets >= 0, "train.head_resets must be at least 0")
     need(t.cmpo_weight >= 0, f"train.cmpo_weight: {t.cmpo_weight} must be >= 0")
     need(t.cmpo_source in ("model", "q"),
          f"train.cmpo_source: {t.cmpo_source!r} is not 'model' or 'q'")

@@ -1010,3 +1010,41 @@ def test_a_q_target_needs_a_q_head():
         load_config("hopper-state", sets=["train.q_target=td_q"])
     with pytest.raises(ConfigError, match="train.q_target: 'bogus'"):
         load_config("hopper-state", sets=["model.q_head=true", "train.q_target=bogus"])
+
+
+def test_head_resets_renew_the_heads_only_at_their_steps_and_leave_the_rest(state_data, state_cfg):
+    """train.head_reset_every: after every Nth update (at most head_resets times) the policy and
+    value heads hold freshly initialised weights (a fresh two-hot value head says 0) with
+    their Adam moments gone; the representation and the dynamics are those of the same update
+    without the reset, and the reset draws nothing from the learner's random stream."""
+    spec, _, b = state_data
+    base = replace(state_cfg, model=replace(state_cfg.model, value_head="twohot"))
+    cfg = replace(base, train=replace(base.train, head_reset_every=3, head_resets=1))
+    learner, twin = Learner(cfg, spec), Learner(base, spec)
+    resets = []
+    for step in range(1, 8):
+        torch.manual_seed(step)
+        out = learner.update(b)
+        after = torch.rand(4)
+        torch.manual_seed(step)
+        twin.update(b)
+        torch.testing.assert_close(after, torch.rand(4), rtol=0, atol=0)  # no draw of ours
+        resets.append(out.get("learner/heads_reset", 0.0))
+        if step == 3:
+            model = learner.model
+            for name, p in model.state_dict().items():
+                q = twin.model.state_dict()[name]
+                if name.startswith("prediction."):
+                    continue
+                torch.testing.assert_close(p, q, rtol=0, atol=0, msg=name)
+            assert not any(p in learner.opt.state for p in model.prediction.parameters())
+            assert all(p in learner.opt.state for p in model.dynamics.parameters())
+            with torch.no_grad():
+                tb = TorchBatch.from_batch(b)
+                z = model.representation.encode(tb.obs[:, 0])[0]
+                _, v = model.predict(model.root_from_latent(z))
+                _, v_twin = twin.model.predict(twin.model.root_from_latent(z))
+            np.testing.assert_allclose(model.real_units(v).numpy(), 0.0, atol=1e-6)
+            assert np.abs(twin.model.real_units(v_twin).numpy()).max() > 1e-3
+    assert resets == [0, 0, 1, 0, 0, 0, 0]  # at 3, not at 6 (head_resets=1)
+    assert any(p in learner.opt.state for p in learner.model.prediction.parameters())

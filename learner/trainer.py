@@ -43,6 +43,39 @@ def reanalyse_values(target: LucidModel, tb: TorchBatch, batch: Batch, fraction:
     return n
 
 
+def reanalyse_policies(target: LucidModel, search, spec, tb: TorchBatch, fraction: float,
+                       seed: int) -> int:
+    """Fresh policy targets for the first ceil(fraction B) samples of the batch: each of their
+    unroll steps with an observation is searched again by `search` (actor.mcts.BatchedMCTS)
+    with the target network, no root noise (actor.reanalyse.reanalyse_batch, what the
+    distributed reanalyser sends), and its policy row replaces the stored one, which is
+    masked in where the stored row had none (random bootstrap play). Writes tb.policy_target
+    and tb.policy_mask in place; returns how many samples were reanalysed."""
+    from actor.reanalyse import reanalyse_batch  # the search, only where this is on
+
+    B, K1 = tb.obs_mask.shape
+    n = min(B, int(np.ceil(fraction * B)))
+    if n == 0:
+        return 0
+    obs = tb.obs[:n].reshape(n * K1, *tb.obs.shape[2:])
+    live = torch.nonzero(tb.obs_mask[:n].reshape(-1) > 0).squeeze(1)
+    if live.numel() == 0:
+        return 0
+    _, pol = reanalyse_batch(target, search, spec, obs[live].cpu().numpy(), seed)
+    W = tb.policy_target.shape[-1]
+    if pol.shape[1] != W:
+        raise ValueError(f"reanalysed policy rows have {pol.shape[1]} columns, the batch's "
+                         f"targets {W}")
+    tgt = tb.policy_target.clone()
+    mask = tb.policy_mask.clone()
+    flat_t, flat_m = tgt[:n].reshape(n * K1, W), mask[:n].reshape(n * K1)
+    flat_t[live] = torch.as_tensor(pol, device=tgt.device, dtype=tgt.dtype)
+    flat_m[live] = 1.0
+    tgt[:n], mask[:n] = flat_t.view(n, K1, W), flat_m.view(n, K1)
+    tb.policy_target, tb.policy_mask = tgt, mask
+    return n
+
+
 def q_td_targets(target: LucidModel, tb: TorchBatch, terminal: np.ndarray, kind: str,
                  discount: float) -> None:
     """The Q head's one-step TD targets (train.q_target) for the unroll's K transitions:
@@ -100,7 +133,9 @@ class Learner:
         # the network reanalysed value targets come from, refreshed every target_update_every
         self.target_model: LucidModel | None = None
         self._target_step = -1  # learner step of its last refresh (-1: before the first)
-        if cfg.train.reanalyse_fraction > 0 or cfg.train.q_target != "return":
+        self._search = None  # train.reanalyse_policy_fraction's search, made on first use
+        if (cfg.train.reanalyse_fraction > 0 or cfg.train.q_target != "return"
+                or cfg.train.reanalyse_policy_fraction > 0):
             self.target_model = build_model(spec, cfg.model, cfg.train.value_scale).to(self.device)
             self.target_model.load_state_dict(self.model.state_dict())
             self.target_model.eval()
@@ -125,7 +160,7 @@ class Learner:
                 self.target_model.load_state_dict(self.model.state_dict())
         if clock is not None:
             clock.mark("batch")
-        reanalysed = 0
+        reanalysed = policies_reanalysed = 0
         t = self.cfg.train
         if self.target_model is not None and not pretrain:
             if self.step - self._target_step >= t.target_update_every or self._target_step < 0:
@@ -133,6 +168,10 @@ class Learner:
                 self._target_step = self.step
             if t.reanalyse_fraction > 0 and batch.bootstrap_obs.size:
                 reanalysed = reanalyse_values(self.target_model, tb, batch, t.reanalyse_fraction)
+            if t.reanalyse_policy_fraction > 0:
+                n = reanalyse_policies(self.target_model, self.policy_search(), self.spec, tb,
+                                       t.reanalyse_policy_fraction, t.seed * 1_000_003 + self.step)
+                policies_reanalysed = n
             if t.q_target != "return" and self.model.q_net is not None:
                 q_td_targets(self.target_model, tb, batch.terminal, t.q_target, t.discount)
         self.model.train()
@@ -158,8 +197,19 @@ class Learner:
         out["learner/grad_norm"] = float(gnorm)
         if reanalysed:
             out["learner/reanalysed_frac"] = reanalysed / batch.size
+        if policies_reanalysed:
+            out["learner/policy_reanalysed_frac"] = policies_reanalysed / batch.size
         out["learner/policy_lag"] = float(np.mean(self.weights_version - batch.weights_version))
         return out
+
+    def policy_search(self):
+        """The search reanalysed policy targets come from (the play's search config)."""
+        if self._search is None:
+            from actor.mcts import BatchedMCTS
+            from actor.self_play import search_grid
+            self._search = BatchedMCTS(self.cfg.search, self.spec.num_actions,
+                                       self.cfg.train.discount, grid=search_grid(self.spec))
+        return self._search
 
     def head_modules(self) -> list[torch.nn.Module]:
         """What `train.head_reset_every` resets: the prediction heads, and the Q head."""

@@ -345,6 +345,15 @@ class TrainConfig:
     instead of the root value stored when the row was played (stale, and missing for random
     bootstrap rows). 0: the paper's targets only. Costs one encoder + value-head pass over the
     bootstrap observations per reanalysed sample."""
+    reanalyse_policy_fraction: float = 0.0
+    """Share of each batch whose policy targets are reanalysed (MuZero Reanalyse's policy part,
+    EfficientZero): the stored observation of every unroll step is searched again with the
+    target network (`search` as in play, no root noise), and that search's visit distribution
+    (a factorized head: its per-actuator marginals) replaces the one stored when the row was
+    played, which came from the network of then; rows of random bootstrap play get a policy
+    target too. The distributed runtime's `lucidzero reanalyse` process does this on its own
+    core instead. Costs one search over (K+1) x the reanalysed samples per update. 0: the
+    stored targets only."""
     value_cut: bool = False
     """Value targets stop at the first move the training play's noise made (a move the stored
     policy gives probability 0: search.actuator_epsilon, or root noise drawing an unvisited
@@ -927,6 +936,8 @@ def validate(cfg: RunConfig) -> RunConfig:
     need(t.lr > 0, "train.lr must be positive")
     need(t.batch_size >= 1, "train.batch_size must be at least 1")
     need(t.publish_every >= 1, f"train.publish_every: {t.publish_every} must be at least 1")
+    need(0 <= t.reanalyse_policy_fraction <= 1,
+         f"train.reanalyse_policy_fraction: {t.reanalyse_policy_fraction} must be in [0, 1]")
     need(0 <= t.reanalyse_fraction <= 1,
          f"train.reanalyse_fraction: {t.reanalyse_fraction} must be in [0, 1]")
     need(t.target_update_every >= 1, "train.target_update_every must be at least 1")

@@ -1048,3 +1048,56 @@ def test_head_resets_renew_the_heads_only_at_their_steps_and_leave_the_rest(stat
             assert np.abs(twin.model.real_units(v_twin).numpy()).max() > 1e-3
     assert resets == [0, 0, 1, 0, 0, 0, 0]  # at 3, not at 6 (head_resets=1)
     assert any(p in learner.opt.state for p in learner.model.prediction.parameters())
+
+
+@pytest.mark.parametrize("fraction", [0.25, 1.0])
+def test_reanalysed_policy_targets_equal_a_plain_loop_of_one_tree_searches(state_data, state_cfg,
+                                                                          fraction):
+    """train.reanalyse_policy_fraction: the first ceil(f B) samples' policy rows at every step
+    with an observation are the visit distribution of a fresh search at that observation, the
+    one-tree reference searching each alone (actor.mcts_reference; the mean latent and no root
+    noise, so no draw differs); the other rows are the stored ones; steps without an
+    observation keep their mask."""
+    from actor.mcts import BatchedMCTS
+    from actor.mcts_reference import search_one
+    from learner.losses import TorchBatch
+    from learner.trainer import reanalyse_policies
+
+    spec, _, b = state_data
+    cfg = replace(state_cfg, search=replace(state_cfg.search, latent="mean"))
+    torch.manual_seed(3)
+    model = build_model(spec, cfg.model, cfg.train.value_scale).eval()
+    tb = TorchBatch.from_batch(b)
+    stored_t, stored_m = tb.policy_target.clone(), tb.policy_mask.clone()
+    search = BatchedMCTS(cfg.search, spec.num_actions, cfg.train.discount)
+    n = reanalyse_policies(model, search, spec, tb, fraction, seed=5)
+    B, K1 = b.obs_mask.shape
+    assert n == math.ceil(fraction * B)
+    checked = 0
+    for i in range(B):
+        for k in range(K1):
+            if i >= n or b.obs_mask[i, k] == 0:
+                torch.testing.assert_close(tb.policy_target[i, k], stored_t[i, k])
+                assert tb.policy_mask[i, k] == stored_m[i, k]
+                continue
+            with torch.no_grad():
+                s, lg, v = model.initial_inference(torch.as_tensor(b.obs[i, k][None]))
+            visits, _, _ = search_one(model, s, lg.numpy()[0], float(v[0]), cfg.search,
+                                      cfg.train.discount, np.random.default_rng(0), False)
+            np.testing.assert_allclose(tb.policy_target[i, k].numpy(), visits / visits.sum(),
+                                       atol=1e-6)
+            assert tb.policy_mask[i, k] == 1.0
+            checked += 1
+    assert checked >= n  # every reanalysed sample has at least its step 0
+    if fraction == 1.0:  # random bootstrap rows held no policy target; now they do
+        assert (tb.policy_mask > stored_m).any()
+
+
+def test_learner_reanalyses_policies_with_its_target_network(state_data, state_cfg):
+    spec, _, b = state_data
+    cfg = replace(state_cfg, train=replace(state_cfg.train, reanalyse_policy_fraction=0.5))
+    learner = Learner(cfg, spec)
+    assert learner.target_model is not None
+    out = learner.update(b)
+    assert out["learner/policy_reanalysed_frac"] == math.ceil(0.5 * b.size) / b.size
+    assert "learner/policy_reanalysed_frac" not in Learner(state_cfg, spec).update(b)

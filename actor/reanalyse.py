@@ -65,6 +65,17 @@ def reanalyse_batch(model, mcts: BatchedMCTS, spec, obs0: np.ndarray, seed: int
     return res.root_value.astype(np.float32), pol.astype(np.float32)
 
 
+def policy_search(cfg, spec):
+    """The search an inline learner reanalyses policy targets with
+    (train.reanalyse_policy_fraction; learner.trainer.PolicySearch): (model, observations,
+    seed) -> the policy rows of reanalyse_batch, this role's search with the play's config."""
+    mcts = BatchedMCTS(cfg.search, spec.num_actions, cfg.train.discount, grid=search_grid(spec))
+
+    def search(model, obs: np.ndarray, seed: int) -> np.ndarray:
+        return reanalyse_batch(model, mcts, spec, obs, seed)[1]
+    return search
+
+
 def run(args: argparse.Namespace) -> int:
     base = start_role(args, f"reanalyse {args.id}", "after this batch")
     if isinstance(base, int):

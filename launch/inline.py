@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from actor.reanalyse import policy_search
 from actor.self_play import SelfPlay, evaluate
 from learner.loop import Stop, TrainingLoop
 from replay.buffer import make_replay
@@ -199,4 +200,6 @@ def inline_loop(cfg: RunConfig, run_dir: str | Path, *, log: Callable[[str], Non
         return evaluate(cfg, spec, model, cfg.eval.episodes, seed=10_000 + 97 * i, stop=stop)
     return TrainingLoop(cfg, spec, run_dir, source, ModelCopyPublisher(source), log=log,
                         stop=stop, evaluate=run_evaluation,
-                        eval_video=_eval_video, role="inline")
+                        eval_video=_eval_video, role="inline",
+                        policy_search=policy_search(cfg, spec)
+                        if cfg.train.reanalyse_policy_fraction > 0 else None)

@@ -38,7 +38,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from learner.checkpoint import learner_payload, load_latest, restore_learner, save_checkpoint
-from learner.trainer import Learner
+from learner.trainer import Learner, PolicySearch
 from shared.config import ConfigError, RunConfig, config_from_dict
 from shared.files import atomic_write_text
 from shared.hostinfo import append_host_record
@@ -151,7 +151,8 @@ class TrainingLoop:
                  publisher: WeightsPublisher, *, log: Callable[[str], None], stop: Stop,
                  evaluate: Evaluate | None = None, pictures: Pictures | None = None,
                  pictures_every: int = 0, steps: int = 0, metrics_every_s: float = 10.0,
-                 eval_video: Callable[..., None] | None = None, role: str = "learner") -> None:
+                 eval_video: Callable[..., None] | None = None, role: str = "learner",
+                 policy_search: PolicySearch | None = None) -> None:
         self.cfg, self.spec = cfg, spec
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -162,7 +163,7 @@ class TrainingLoop:
         self.pictures_every = max(0, pictures_every)
         self.steps = steps or cfg.train.training_steps
         self.metrics_every_s = metrics_every_s
-        self.learner = Learner(cfg, spec)
+        self.learner = Learner(cfg, spec, policy_search=policy_search)
         self.wall_offset = 0.0
         self.phase = "bootstrap"
         self._resume()

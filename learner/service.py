@@ -344,6 +344,12 @@ def run(args: argparse.Namespace, pictures: RunPictures | None = None) -> int:
     cap_threads()
     cfg = resolve_config(args)
     log = say
+    if cfg.train.reanalyse_policy_fraction > 0:  # before it connects to anything
+        log(f"train.reanalyse_policy_fraction={cfg.train.reanalyse_policy_fraction}: policy "
+            f"targets are reanalysed in the learner only inline (lucidzero train --inline); "
+            f"a distributed run has `lucidzero reanalyse` processes for it "
+            f"(launch/local.sh --reanalysers N)")
+        return 2
     stop = StopFlag().install(log=log, what="after this update")
     security = SecurityConfig.from_args(args)
     try:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -43,16 +44,20 @@ def reanalyse_values(target: LucidModel, tb: TorchBatch, batch: Batch, fraction:
     return n
 
 
-def reanalyse_policies(target: LucidModel, search, spec, tb: TorchBatch, fraction: float,
-                       seed: int) -> int:
+# (network, observations [N, ...], seed) -> the policy rows [N, W] of a fresh search at each
+# (actor.reanalyse.policy_search: the actor's search, handed in by the inline launcher, so that
+# the learner imports no other role)
+PolicySearch = Callable[[LucidModel, np.ndarray, int], np.ndarray]
+
+
+def reanalyse_policies(target: LucidModel, search: PolicySearch, tb: TorchBatch,
+                       fraction: float, seed: int) -> int:
     """Fresh policy targets for the first ceil(fraction B) samples of the batch: each of their
-    unroll steps with an observation is searched again by `search` (actor.mcts.BatchedMCTS)
-    with the target network, no root noise (actor.reanalyse.reanalyse_batch, what the
-    distributed reanalyser sends), and its policy row replaces the stored one, which is
+    unroll steps with an observation is searched again by `search` with the target network, no
+    root noise (actor.reanalyse.policy_search: what the distributed reanalyser sends), and its
+    policy row replaces the stored one, which is
     masked in where the stored row had none (random bootstrap play). Writes tb.policy_target
     and tb.policy_mask in place; returns how many samples were reanalysed."""
-    from actor.reanalyse import reanalyse_batch  # the search, only where this is on
-
     B, K1 = tb.obs_mask.shape
     n = min(B, int(np.ceil(fraction * B)))
     if n == 0:
@@ -61,7 +66,7 @@ def reanalyse_policies(target: LucidModel, search, spec, tb: TorchBatch, fractio
     live = torch.nonzero(tb.obs_mask[:n].reshape(-1) > 0).squeeze(1)
     if live.numel() == 0:
         return 0
-    _, pol = reanalyse_batch(target, search, spec, obs[live].cpu().numpy(), seed)
+    pol = search(target, obs[live].cpu().numpy(), seed)
     W = tb.policy_target.shape[-1]
     if pol.shape[1] != W:
         raise ValueError(f"reanalysed policy rows have {pol.shape[1]} columns, the batch's "
@@ -109,11 +114,19 @@ class Learner:
     independent of the update count, so actors can be told which weights a move was played with.
     """
 
-    def __init__(self, cfg: RunConfig, spec, plain: bool = False) -> None:
+    def __init__(self, cfg: RunConfig, spec, plain: bool = False,
+                 policy_search: PolicySearch | None = None) -> None:
         """`plain`: the fp32 eager reference path (contiguous layout, the foreach Adam), what
         `lucidzero bench learner` and tests/test_fast_update.py compare the fast path with;
-        otherwise `train.precision`, `train.channels_last` and a fused Adam apply."""
+        otherwise `train.precision`, `train.channels_last` and a fused Adam apply.
+        `policy_search`: the search train.reanalyse_policy_fraction needs (inline runs)."""
+        if cfg.train.reanalyse_policy_fraction > 0 and policy_search is None:
+            raise ValueError(
+                f"train.reanalyse_policy_fraction={cfg.train.reanalyse_policy_fraction} needs the "
+                f"actors' search in the learner: inline runs only (lucidzero train --inline); a "
+                f"distributed run reanalyses in its own processes (launch/local.sh --reanalysers N)")
         self.cfg, self.plain, self.spec = cfg, plain, spec
+        self.policy_search = policy_search
         self.device = resolve_device(cfg.device)
         torch.manual_seed(cfg.train.seed)
         self.model: LucidModel = build_model(spec, cfg.model, cfg.train.value_scale).to(self.device)
@@ -133,7 +146,6 @@ class Learner:
         # the network reanalysed value targets come from, refreshed every target_update_every
         self.target_model: LucidModel | None = None
         self._target_step = -1  # learner step of its last refresh (-1: before the first)
-        self._search = None  # train.reanalyse_policy_fraction's search, made on first use
         if (cfg.train.reanalyse_fraction > 0 or cfg.train.q_target != "return"
                 or cfg.train.reanalyse_policy_fraction > 0):
             self.target_model = build_model(spec, cfg.model, cfg.train.value_scale).to(self.device)
@@ -169,7 +181,7 @@ class Learner:
             if t.reanalyse_fraction > 0 and batch.bootstrap_obs.size:
                 reanalysed = reanalyse_values(self.target_model, tb, batch, t.reanalyse_fraction)
             if t.reanalyse_policy_fraction > 0:
-                n = reanalyse_policies(self.target_model, self.policy_search(), self.spec, tb,
+                n = reanalyse_policies(self.target_model, self.policy_search, tb,
                                        t.reanalyse_policy_fraction, t.seed * 1_000_003 + self.step)
                 policies_reanalysed = n
             if t.q_target != "return" and self.model.q_net is not None:
@@ -201,15 +213,6 @@ class Learner:
             out["learner/policy_reanalysed_frac"] = policies_reanalysed / batch.size
         out["learner/policy_lag"] = float(np.mean(self.weights_version - batch.weights_version))
         return out
-
-    def policy_search(self):
-        """The search reanalysed policy targets come from (the play's search config)."""
-        if self._search is None:
-            from actor.mcts import BatchedMCTS
-            from actor.self_play import search_grid
-            self._search = BatchedMCTS(self.cfg.search, self.spec.num_actions,
-                                       self.cfg.train.discount, grid=search_grid(self.spec))
-        return self._search
 
     def head_modules(self) -> list[torch.nn.Module]:
         """What `train.head_reset_every` resets: the prediction heads, and the Q head."""

@@ -351,8 +351,9 @@ class TrainConfig:
     target network (`search` as in play, no root noise), and that search's visit distribution
     (a factorized head: its per-actuator marginals) replaces the one stored when the row was
     played, which came from the network of then; rows of random bootstrap play get a policy
-    target too. The distributed runtime's `lucidzero reanalyse` process does this on its own
-    core instead. Costs one search over (K+1) x the reanalysed samples per update. 0: the
+    target too. Inline runs only (the learner imports no other role, so the inline launcher
+    hands it the actors' search); the distributed runtime's `lucidzero reanalyse` processes do
+    this on their own cores, and the distributed learner refuses the field. Costs one search over (K+1) x the reanalysed samples per update. 0: the
     stored targets only."""
     value_cut: bool = False
     """Value targets stop at the first move the training play's noise made (a move the stored

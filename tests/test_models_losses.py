@@ -1058,8 +1058,8 @@ def test_reanalysed_policy_targets_equal_a_plain_loop_of_one_tree_searches(state
     one-tree reference searching each alone (actor.mcts_reference; the mean latent and no root
     noise, so no draw differs); the other rows are the stored ones; steps without an
     observation keep their mask."""
-    from actor.mcts import BatchedMCTS
     from actor.mcts_reference import search_one
+    from actor.reanalyse import policy_search
     from learner.losses import TorchBatch
     from learner.trainer import reanalyse_policies
 
@@ -1069,8 +1069,7 @@ def test_reanalysed_policy_targets_equal_a_plain_loop_of_one_tree_searches(state
     model = build_model(spec, cfg.model, cfg.train.value_scale).eval()
     tb = TorchBatch.from_batch(b)
     stored_t, stored_m = tb.policy_target.clone(), tb.policy_mask.clone()
-    search = BatchedMCTS(cfg.search, spec.num_actions, cfg.train.discount)
-    n = reanalyse_policies(model, search, spec, tb, fraction, seed=5)
+    n = reanalyse_policies(model, policy_search(cfg, spec), tb, fraction, seed=5)
     B, K1 = b.obs_mask.shape
     assert n == math.ceil(fraction * B)
     checked = 0
@@ -1094,9 +1093,13 @@ def test_reanalysed_policy_targets_equal_a_plain_loop_of_one_tree_searches(state
 
 
 def test_learner_reanalyses_policies_with_its_target_network(state_data, state_cfg):
+    from actor.reanalyse import policy_search
+
     spec, _, b = state_data
     cfg = replace(state_cfg, train=replace(state_cfg.train, reanalyse_policy_fraction=0.5))
-    learner = Learner(cfg, spec)
+    with pytest.raises(ValueError, match="inline runs only"):  # no search handed in
+        Learner(cfg, spec)
+    learner = Learner(cfg, spec, policy_search=policy_search(cfg, spec))
     assert learner.target_model is not None
     out = learner.update(b)
     assert out["learner/policy_reanalysed_frac"] == math.ceil(0.5 * b.size) / b.size

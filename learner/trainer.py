@@ -55,9 +55,9 @@ def reanalyse_policies(target: LucidModel, search: PolicySearch, tb: TorchBatch,
     """Fresh policy targets for the first ceil(fraction B) samples of the batch: each of their
     unroll steps with an observation is searched again by `search` with the target network, no
     root noise (actor.reanalyse.policy_search: what the distributed reanalyser sends), and its
-    policy row replaces the stored one, which is
-    masked in where the stored row had none (random bootstrap play). Writes tb.policy_target
-    and tb.policy_mask in place; returns how many samples were reanalysed."""
+    policy row replaces the stored one, masked in where the stored row had none (random
+    bootstrap play). Writes tb.policy_target and tb.policy_mask in place; returns how many
+    samples were reanalysed."""
     B, K1 = tb.obs_mask.shape
     n = min(B, int(np.ceil(fraction * B)))
     if n == 0:
@@ -181,9 +181,9 @@ class Learner:
             if t.reanalyse_fraction > 0 and batch.bootstrap_obs.size:
                 reanalysed = reanalyse_values(self.target_model, tb, batch, t.reanalyse_fraction)
             if t.reanalyse_policy_fraction > 0:
-                n = reanalyse_policies(self.target_model, self.policy_search, tb,
-                                       t.reanalyse_policy_fraction, t.seed * 1_000_003 + self.step)
-                policies_reanalysed = n
+                policies_reanalysed = reanalyse_policies(
+                    self.target_model, self.policy_search, tb, t.reanalyse_policy_fraction,
+                    t.seed * 1_000_003 + self.step)
             if t.q_target != "return" and self.model.q_net is not None:
                 q_td_targets(self.target_model, tb, batch.terminal, t.q_target, t.discount)
         self.model.train()

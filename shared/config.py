@@ -85,6 +85,16 @@ class ModelConfig:
     """Residual blocks in each head (and in the `muzero` dynamics)."""
     action_embed: int = 16
     """Size of the learned action embedding fed to the dynamics."""
+    dynamics_hidden: int = 0
+    """Width of an MLP (`dynamics_layers` Linear + LayerNorm + ELU layers) between the
+    dynamics' input [z, action embedding] and its LSTM cell (`lucid` model). 0: the input goes
+    to the cell directly (the paper's MDN-RNN). From a search root the cell starts at h = c = 0,
+    so its first step is one gated layer of `rnn_hidden` units: on HalfCheetah transitions
+    that layer fit the action effect (the spread of next states over 64 actions at one
+    state) with an R^2 of ~0.74, two 256-wide layers before it ~0.8 (README, "Does it
+    learn?")."""
+    dynamics_layers: int = 2
+    """Layers of that MLP (with dynamics_hidden > 0)."""
     min_log_std: float = -4.0
     """Floor of the MDN's per-dimension log standard deviation."""
     decode_stack: bool = True
@@ -887,6 +897,9 @@ def validate(cfg: RunConfig) -> RunConfig:
     need(len(m.channels) == 4 and all(c > 0 for c in m.channels),
          f"model.channels: {m.channels} must be 4 positive integers")
     need(m.latent_dim >= 1 and m.mixtures >= 1 and m.rnn_hidden >= 1, "model sizes must be positive")
+    need(m.dynamics_hidden >= 0 and m.dynamics_layers >= 1,
+         f"model.dynamics_hidden must be >= 0 and model.dynamics_layers >= 1 (got "
+         f"{m.dynamics_hidden}, {m.dynamics_layers})")
     need(m.support_bins >= 3, f"model.support_bins: {m.support_bins} must be at least 3")
     need(m.support_limit > 0, f"model.support_limit: {m.support_limit} must be positive")
     need(s.simulations >= 1, f"search.simulations: {s.simulations} must be at least 1")

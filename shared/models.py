@@ -368,7 +368,15 @@ class MDNRNN(nn.Module):
         self.L, self.H, self.K = L, H, K
         self.min_log_std = cfg.min_log_std
         self.action_in = nn.Linear(shapes.act_dim, cfg.action_embed)
-        self.cell = nn.LSTMCell(L + cfg.action_embed, H)
+        inp = L + cfg.action_embed
+        # model.dynamics_hidden: an MLP between [z, a] and the cell (None: the paper's)
+        self.pre: nn.Sequential | None = None
+        if cfg.dynamics_hidden > 0:
+            D, layers = cfg.dynamics_hidden, []
+            for i in range(cfg.dynamics_layers):
+                layers += [nn.Linear(inp if i == 0 else D, D), nn.LayerNorm(D), nn.ELU()]
+            self.pre, inp = nn.Sequential(*layers), D
+        self.cell = nn.LSTMCell(inp, H)
         # one output layer for the mixture and the reward (World Models' MDN-RNN predicts
         # its extra signals from the same LSTM output); one matmul per search step.
         # Columns: K mixture logits, K*L means, K*L log stds, then the reward head's.
@@ -382,7 +390,10 @@ class MDNRNN(nn.Module):
              ) -> tuple[MixtureOut, torch.Tensor, torch.Tensor, torch.Tensor]:
         """One transition; a is the normalised actuator vector [B, act_dim] in [-1, 1]. The
         reward is the head's raw output (LucidModel.real_units turns it into real units)."""
-        h, c = self.cell(torch.cat([z, F.relu(self.action_in(a))], -1), (h, c))
+        x = torch.cat([z, F.relu(self.action_in(a))], -1)
+        if self.pre is not None:
+            x = self.pre(x)
+        h, c = self.cell(x, (h, c))
         out = self.mdn(h)
         B, K, L = z.shape[0], self.K, self.L
         logit_pi = out[:, :K]
@@ -686,6 +697,8 @@ class LucidModel(nn.Module):
         else:
             emb = self._action_embedding().index_select(0, action)
         x = torch.cat([z, emb], 1)
+        for lin, ln in fp.pre:  # model.dynamics_hidden's layers (none by default)
+            x = F.elu(F.layer_norm(F.linear(x, *lin), *ln))
         h, c = torch.lstm_cell(x, (h, c), fp.w_ih, fp.w_hh, fp.b_ih, fp.b_hh)
         out = F.linear(h, fp.w_out, fp.b_out)
         if noise is None:  # MixtureOut.mean(): the components' means weighted by pi
@@ -727,7 +740,8 @@ class LucidModel(nn.Module):
                 b_hh=d.cell.bias_hh, w_out=d.mdn.weight, b_out=d.mdn.bias,
                 min_log_std=d.min_log_std, mix_cols=torch.cat([K + lat, K + K * L + lat]),
                 reward_cols=d.reward_cols,
-                emb_weight=d.action_in.weight, emb_bias=d.action_in.bias)
+                emb_weight=d.action_in.weight, emb_bias=d.action_in.bias,
+                pre=_pre_params(d.pre))
         return fp
 
     def prediction_inference(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -776,6 +790,14 @@ class LucidModel(nn.Module):
         return tp
 
 
+def _pre_params(pre: nn.Sequential | None) -> tuple:
+    """MDNRNN.pre's (Linear, LayerNorm, ELU) layers as ((weight, bias), layer_norm args) pairs
+    for the fast step; () where there is no MLP."""
+    layers = list(pre or [])
+    return tuple(((lin.weight, lin.bias), (ln.normalized_shape, ln.weight, ln.bias, ln.eps))
+                 for lin, ln in zip(layers[0::3], layers[1::3], strict=True))
+
+
 class _StepParams(NamedTuple):
     """What LucidModel.dynamics_inference reads of the MDN-RNN, gathered once."""
 
@@ -794,6 +816,8 @@ class _StepParams(NamedTuple):
     reward_cols: int | slice  # the reward head's output columns, the last (MDNRNN.reward_cols)
     emb_weight: torch.Tensor
     emb_bias: torch.Tensor
+    # model.dynamics_hidden's layers: ((weight, bias), layer_norm args) each, () without them
+    pre: tuple = ()
 
 
 def grid_bins(table) -> tuple[torch.Tensor | None, int]:

@@ -14,11 +14,12 @@ SUPPORT_BINS = 21
 
 
 def _model(policy_head="joint", bins=3, env_id="Hopper-v5", kind="lucid", value_head="scalar",
-           value_scale=1.0):
+           value_scale=1.0, dynamics_hidden=0):
     spec = make_spec(EnvConfig(env_id=env_id, obs_mode="state", bins=bins))
     cfg = ModelConfig(kind=kind, latent_dim=6, rnn_hidden=16, head_hidden=16, mixtures=3,
                       state_hidden=16, action_embed=4, policy_head=policy_head,
-                      value_head=value_head, support_bins=SUPPORT_BINS, support_limit=6.0)
+                      value_head=value_head, support_bins=SUPPORT_BINS, support_limit=6.0,
+                      dynamics_hidden=dynamics_hidden)
     torch.manual_seed(0)
     model = build_model(spec, cfg, value_scale)
     if value_head == "twohot":  # two-hot heads start uniform (value 0): give them some shape
@@ -36,9 +37,12 @@ def _noise(model, B: int) -> torch.Tensor:
 
 @pytest.mark.parametrize("value_head,value_scale", [("scalar", 1.0), ("scalar", 3.0),
                                                     ("twohot", 1.0)])
-@pytest.mark.parametrize("kind", ["lucid", "muzero"])
-def test_dynamics_inference_equals_transition_and_mixture_sample(kind, value_head, value_scale):
-    model, spec = _model(kind=kind, value_head=value_head, value_scale=value_scale)
+@pytest.mark.parametrize("kind,dynamics_hidden", [("lucid", 0), ("lucid", 12), ("muzero", 0)])
+def test_dynamics_inference_equals_transition_and_mixture_sample(kind, dynamics_hidden,
+                                                                 value_head, value_scale):
+    model, spec = _model(kind=kind, value_head=value_head, value_scale=value_scale,
+                         dynamics_hidden=dynamics_hidden)
+    assert (model.dynamics.pre is not None) == (dynamics_hidden > 0) if kind == "lucid" else True
     B = 7
     state = torch.randn(B, model.state_dim)
     action = torch.randint(0, spec.num_actions, (B,))
@@ -55,9 +59,11 @@ def test_dynamics_inference_equals_transition_and_mixture_sample(kind, value_hea
         torch.testing.assert_close(fast_reward, raw_reward * value_scale, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("dynamics_hidden", [0, 12])
 @pytest.mark.parametrize("value_head", ["scalar", "twohot"])
-def test_dynamics_inference_without_noise_is_the_mixture_mean(value_head):
-    model, spec = _model(kind="lucid", value_head=value_head, value_scale=1.0)
+def test_dynamics_inference_without_noise_is_the_mixture_mean(value_head, dynamics_hidden):
+    model, spec = _model(kind="lucid", value_head=value_head, value_scale=1.0,
+                         dynamics_hidden=dynamics_hidden)
     B = 6
     state = torch.randn(B, model.state_dim)
     action = torch.randint(0, spec.num_actions, (B,))

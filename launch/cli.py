@@ -1,7 +1,7 @@
 """The `lucidzero` command: one entry point, a subcommand per role or tool.
 
     lucidzero train --inline --preset P [--run-dir D] [--config F.toml] [--set k=v ...]
-    lucidzero bench render|search|pipeline|learner|replay-restart [--json]
+    lucidzero bench render|search|pipeline|learner|replay-restart|dynamics-fit [--json]
     lucidzero codebook --trajectories F --k 64 --out codebook.npy
     lucidzero play --run-dir D [--checkpoint F] [--episodes N] [--video out.mp4]
 
@@ -80,6 +80,10 @@ def cmd_bench(args) -> int:
     elif args.what == "replay-restart":
         from bench.replay_restart import bench_replay_restart
         out = bench_replay_restart(preset=args.preset or "hopper", sets=args.sets)
+    elif args.what == "dynamics-fit":
+        from bench.dynamics_fit import bench_dynamics_fit
+        out = bench_dynamics_fit(env_id=args.env or "HalfCheetah-v5", updates=args.updates,
+                                 hidden=tuple(int(x) for x in args.hidden.split(",")))
     elif args.what == "pipeline":
         from bench.pipeline import bench_pipeline
         out = bench_pipeline(preset=args.preset or "smoke", sets=args.sets)
@@ -111,7 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="benchmarks that print JSON")
     b.add_argument("what", choices=["render", "search", "pipeline", "learner",
-                                          "replay-restart"])
+                                          "replay-restart", "dynamics-fit"])
     b.add_argument("--env", default=None, help="gymnasium MuJoCo id (default HalfCheetah-v5)")
     b.add_argument("--size", type=int, default=64, help="render: frame side")
     b.add_argument("--steps", type=int, default=300, help="render: steps per path")
@@ -125,6 +129,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--rounds", type=int, default=7,
                    help="learner: interleaved rounds (plain, fast) of 3 updates each")
     b.add_argument("--threads", type=int, default=1, help="learner: torch threads")
+    b.add_argument("--updates", type=int, default=20_000, help="dynamics-fit: updates per fit")
+    b.add_argument("--hidden", default="0,256",
+                   help="dynamics-fit: model.dynamics_hidden widths to fit, comma-separated")
     b.add_argument("--json", action="store_true", help="one line of JSON")
     b.set_defaults(func=cmd_bench)
 

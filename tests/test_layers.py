@@ -153,6 +153,7 @@ LAZY_IMPORTS: dict[tuple[str, str], str] = {
     (_CLI, "bench.learner"): _LAZY_SUBCOMMAND,
     (_CLI, "bench.replay_restart"): _LAZY_SUBCOMMAND,
     (_CLI, "bench.pipeline"): _LAZY_SUBCOMMAND,
+    (_CLI, "bench.dynamics_fit"): _LAZY_SUBCOMMAND,
     (_CLI, "bench.search"): _LAZY_SUBCOMMAND,
     (_CLI, "explain.pictures"): "matplotlib only for the learner, the role that draws",
     (_CLI, "explain.play"): "matplotlib and PyAV only for the evaluator, the role that films",

@@ -88,7 +88,9 @@ def _collect(sim: _Sim, n: int, rng: np.random.Generator, episode_len: int = 500
 
 def _probe_set(sim: _Sim, states: int, rng: np.random.Generator, gap: int = 10):
     """[states, 64, D] start observations, actions and true next observations: the states are
-    every `gap`-th of fresh episodes of random play, each then stepped with 64 random actions."""
+    every `gap`-th of fresh episodes of random play, each then stepped with 64 random actions.
+    On a task random play ends within `gap` steps (InvertedPendulum) gathering them takes
+    minutes; on locomotion seconds."""
     starts, acts, nexts = [], [], []
     sim.reset()
     t = 0

@@ -7,9 +7,12 @@ measured is the dynamics' capacity alone), once per `--hidden` width (model.dyna
 is the paper's MDN-RNN), and scores each on held-out states: at each, 64 random grid actions
 are played from the same simulator state (set_state), and R^2 = 1 - sum |mean prediction -
 true next state|^2 / sum |true next state - its mean over the 64|^2, averaged over the states.
-1 is a perfect action effect, 0 no better than ignoring the action.
+1 is a perfect action effect, 0 no better than ignoring the action. `--mean-weight` adds an MSE
+of the mixture mean to the target beside the NLL (train.consistency_on=mean with
+train.latent_consistency_weight), one fit per width and weight.
 
     python -m bench.dynamics_fit --env HalfCheetah-v5 --repeat 2 --hidden 0,256 --json
+    python -m bench.dynamics_fit --hidden 0 --mean-weight 0,10,100 --json
 """
 
 from __future__ import annotations
@@ -131,7 +134,7 @@ def bench_dynamics_fit(env_id: str = "HalfCheetah-v5", bins: int = 4, repeat: in
                        transitions: int = 40_000, updates: int = 20_000,
                        hidden: tuple[int, ...] = (0, 256), layers: int = 2, rnn_hidden: int = 128,
                        mixtures: int = 3, batch: int = 256, lr: float = 1e-3, states: int = 200,
-                       seed: int = 0) -> dict[str, Any]:
+                       seed: int = 0, mean_weights: tuple[float, ...] = (0.0,)) -> dict[str, Any]:
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     sim = _Sim(env_id, bins, repeat, seed)
@@ -149,7 +152,7 @@ def bench_dynamics_fit(env_id: str = "HalfCheetah-v5", bins: int = 4, repeat: in
     out: dict[str, Any] = {"bench": "dynamics_fit", "env": env_id, "bins": bins, "repeat": repeat,
                            "transitions": transitions, "updates": updates, "states": states,
                            "data_s": round(time.perf_counter() - t0, 1), "fits": []}
-    for width in hidden:
+    for width, mean_w in [(wd, mw) for wd in hidden for mw in mean_weights]:
         cfg = ModelConfig(latent_dim=S.shape[1], rnn_hidden=rnn_hidden, mixtures=mixtures,
                           dynamics_hidden=width, dynamics_layers=layers)
         model = MDNRNN(shapes, cfg)
@@ -160,12 +163,15 @@ def bench_dynamics_fit(env_id: str = "HalfCheetah-v5", bins: int = 4, repeat: in
             idx = torch.randint(0, len(Xs), (batch,))
             mix, _, _, _ = model.step(Xs[idx], Xa[idx], zeros, zeros)
             loss = -mix.log_prob(Y[idx]).mean()
+            if mean_w:  # train.consistency_on=mean: the mixture mean pulled onto the target
+                loss = loss + mean_w * (mix.mean() - Y[idx]).pow(2).mean(-1).mean()
             opt.zero_grad()
             loss.backward()
             opt.step()
             if it % max(1, updates // 4) == 0:
                 curve.append([it, round(_r2(model, PS, PA, PN), 4)])
         out["fits"].append({"dynamics_hidden": width, "dynamics_layers": layers if width else 0,
+                            "mean_weight": mean_w,
                             "parameters": sum(p.numel() for p in model.parameters()),
                             "action_effect_r2": curve[-1][1], "r2_by_update": curve,
                             "seconds": round(time.perf_counter() - t1, 1)})
@@ -180,12 +186,15 @@ def main() -> None:
     p.add_argument("--transitions", type=int, default=40_000)
     p.add_argument("--updates", type=int, default=20_000)
     p.add_argument("--hidden", default="0,256", help="model.dynamics_hidden widths, comma-separated")
+    p.add_argument("--mean-weight", default="0",
+                   help="weights of an MSE on the mixture mean beside the NLL, comma-separated")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true")
     a = p.parse_args()
     torch.set_num_threads(1)
     out = bench_dynamics_fit(a.env, a.bins, a.repeat, a.transitions, a.updates,
-                             tuple(int(x) for x in a.hidden.split(",")), seed=a.seed)
+                             tuple(int(x) for x in a.hidden.split(",")), seed=a.seed,
+                             mean_weights=tuple(float(x) for x in a.mean_weight.split(",")))
     print(json.dumps(out) if a.json else json.dumps(out, indent=2))
 
 

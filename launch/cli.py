@@ -83,7 +83,8 @@ def cmd_bench(args) -> int:
     elif args.what == "dynamics-fit":
         from bench.dynamics_fit import bench_dynamics_fit
         out = bench_dynamics_fit(env_id=args.env or "HalfCheetah-v5", updates=args.updates,
-                                 hidden=tuple(int(x) for x in args.hidden.split(",")))
+                                 hidden=tuple(int(x) for x in args.hidden.split(",")),
+                                 mean_weights=tuple(float(x) for x in args.mean_weight.split(",")))
     elif args.what == "pipeline":
         from bench.pipeline import bench_pipeline
         out = bench_pipeline(preset=args.preset or "smoke", sets=args.sets)
@@ -132,6 +133,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--updates", type=int, default=20_000, help="dynamics-fit: updates per fit")
     b.add_argument("--hidden", default="0,256",
                    help="dynamics-fit: model.dynamics_hidden widths to fit, comma-separated")
+    b.add_argument("--mean-weight", default="0",
+                   help="dynamics-fit: weights of an MSE on the mixture mean beside the NLL "
+                        "(train.consistency_on=mean), comma-separated; one fit per width and "
+                        "weight")
     b.add_argument("--json", action="store_true", help="one line of JSON")
     b.set_defaults(func=cmd_bench)
 

@@ -324,7 +324,7 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
         if lucid:
             latent_nll.append(_masked_mean(-mix.log_prob(target_z), b.obs_mask[:, k], w))
         if cfg.latent_consistency_weight > 0:
-            pred = model.latent_of(state)
+            pred = mix.mean() if cfg.consistency_on == "mean" else model.latent_of(state)
             tz = target_z if lucid else model.root_from_latent(target_z)
             consistency.append(_masked_mean((pred - tz).pow(2).mean(-1), b.obs_mask[:, k], w))
         if k < K:

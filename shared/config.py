@@ -393,6 +393,13 @@ class TrainConfig:
     from (EfficientZero V2 refreshes its reanalysis model every 200 steps)."""
     latent_consistency_weight: float = 0.0
     """Optional MSE between imagined latents and encoder means (0 = the paper's loss only)."""
+    consistency_on: Literal["state", "mean"] = "state"
+    """What that MSE pulls onto the encoder's mean at each unroll step: the imagined state's
+    latent (`state`: the draw the unroll went on with, or the mean with train.unroll_latent=mean)
+    or the MDN's mixture mean (`mean`, `lucid` only), the next latent the search steps to with
+    search.latent=mean. The mixture NLL alone leaves that mean loose: fitted to HalfCheetah's
+    transitions by NLL the dynamics explain 0.61 of the action effect, by MSE 0.79
+    (`lucidzero bench dynamics-fit`)."""
     augment_shift: int = 0
     """Pixels: every sample of a batch is shifted by a random whole number of pixels in
     [-s, s] along each axis, edge pixels repeated (DrQ's random shift, which EfficientZero
@@ -947,6 +954,12 @@ def validate(cfg: RunConfig) -> RunConfig:
         need(m.policy_head == "factorized",
              f"env.action_mode=sampled samples joint actions from one softmax per actuator: it "
              f"needs model.policy_head=factorized (got {m.policy_head!r})")
+    need(t.consistency_on in ("state", "mean"),
+         f"train.consistency_on: {t.consistency_on!r} is not 'state' or 'mean'")
+    need(t.consistency_on == "state" or m.kind == "lucid",
+         "train.consistency_on=mean needs model.kind=lucid (the muzero dynamics has no mixture)")
+    need(t.latent_consistency_weight >= 0,
+         f"train.latent_consistency_weight: {t.latent_consistency_weight} must be >= 0")
     need(t.lr > 0, "train.lr must be positive")
     need(t.batch_size >= 1, "train.batch_size must be at least 1")
     need(t.publish_every >= 1, f"train.publish_every: {t.publish_every} must be at least 1")

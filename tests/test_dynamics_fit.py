@@ -48,3 +48,15 @@ def test_bench_reports_a_fit_per_width_and_the_mlp_adds_parameters():
     assert widths == [0, 64]
     assert out["fits"][1]["parameters"] > out["fits"][0]["parameters"]
     assert all(np.isfinite(f["action_effect_r2"]) for f in out["fits"])
+
+
+def test_bench_fits_each_width_at_each_mean_weight_and_the_weight_changes_the_fit():
+    # --mean-weight: the MSE of the mixture mean beside the NLL (train.consistency_on=mean);
+    # one fit per (width, weight), widths outermost
+    out = bench_dynamics_fit("InvertedPendulum-v5", bins=5, repeat=1, transitions=300,
+                             updates=40, hidden=(0, 64), states=4, mean_weights=(0.0, 50.0))
+    fits = out["fits"]
+    assert [(f["dynamics_hidden"], f["mean_weight"]) for f in fits] == [(0, 0.0), (0, 50.0),
+                                                                        (64, 0.0), (64, 50.0)]
+    assert fits[0]["parameters"] == fits[1]["parameters"] < fits[2]["parameters"]
+    assert all(np.isfinite(f["action_effect_r2"]) for f in fits)

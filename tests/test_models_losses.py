@@ -479,6 +479,55 @@ def test_unroll_carries_on_from_the_configured_next_latent(unroll_latent, pixel_
             assert (z - mix.mean().detach()).abs().max() > 1e-3
 
 
+@pytest.mark.parametrize("on", ["state", "mean"])
+def test_consistency_term_is_the_mse_of_the_configured_latent_to_the_encoders_mean(
+        on, state_data, state_cfg):
+    # train.consistency_on=state: the latent the unroll went on with (a draw here); mean: the
+    # MDN's mixture mean, the next latent of search.latent=mean. Each step's MSE (mean over the
+    # latent's dims) against the encoder's mean of that step's observation, over the rows
+    # with an observation there, averaged over the steps; the total carries it at its weight
+    spec, _, b = state_data
+    tb = TorchBatch.from_batch(b)
+    model = _model(state_cfg, spec)
+    steps = []
+    original = model.transition
+
+    def spy(state, action, noise):
+        out = original(state, action, noise)
+        steps.append((out[0].detach().clone(), out[2]))
+        return out
+
+    model.transition = spy
+    cfg = replace(state_cfg.train, latent_consistency_weight=1.0, consistency_on=on)
+    torch.manual_seed(5)
+    got = compute_losses(model, tb, cfg)
+    model.transition = original
+    L = model.latent_dim
+    with torch.no_grad():
+        mu = model.representation.encode(tb.obs[:, 1:])[0]
+    want = []
+    for k, (nxt, mix) in enumerate(steps):
+        pred = (mix.mean() if on == "mean" else nxt[:, :L]).detach()
+        m = tb.obs_mask[:, k + 1]
+        want.append((((pred - mu[:, k]) ** 2).mean(-1) * m).sum() / m.sum())
+    torch.testing.assert_close(got.consistency.detach(), torch.stack(want).mean(),
+                               rtol=1e-5, atol=1e-6)
+    assert float(got.consistency.detach()) > 0
+    torch.manual_seed(5)
+    off = compute_losses(model, tb, replace(cfg, latent_consistency_weight=0.0))
+    torch.testing.assert_close((got.total - off.total).detach(), got.consistency.detach(),
+                               rtol=1e-4, atol=1e-5)
+    if on == "mean":  # the draw and the mean differ, so the two settings fit different things
+        assert (steps[0][0][:, :L] - steps[0][1].mean().detach()).abs().max() > 1e-3
+
+
+def test_consistency_on_the_mixture_mean_needs_the_lucid_model():
+    with pytest.raises(ConfigError, match="consistency_on"):
+        load_config("smoke", sets=["model.kind=muzero", "train.consistency_on=mean"])
+    with pytest.raises(ConfigError, match="consistency_on"):
+        load_config("smoke", sets=["train.consistency_on=median"])
+
+
 # ----------------------------------------------------------------------------------------------
 # Value and reward heads: scalar (Huber) and two-hot (cross-entropy on the symlog support)
 # ----------------------------------------------------------------------------------------------

@@ -130,6 +130,12 @@ class Learner:
         self.device = resolve_device(cfg.device)
         torch.manual_seed(cfg.train.seed)
         self.model: LucidModel = build_model(spec, cfg.model, cfg.train.value_scale).to(self.device)
+        if cfg.train.init_seed >= 0:  # another seed's initial weights, this seed's RNG after
+            after = torch.get_rng_state()
+            torch.manual_seed(cfg.train.init_seed)
+            self.model.load_state_dict(build_model(spec, cfg.model, cfg.train.value_scale)
+                                       .state_dict())
+            torch.set_rng_state(after)
         self.conv_dtype = None if plain else resolve_conv_dtype(cfg.train.precision, self.device)
         self.model.use_fast_convs(self.conv_dtype, cfg.train.channels_last and not plain)
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.train.lr,

@@ -398,8 +398,9 @@ class TrainConfig:
     latent (`state`: the draw the unroll went on with, or the mean with train.unroll_latent=mean)
     or the MDN's mixture mean (`mean`, `lucid` only), the next latent the search steps to with
     search.latent=mean. The mixture NLL alone leaves that mean loose: fitted to HalfCheetah's
-    transitions by NLL the dynamics explain 0.61 of the action effect, by MSE 0.79
-    (`lucidzero bench dynamics-fit`)."""
+    transitions by the NLL the dynamics explain 0.61 of the action effect, with the mean's MSE
+    beside it 0.69 at weight 10 and 0.75 at 100 (`lucidzero bench dynamics-fit --mean-weight`;
+    there the MSE is over standardised states, here over the encoder's latents)."""
     augment_shift: int = 0
     """Pixels: every sample of a batch is shifted by a random whole number of pixels in
     [-s, s] along each axis, edge pixels repeated (DrQ's random shift, which EfficientZero
@@ -411,6 +412,10 @@ class TrainConfig:
     (model.value_head=scalar; the twohot head ignores it)."""
     seed: int = 0
     """Seed of torch and numpy in the learner."""
+    init_seed: int = -1
+    """The network's initial weights drawn as with train.seed = init_seed; everything else
+    (replay draws, the loss's noise, play and its environments) follows train.seed as before.
+    -1 (default): train.seed's own. A diagnostic: which part of a seed decides a run's course."""
     precision: Literal["auto", "fp32", "bf16"] = "auto"
     """Precision of the learner's convolutions (VAE encoder and decoder; the rest of the update
     stays fp32): `bf16` autocast, `fp32`, or `auto`: bf16 on CUDA and on CPUs with native bf16
@@ -960,6 +965,7 @@ def validate(cfg: RunConfig) -> RunConfig:
          "train.consistency_on=mean needs model.kind=lucid (the muzero dynamics has no mixture)")
     need(t.latent_consistency_weight >= 0,
          f"train.latent_consistency_weight: {t.latent_consistency_weight} must be >= 0")
+    need(t.init_seed >= -1, f"train.init_seed: {t.init_seed} must be -1 (train.seed's) or >= 0")
     need(t.lr > 0, "train.lr must be positive")
     need(t.batch_size >= 1, "train.batch_size must be at least 1")
     need(t.publish_every >= 1, f"train.publish_every: {t.publish_every} must be at least 1")

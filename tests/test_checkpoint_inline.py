@@ -336,3 +336,24 @@ def test_inline_sigterm_stops_after_the_move_with_a_last_checkpoint(tmp_path):
     assert "SIGTERM: stopping after this move" in out
     assert "[inline] stopped at learner step" in out
     assert list((run_dir / "checkpoints").glob("ckpt-*.pt"))
+
+
+def test_init_seed_takes_another_seeds_initial_weights_and_keeps_this_seeds_rng():
+    # train.init_seed: the weights of seed 0's learner, the random stream after them of seed 1's
+    cfg = load_config("halfcheetah-state")
+    spec = make_spec(cfg.env)
+
+    def built(seed, init_seed=-1):
+        learner = Learner(replace(cfg, train=replace(cfg.train, seed=seed, init_seed=init_seed)),
+                          spec)
+        return learner.model.state_dict(), torch.rand(4)
+
+    w0, r0 = built(0)
+    w1, r1 = built(1)
+    w10, r10 = built(1, init_seed=0)
+    assert any(not torch.equal(w0[k], w1[k]) for k in w0)
+    assert all(torch.equal(w10[k], w0[k]) for k in w0)
+    torch.testing.assert_close(r10, r1, rtol=0, atol=0)
+    assert not torch.equal(r10, r0)
+    with pytest.raises(ConfigError, match="init_seed"):
+        load_config("halfcheetah-state", sets=["train.init_seed=-2"])

@@ -50,7 +50,7 @@ def test_bench_reports_a_fit_per_width_and_the_mlp_adds_parameters():
     assert all(np.isfinite(f["action_effect_r2"]) for f in out["fits"])
 
 
-def test_bench_fits_each_width_at_each_mean_weight_and_the_weight_changes_the_fit():
+def test_bench_fits_each_width_at_each_mean_weight():
     # --mean-weight: the MSE of the mixture mean beside the NLL (train.consistency_on=mean);
     # one fit per (width, weight), widths outermost
     out = bench_dynamics_fit("InvertedPendulum-v5", bins=5, repeat=1, transitions=300,

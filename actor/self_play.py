@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from actor.mcts import BatchedMCTS, SearchResult, select_action
+from actor.noise import perturb_grid_action, powerlaw_noise
 from shared.config import RunConfig
 from shared.envs import (
     EnvSpec,
@@ -80,6 +81,9 @@ class SelfPlay:
         self.rows = [_EpisodeRows() for _ in range(num_envs)]
         self.env_steps = 0
         self.timing = {"env": 0.0, "search": 0.0}
+        # search.colored_noise_scale: one sequence per actuator and episode (training play)
+        self.colored = mode == "train" and cfg.search.colored_noise_scale > 0
+        self.noise: list[np.ndarray | None] = [None] * num_envs
         for i in range(num_envs):
             self._start_episode(i)
 
@@ -91,6 +95,11 @@ class SelfPlay:
         self.episode_returns[i] = 0.0
         self.rows[i].clear(0)
         self.rows[i].frames.append(frame)  # the observation the next action is chosen at
+        if self.colored:
+            c = self.cfg
+            moves = -(-c.env.max_episode_steps // c.env.action_repeat)  # decisions, rounded up
+            self.noise[i] = c.search.colored_noise_scale * powerlaw_noise(
+                c.search.colored_noise_beta, (self.spec.act_dim, moves), self.rngs[i])
 
     def set_model(self, model: torch.nn.Module, version: int) -> None:
         """Play with new weights from the next move on."""
@@ -127,6 +136,8 @@ class SelfPlay:
             else:
                 actions = [select_action(res.visits[i], temp, self.rngs[i])
                            for i in range(self.num_envs)]
+            if self.colored:  # before the redraws: their bins stay uniform draws
+                actions = [self._colored(i, a) for i, a in enumerate(actions)]
             eps = self.cfg.search.actuator_epsilon
             if train and eps > 0:
                 actions = [explore_action(self.spec, a, eps, r)
@@ -162,6 +173,13 @@ class SelfPlay:
         self.timing["search"] += t1 - t0
         self.timing["env"] += time.perf_counter() - t1
         return MoveStats(finished, self.num_envs * self.cfg.env.action_repeat, res), segments
+
+    def _colored(self, i: int, action: int) -> int:
+        """Env i's move with its colored noise of this decision added (actor/noise.py)."""
+        seq = self.noise[i]
+        rows = self.rows[i]  # the episode's decision index: rows before this segment's, plus its
+        t = min(rows.start_step + len(rows.actions), seq.shape[1] - 1)
+        return perturb_grid_action(self.spec, action, seq[:, t])
 
     def _flush(self, i: int, ends: bool, terminated: bool) -> Segment:
         """Turn env i's pending rows into a Segment and start the next one."""

@@ -165,6 +165,17 @@ class SearchConfig:
     temperature samples nothing else: play repeats one gait and the model never sees the
     outcome of another action. The row keeps the search's policy target and root value.
     0: off."""
+    colored_noise_scale: float = 0.0
+    """Training play only: sigma of temporally correlated Gaussian noise added to the move's
+    actuator values (each actuator's range mapped to [-1, 1]); each actuator then plays the bin
+    nearest to its perturbed value (grid action sets, enumerated or sampled). One noise sequence
+    per actuator and episode, with power spectrum ~ 1/f^beta (`colored_noise_beta`), so a
+    deviation lasts a stretch of moves where `actuator_epsilon`'s lasts one (pink noise:
+    Eberhard et al., ICLR 2023; actor/noise.py). With 4 bins (spacing 2/3) a sigma of 0.2 moves
+    an inner bin at ~10% of the moves. The row keeps the search's policy target, as with
+    actuator_epsilon (whose redraws come after it). 0: off."""
+    colored_noise_beta: float = 1.0
+    """`colored_noise_scale`: the noise's spectral exponent (0 white, 1 pink, 2 red)."""
     root: Literal["puct", "gumbel"] = "puct"
     """Root action selection. `puct`: MuZero's pUCT with Dirichlet noise on the root prior; the
     move is sampled from visits^(1/temperature) and the policy target is the visit distribution.
@@ -920,6 +931,13 @@ def validate(cfg: RunConfig) -> RunConfig:
     need(0 <= s.exploration_fraction <= 1, "search.exploration_fraction must be in [0, 1]")
     need(0 <= s.actuator_epsilon <= 1,
          f"search.actuator_epsilon: {s.actuator_epsilon} must be in [0, 1]")
+    need(s.colored_noise_scale >= 0,
+         f"search.colored_noise_scale: {s.colored_noise_scale} must be >= 0")
+    need(0 <= s.colored_noise_beta <= 3,
+         f"search.colored_noise_beta: {s.colored_noise_beta} must be in [0, 3]")
+    need(s.colored_noise_scale == 0 or e.action_mode != "codebook",
+         "search.colored_noise_scale needs a grid action set (env.action_mode grid or sampled): "
+         "a codebook action has no per-actuator bins to move")
     need(s.root in ("puct", "gumbel"), f"search.root: {s.root!r} is not 'puct' or 'gumbel'")
     need(s.gumbel_considered >= 1,
          f"search.gumbel_considered: {s.gumbel_considered} must be at least 1")

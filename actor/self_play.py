@@ -176,8 +176,8 @@ class SelfPlay:
 
     def _colored(self, i: int, action: int) -> int:
         """Env i's move with its colored noise of this decision added (actor/noise.py)."""
-        seq = self.noise[i]
-        rows = self.rows[i]  # the episode's decision index: rows before this segment's, plus its
+        seq, rows = self.noise[i], self.rows[i]
+        # the decision's index in the episode: the rows sent in earlier segments plus this one's
         t = min(rows.start_step + len(rows.actions), seq.shape[1] - 1)
         return perturb_grid_action(self.spec, action, seq[:, t])
 

@@ -42,6 +42,52 @@ def reconstruct(model: LucidModel, stacks: np.ndarray) -> tuple[np.ndarray, np.n
     return newest_frames(stacks), decode(model, mu)
 
 
+# Burda, Grosse & Salakhutdinov (2016): a latent unit is active where the variance of its
+# posterior mean across observations exceeds 0.01; the others carry (almost) nothing
+ACTIVE_THRESHOLD = 0.01
+
+
+@torch.no_grad()
+def latent_usage(model: LucidModel, stacks: np.ndarray, seed: int = 0
+                 ) -> tuple[dict, dict[str, np.ndarray]]:
+    """How much of the latent the encoder uses on these network inputs [N, ...], and what the
+    heads' training inputs lose by being samples: per latent dimension the mean KL to the
+    N(0, 1) prior (nats), the variance across inputs of the posterior mean (Burda's activity),
+    the mean posterior standard deviation; the reconstruction MSE of decoding the mean and of
+    decoding one sample (seeded). Returns (numbers for the JSON, arrays mu/logvar [N, L])."""
+    mu, logvar = model.representation.encode(torch.as_tensor(stacks))
+    mu, logvar = mu.double(), logvar.double()
+    kl = 0.5 * (mu.pow(2) + logvar.exp() - 1.0 - logvar)  # [N, L], closed form per dimension
+    activity = mu.var(0, unbiased=False)
+    sd = (0.5 * logvar).exp()
+    gen = torch.Generator().manual_seed(seed)
+    z = mu + sd * torch.randn(mu.shape, generator=gen, dtype=mu.dtype)
+    real = newest_frames(stacks)
+    peak = None if real.ndim == 4 else state_peak(real)
+    mean_mse, _ = errors(real, decode(model, mu.float()), peak)
+    sample_mse, _ = errors(real, decode(model, z.float()), peak)
+    active = activity > ACTIVE_THRESHOLD
+    return {
+        "states": int(mu.shape[0]), "latent_dim": int(mu.shape[1]),
+        "active_dims": int(active.sum()), "active_threshold": ACTIVE_THRESHOLD,
+        "kl_nats": float(kl.sum(1).mean()),
+        "kl_nats_per_dim": kl.mean(0).tolist(),
+        "mean_variance_per_dim": activity.tolist(),
+        "posterior_sd_per_dim": sd.mean(0).tolist(),
+        "mean_mse": float(np.mean(mean_mse)), "sample_mse": float(np.mean(sample_mse)),
+        "sample_seed": int(seed),
+    }, {"mu": mu.float().numpy(), "logvar": logvar.float().numpy()}
+
+
+def usage_text(u: dict) -> str:
+    """One line for the figure: the numbers of latent_usage()."""
+    return (f"Latent usage over the episode's {u['states']} inputs: {u['active_dims']} of "
+            f"{u['latent_dim']} dimensions active (variance of the encoder mean across inputs > "
+            f"{u['active_threshold']}), KL to the prior {u['kl_nats']:.1f} nats; decoding a "
+            f"sample of the encoding (what train.root_latent=sample trains the heads on) gives MSE {u['sample_mse']:.4g} "
+            f"against {u['mean_mse']:.4g} for the mean.")
+
+
 def errors(real: np.ndarray, recon: np.ndarray, peak: float | None) -> tuple[list[float], list[float]]:
     """Per-sample MSE and PSNR (images in [0, 1], peak 1; state vectors with the given peak)."""
     m = [mse(r, x) for r, x in zip(real, recon, strict=True)]
@@ -171,6 +217,9 @@ def run_latent(loaded: Loaded, samples: int = 8, steps: int = 200, policy: str =
                          "positions the observation leaves out come from the real state.")
         else:
             footnote += " " + renderer.why_not + "."
+    all_stacks = np.concatenate([ep.stacks for ep in episodes])
+    usage, usage_arrays = latent_usage(loaded.model, all_stacks, seed)
+    footnote += " " + usage_text(usage)
     title = f"Latent view (paper Fig. 1): real vs VAE reconstruction -- {loaded.describe()}"
     names = component_names(renderer, real.shape[1]) if not pixels else None
     fig = latent_figure(real, recon, labels, title, peak, component_names=names,
@@ -180,7 +229,8 @@ def run_latent(loaded: Loaded, samples: int = 8, steps: int = 200, policy: str =
     out = explain_dir(loaded.run_dir)
     paths = save_figure(fig, out / "latent", svg=False)
     m, p = errors(real, recon, peak)
-    arrays = {"real": real, "recon": recon.astype(np.float32)}
+    arrays = {"real": real, "recon": recon.astype(np.float32), "stacks": all_stacks,
+              **usage_arrays}
     if extra:
         arrays.update(real_render=np.stack(extra["real_img"]),
                       recon_render=np.stack(extra["recon_img"]))
@@ -194,5 +244,5 @@ def run_latent(loaded: Loaded, samples: int = 8, steps: int = 200, policy: str =
         "samples": [{"episode": e, "t": t, "mse": mi, "psnr": pi}
                     for (e, t), mi, pi in zip(chosen, m, p, strict=True)],
         "mean_mse": float(np.mean(m)), "mean_psnr": float(np.mean(p)),
-        "rendered_in_simulator": bool(extra)}))
+        "rendered_in_simulator": bool(extra), "usage": usage}))
     return paths

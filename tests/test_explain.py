@@ -107,6 +107,45 @@ def test_latent_numbers_match_arrays(smoke_run, capsys):
     assert data["mean_mse"] == pytest.approx(np.mean([s["mse"] for s in data["samples"]]))
 
 
+def test_latent_usage_from_the_checkpoint(smoke_run, capsys):
+    """latent.json's usage numbers, recomputed from scratch: the saved network inputs re-encoded
+    by the checkpoint's model, the KL to N(0, 1) by torch.distributions, Burda's activity as the
+    variance of the means, and the two reconstruction errors by decoding again."""
+    import torch
+    from torch.distributions import Normal, kl_divergence
+
+    from explain.common import decode, load_run, newest_frames
+
+    rc, paths, err = explain(capsys, "latent", "--run-dir", str(smoke_run), "--steps", "40",
+                             "--samples", "4")
+    assert rc == 0, err
+    u = json.loads(by_suffix(paths, "latent.json").read_text())["usage"]
+    arrays = np.load(by_suffix(paths, "latent.npz"))
+    stacks = arrays["stacks"]
+    assert stacks.dtype == np.uint8 and u["states"] == len(stacks) >= 41  # o_0..o_40
+    model = load_run(smoke_run).model
+    with torch.no_grad():
+        mu, logvar = model.representation.encode(torch.as_tensor(stacks))
+    np.testing.assert_allclose(arrays["mu"], mu.numpy(), rtol=1e-5, atol=1e-6)
+    mu, logvar = mu.double(), logvar.double()
+    kl = kl_divergence(Normal(mu, (0.5 * logvar).exp()), Normal(0.0, 1.0))
+    assert u["latent_dim"] == mu.shape[1] == len(u["kl_nats_per_dim"])
+    np.testing.assert_allclose(u["kl_nats_per_dim"], kl.mean(0).numpy(), rtol=1e-6, atol=1e-9)
+    assert u["kl_nats"] == pytest.approx(float(kl.sum(1).mean()), rel=1e-6)
+    var = ((mu - mu.mean(0)) ** 2).mean(0).numpy()
+    np.testing.assert_allclose(u["mean_variance_per_dim"], var, rtol=1e-6, atol=1e-12)
+    assert u["active_dims"] == int((var > u["active_threshold"]).sum())
+    real = newest_frames(stacks)
+    rec = decode(model, mu.float())
+    pairs = zip(real, rec, strict=True)
+    assert u["mean_mse"] == pytest.approx(np.mean([mse(r, x) for r, x in pairs]), rel=1e-5)
+    gen = torch.Generator().manual_seed(u["sample_seed"])
+    z = mu + (0.5 * logvar).exp() * torch.randn(mu.shape, generator=gen, dtype=mu.dtype)
+    pairs = zip(real, decode(model, z.float()), strict=True)
+    assert u["sample_mse"] == pytest.approx(np.mean([mse(r, x) for r, x in pairs]), rel=1e-5)
+    assert u["sample_mse"] != pytest.approx(u["mean_mse"], rel=1e-6)  # a sample is not the mean
+
+
 def test_imagine_numbers_match_arrays(smoke_run, capsys):
     rc, paths, err = explain(capsys, "imagine", "--run-dir", str(smoke_run), "--steps", "40",
                              "--policy", "random", "--horizon", "4", "--dyn-samples", "2")

@@ -63,9 +63,8 @@ def latent_usage(model: LucidModel, stacks: np.ndarray, seed: int = 0
     gen = torch.Generator().manual_seed(seed)
     z = mu + sd * torch.randn(mu.shape, generator=gen, dtype=mu.dtype)
     real = newest_frames(stacks)
-    peak = None if real.ndim == 4 else state_peak(real)
-    mean_mse, _ = errors(real, decode(model, mu.float()), peak)
-    sample_mse, _ = errors(real, decode(model, z.float()), peak)
+    mean_mse = [mse(r, x) for r, x in zip(real, decode(model, mu.float()), strict=True)]
+    sample_mse = [mse(r, x) for r, x in zip(real, decode(model, z.float()), strict=True)]
     active = activity > ACTIVE_THRESHOLD
     return {
         "states": int(mu.shape[0]), "latent_dim": int(mu.shape[1]),
@@ -84,8 +83,8 @@ def usage_text(u: dict) -> str:
     return (f"Latent usage over the episode's {u['states']} inputs: {u['active_dims']} of "
             f"{u['latent_dim']} dimensions active (variance of the encoder mean across inputs > "
             f"{u['active_threshold']}), KL to the prior {u['kl_nats']:.1f} nats; decoding a "
-            f"sample of the encoding (what train.root_latent=sample trains the heads on) gives MSE {u['sample_mse']:.4g} "
-            f"against {u['mean_mse']:.4g} for the mean.")
+            f"sample of the encoding (what train.root_latent=sample trains the heads on) gives "
+            f"MSE {u['sample_mse']:.4g} against {u['mean_mse']:.4g} for the mean.")
 
 
 def errors(real: np.ndarray, recon: np.ndarray, peak: float | None) -> tuple[list[float], list[float]]:

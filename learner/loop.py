@@ -57,7 +57,7 @@ LOOP_COLUMNS = CSV_COLUMNS + [
     "learner/weights_version", "learner/starvation_frac", "learner/batch_wait_ms",
     "learner/prefetch_queue", "replay/size", "perf/update_ms", "replay/insert_wait_frac",
     "learner/policy_entropy", "learner/loss/cmpo", "learner/loss/q", "replay/off_policy_frac",
-    "learner/value_pred", "learner/value_target",
+    "learner/value_pred", "learner/value_target", "learner/loss/actor",
 ]
 
 # Fields that only say when a run stops: a resumed run may change them.

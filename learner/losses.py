@@ -11,7 +11,9 @@ l_v: Huber to the n-step bootstrapped target z_t.   l_p: cross-entropy to the se
 train.cmpo_weight x the cross-entropy to per-actuator CMPO targets from the model's one-step
 Q, where that is set: Muesli's policy improvement beside the search's).
 With model.q_head the Q head's term is added: its loss of Q(s_k, a_k) against z_k for
-k = 0..K-1, weighted by train.q_loss_weight.
+k = 0..K-1, weighted by train.q_loss_weight; with train.actor_weight, DDPG's actor term
+-Q(s_0, a) / mean|Q| at each actuator's expected action under the policy head, the Q head
+held fixed.
 With model.value_head=twohot the reward and value parts are instead the cross-entropy between
 the head's softmax and the target's two-hot on the symlog support (shared/support.py), the NLL
 of a categorical, in real units: no value_scale.
@@ -82,6 +84,7 @@ class LossTerms:
     entropy: torch.Tensor  # H of the policy head's prior, nats (over steps with a policy target)
     cmpo: torch.Tensor | None = None  # the CMPO term (train.cmpo_weight), None where off
     q: torch.Tensor | None = None  # the Q head's term (model.q_head), None where off
+    actor: torch.Tensor | None = None  # the actor term (train.actor_weight), None where off
     # [B] |v_0 - z_0| in real units (NaN: no target), for a batch with importance weights only
     value_error: torch.Tensor | None = None
     # means over the batch's step-0 entries with a value target, real units: the value head's
@@ -98,6 +101,8 @@ class LossTerms:
             out["learner/loss/cmpo"] = float(self.cmpo.detach())
         if self.q is not None:
             out["learner/loss/q"] = float(self.q.detach())
+        if self.actor is not None:
+            out["learner/loss/actor"] = float(self.actor.detach())
         if self.value_pred is not None and self.value_target is not None:
             out["learner/value_pred"] = float(self.value_pred)
             out["learner/value_target"] = float(self.value_target)
@@ -373,6 +378,15 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
             target = cmpo_targets(per_logp0.detach(), q, cfg.cmpo_clip, cfg.cmpo_base)
         cmpo = _masked_mean(-(target * per_logp0).sum((-1, -2)), b.obs_mask[:, 0], w)
 
+    actor = None
+    if cfg.actor_weight > 0 and not pretrain:
+        # DDPG's actor through the Q head: the expected action of each actuator's softmax,
+        # Q at it with the Q head's weights held, the state held (the policy head alone moves)
+        probs0 = logits_t[:, 0].reshape(B, model.act_dim, model.bins).exp()
+        a_mean = (probs0 * model.bin_values()).sum(-1)
+        q = model.q_of_values(state0.detach(), a_mean, hold_weights=True).float()
+        actor = _masked_mean(-q / q.detach().abs().mean().clamp_min(1e-3), b.obs_mask[:, 0], w)
+
     mean_or_zero = lambda xs: torch.stack(xs).mean() if xs else zero  # noqa: E731
     latent_t, reward_t, cons_t = mean_or_zero(latent_nll), mean_or_zero(reward_loss), mean_or_zero(consistency)
     l_g = cfg.dynamics_loss_weight * (latent_t + cfg.reward_loss_weight * reward_t)
@@ -384,6 +398,8 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
             total = total - cfg.policy_entropy_weight * entropy
         if cmpo is not None:
             total = total + cfg.cmpo_weight * cmpo
+        if actor is not None:
+            total = total + cfg.actor_weight * actor
         if q_loss is not None:
             total = total + cfg.q_loss_weight * q_loss
     if clock is not None:
@@ -401,5 +417,5 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
                                       torch.full_like(v0, float("nan")))
     return LossTerms(total=total, latent_nll=latent_t, reward=reward_t, value=v_loss,
                      policy=p_loss, recon=recon_loss, kl=kl, consistency=cons_t, entropy=entropy,
-                     cmpo=cmpo, q=q_loss, value_error=value_error, value_pred=value_pred,
+                     cmpo=cmpo, q=q_loss, actor=actor, value_error=value_error, value_pred=value_pred,
                      value_target=value_tgt)

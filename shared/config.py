@@ -330,6 +330,16 @@ class TrainConfig:
     """Weight of the Q head's loss (model.q_head): the cross-entropy (two-hot) or Huber
     (scalar) of Q(s_k, a_k) against the n-step return z_k, over the unroll's steps with a
     stored action."""
+    actor_weight: float = 0.0
+    """Weight of a deterministic policy gradient through the Q head (DDPG and TD3's actor
+    objective; model.q_head, a factorized or sampled-grid head): each actuator's expected
+    action under its softmax, a_i = sum_b pi_i(b) v_b (v_b the bin's value in [-1, 1]), is fed
+    to Q(s_0, a) with the Q head's weights held, and the loss is -Q / mean|Q| over the batch
+    (TD3+BC's normalisation: the same step size at any return scale). Its gradient moves each
+    actuator's probability toward the bins on the side where the critic rises, at every
+    state of every batch, where the visit target moves the prior only where the search's few
+    simulations found a better action. With train.q_target=td_q the critic is the greedy
+    policy's Q, learned off-policy from every stored move, as TD3's is. 0: off."""
     cmpo_clip: float = 1.0
     """c of cmpo_weight: the normalised advantage's clip (Muesli's 1)."""
     cmpo_base: Literal["prior", "uniform"] = "prior"
@@ -997,6 +1007,12 @@ def validate(cfg: RunConfig) -> RunConfig:
     need(t.cmpo_weight >= 0, f"train.cmpo_weight: {t.cmpo_weight} must be >= 0")
     need(t.cmpo_source in ("model", "q"),
          f"train.cmpo_source: {t.cmpo_source!r} is not 'model' or 'q'")
+    need(t.actor_weight >= 0, f"train.actor_weight: {t.actor_weight} must be >= 0")
+    need(t.actor_weight == 0 or m.q_head,
+         "train.actor_weight needs model.q_head=true: it climbs the Q head's gradient")
+    need(t.actor_weight == 0 or m.policy_head == "factorized",
+         "train.actor_weight needs model.policy_head=factorized: its actions are per-actuator "
+         "expectations over bins")
     need(t.cmpo_source != "q" or m.q_head,
          "train.cmpo_source=q needs model.q_head=true: it ranks actions with the Q head")
     need(t.q_target in ("return", "td_value", "td_q"),

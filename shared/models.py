@@ -609,6 +609,28 @@ class LucidModel(nn.Module):
         a_in = self.action_inputs(action).to(state.dtype)
         return self.q_net(torch.cat([self.features(state), a_in], -1))
 
+    def bin_values(self) -> torch.Tensor:
+        """Each actuator's bin values normalised to [-1, 1] (the dynamics' and the Q head's
+        action inputs), [act_dim, bins]: a factorized head's grid or a sampled grid."""
+        b = torch.arange(self.bins, device=next(self.parameters()).device)
+        bins = b.view(-1, 1).expand(self.bins, self.act_dim)  # row b: every actuator at b
+        return self.action_inputs(self.action_of_bins(bins)).t().float()
+
+    def q_of_values(self, state: torch.Tensor, a_in: torch.Tensor,
+                    hold_weights: bool = False) -> torch.Tensor:
+        """Q in real units [B] of actuator values `a_in` [B, act_dim] in [-1, 1] (any values,
+        not only the grid's). `hold_weights`: the Q head's weights enter as constants, so the
+        gradient reaches a_in (and the state) only: train.actor_weight's critic."""
+        if self.q_net is None:
+            raise ValueError("this model has no Q head (model.q_head=false)")
+        x = torch.cat([self.features(state), a_in.to(state.dtype)], -1)
+        if hold_weights:
+            params = {k: v.detach() for k, v in self.q_net.named_parameters()}
+            raw = torch.func.functional_call(self.q_net, params, (x,))
+        else:
+            raw = self.q_net(x)
+        return self.real_units(raw)
+
     def mode_action(self, logits: torch.Tensor) -> torch.Tensor:
         """The policy's most probable action index [B] from predict()'s logits (a sampled
         grid's per-actuator ones: each actuator's most probable bin)."""

@@ -1153,3 +1153,103 @@ def test_learner_reanalyses_policies_with_its_target_network(state_data, state_c
     out = learner.update(b)
     assert out["learner/policy_reanalysed_frac"] == math.ceil(0.5 * b.size) / b.size
     assert "learner/policy_reanalysed_frac" not in Learner(state_cfg, spec).update(b)
+
+
+# The actor (train.actor_weight): DDPG's objective through the Q head
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["hopper-state", "humanoid-state"])
+def test_bin_values_are_each_actuators_action_inputs(name):
+    """Row i of bin_values() holds actuator i's value in [-1, 1] at each bin, what the
+    dynamics and the Q head read for an action with that bin (grid and sampled grid)."""
+    cfg = _q_cfg(name)
+    spec = make_spec(cfg.env)
+    model = _model(cfg, spec)
+    g = torch.Generator().manual_seed(5)
+    bins = torch.randint(0, model.bins, (20, model.act_dim), generator=g)
+    want = model.action_inputs(model.action_of_bins(bins))
+    got = model.bin_values().gather(1, bins.t()).t()
+    torch.testing.assert_close(got, want)
+    torch.testing.assert_close(model.bin_values()[0], torch.linspace(-1, 1, model.bins))
+
+
+def _actor_batch(spec, B: int, seed: int) -> TorchBatch:
+    g = torch.Generator().manual_seed(seed)
+    return TorchBatch(obs=torch.randn(B, 2, *spec.stacked_shape, generator=g),
+                      obs_mask=torch.ones(B, 2),
+                      actions=torch.randint(0, spec.num_actions, (B, 1), generator=g),
+                      reward_target=torch.zeros(B, 1), reward_mask=torch.ones(B, 1),
+                      value_target=torch.zeros(B, 2), value_mask=torch.ones(B, 2),
+                      policy_target=torch.full((B, 2, spec.policy_width), 0.25),
+                      policy_mask=torch.ones(B, 2))
+
+
+def test_actor_term_is_minus_q_at_the_expected_action_and_leaves_the_q_head_alone():
+    """The term equals -mean Q(s_0, a) / mean |Q|, a_i = sum_b pi_i(b) v_b, computed here by
+    hand from the Q head's own layers; its gradient reaches the policy head and not the Q
+    head's weights."""
+    cfg = _q_cfg(actor_weight=1.0, value_loss_weight=0.0, policy_loss_weight=0.0,
+                 q_loss_weight=0.0, dynamics_loss_weight=0.0, recon_loss_weight=0.0,
+                 kl_weight=0.0)
+    spec = make_spec(cfg.env)
+    model = _perturbed(_model(cfg, spec, seed=2), seed=7)  # Q starts at 0 otherwise
+    tb = _actor_batch(spec, 6, seed=3)
+    terms = compute_losses(model, tb, cfg.train)
+    with torch.no_grad():
+        state = model.root_from_latent(model.representation.encode(tb.obs[:, 0])[0])
+        logp, _ = model.predict(state, per_actuator=True)
+        p = logp.view(6, model.act_dim, model.bins).exp()
+        values = torch.linspace(-1, 1, model.bins)
+        a = (p * values).sum(-1)
+        q = model.real_units(model.q_net(torch.cat([model.features(state), a], -1)))
+        want = -(q / q.abs().mean()).mean()
+    assert terms.actor is not None and "learner/loss/actor" in terms.metrics()
+    assert float(want) != pytest.approx(0.0, abs=0.05)
+    assert float(terms.actor.detach()) == pytest.approx(float(want), rel=1e-4)
+    model.zero_grad()
+    terms.total.backward()
+    assert all(p.grad is None or float(p.grad.abs().max()) == 0 for p in model.q_net.parameters())
+    assert float(model.prediction.out.weight.grad.abs().max()) > 0
+
+
+def test_actor_moves_the_policy_toward_the_bins_the_q_head_rates_higher():
+    """Returns that pay only for actuator 0 near its top value: the Q head fits them from
+    random moves, and the actor term alone (no visit target) moves actuator 0's expected
+    action up and its top bin's probability with it, while actuators the returns ignore do
+    not go far."""
+    cfg = _q_cfg(actor_weight=1.0, value_loss_weight=0.0, policy_loss_weight=0.0,
+                 dynamics_loss_weight=0.0, recon_loss_weight=0.0, kl_weight=0.0)
+    spec = make_spec(cfg.env)
+    model = _model(cfg, spec)
+    B, nb = 64, model.bins
+    tb = _actor_batch(spec, B, seed=4)
+    pays = (model.action_inputs(tb.actions[:, 0])[:, 0] + 1.0) * 10.0  # 0 at -1, 20 at +1
+    tb.value_target = torch.stack([pays, torch.zeros(B)], 1)
+    tb.policy_mask = torch.zeros(B, 2)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+
+    def probs() -> torch.Tensor:
+        with torch.no_grad():
+            mu, _ = model.representation.encode(tb.obs[:, 0])
+            logp, _ = model.predict(model.root_from_latent(mu), per_actuator=True)
+        return logp.view(B, -1, nb).exp().mean(0)  # [act_dim, bins]
+
+    before = probs()
+    for _ in range(200):
+        terms = compute_losses(model, tb, cfg.train)
+        opt.zero_grad()
+        terms.total.backward()
+        opt.step()
+    after = probs()
+    assert float(after[0, nb - 1]) > float(before[0, nb - 1]) + 0.4, (before[0], after[0])
+    values = model.bin_values()
+    assert float((after[0] * values[0]).sum()) > 0.6
+
+
+def test_actor_needs_a_q_head_and_a_factorized_head():
+    with pytest.raises(ConfigError, match="actor_weight needs model.q_head=true"):
+        load_config("hopper-state", sets=["train.actor_weight=1"])
+    with pytest.raises(ConfigError, match="actor_weight needs model.policy_head=factorized"):
+        load_config("hopper-state", sets=["train.actor_weight=1", "model.q_head=true",
+                                          "model.policy_head=joint"])

@@ -273,7 +273,8 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
     # (World Models), so encoding them without a graph saves most of the encoder's backward.
     mu0, logvar0 = model.representation.encode(b.obs[:, 0])
     zero = mu0.new_zeros(())
-    need_targets = K > 0 and (lucid or cfg.latent_consistency_weight > 0)
+    q_encoded = model.q_net is not None and cfg.q_states == "encoded"
+    need_targets = K > 0 and (lucid or cfg.latent_consistency_weight > 0 or q_encoded)
     if need_targets:
         with torch.no_grad():
             mu_rest = model.representation.encode(b.obs[:, 1:])[0]  # [B, K, L]
@@ -357,6 +358,9 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
     if model.q_net is not None and not pretrain and K > 0:
         # Q(s_k, a_k) against z_k, the n-step return that starts with a_k's reward: steps
         # with a stored action (or absorbing, where z is 0 whatever the action)
+        if q_encoded:  # the real observations' encodings, at the mean (step 0's with grad)
+            q_states = [model.root_from_latent(mu0)] + [
+                model.root_from_latent(mu_rest[:, k]) for k in range(K - 1)]
         raw_q = model.q_raw(torch.cat(q_states, 0), b.actions.transpose(0, 1).reshape(-1))
         raw_q = raw_q.view(K, B, *raw_q.shape[1:]).transpose(0, 1)
         if b.q_target is not None:  # train.q_target: a one-step TD target
@@ -384,7 +388,8 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
         # Q at it with the Q head's weights held, the state held (the policy head alone moves)
         probs0 = logits_t[:, 0].reshape(B, model.act_dim, model.bins).exp()
         a_mean = (probs0 * model.bin_values()).sum(-1)
-        q = model.q_of_values(state0.detach(), a_mean, hold_weights=True).float()
+        s_q = model.root_from_latent(mu0) if q_encoded else state0
+        q = model.q_of_values(s_q.detach(), a_mean, hold_weights=True).float()
         actor = _masked_mean(-q / q.detach().abs().mean().clamp_min(1e-3), b.obs_mask[:, 0], w)
 
     mean_or_zero = lambda xs: torch.stack(xs).mean() if xs else zero  # noqa: E731

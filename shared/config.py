@@ -340,6 +340,14 @@ class TrainConfig:
     state of every batch, where the visit target moves the prior only where the search's few
     simulations found a better action. With train.q_target=td_q the critic is the greedy
     policy's Q, learned off-policy from every stored move, as TD3's is. 0: off."""
+    q_states: Literal["unroll", "encoded"] = "unroll"
+    """What the Q head (model.q_head) is fitted on and train.actor_weight's actor reads.
+    `unroll`: the unroll's own states, step 0 from `train.root_latent` and steps 1..K-1 the
+    dynamics' imagined ones. `encoded`: every step's real observation encoded, at the
+    encoder's mean (the latent the search's root takes; no gradient into the encoder past
+    step 0): a critic on the states the agent meets, as TD3's is on the observations, not on
+    noisy draws (on HalfCheetah a draw's noise outweighs the encoding's spread in 21-26 of
+    the 32 latent dimensions: `lucidzero explain latent`) or imagined steps."""
     cmpo_clip: float = 1.0
     """c of cmpo_weight: the normalised advantage's clip (Muesli's 1)."""
     cmpo_base: Literal["prior", "uniform"] = "prior"
@@ -1007,6 +1015,8 @@ def validate(cfg: RunConfig) -> RunConfig:
     need(t.cmpo_weight >= 0, f"train.cmpo_weight: {t.cmpo_weight} must be >= 0")
     need(t.cmpo_source in ("model", "q"),
          f"train.cmpo_source: {t.cmpo_source!r} is not 'model' or 'q'")
+    need(t.q_states in ("unroll", "encoded"),
+         f"train.q_states: {t.q_states!r} is not 'unroll' or 'encoded'")
     need(t.actor_weight >= 0, f"train.actor_weight: {t.actor_weight} must be >= 0")
     need(t.actor_weight == 0 or m.q_head,
          "train.actor_weight needs model.q_head=true: it climbs the Q head's gradient")

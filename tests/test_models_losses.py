@@ -1253,3 +1253,49 @@ def test_actor_needs_a_q_head_and_a_factorized_head():
     with pytest.raises(ConfigError, match="actor_weight needs model.policy_head=factorized"):
         load_config("hopper-state", sets=["train.actor_weight=1", "model.q_head=true",
                                           "model.policy_head=joint"])
+
+
+def test_q_on_encoded_states_fits_each_real_observations_mean_latent():
+    """train.q_states=encoded: the Q term is head_loss(Q(h(o_k), a_k), z_k) with h(o_k) the
+    encoder's mean of step k's own observation (not the unroll's imagined state), and the
+    actor reads Q at step 0's mean as well."""
+    cfg = _q_cfg(q_states="encoded", actor_weight=1.0)
+    cfg = replace(cfg, train=replace(cfg.train, root_latent="sample", unroll_latent="sample"))
+    spec = make_spec(cfg.env)
+    model = _perturbed(_model(cfg, spec, seed=1), seed=8)
+    g = torch.Generator().manual_seed(6)
+    B, K = 5, 3
+    obs = torch.randn(B, K + 1, *spec.stacked_shape, generator=g)
+    actions = torch.randint(0, spec.num_actions, (B, K), generator=g)
+    z = torch.randn(B, K + 1, generator=g) * 30
+    reward_mask = torch.ones(B, K)
+    reward_mask[2, 1] = 0
+    tb = TorchBatch(obs=obs, obs_mask=torch.ones(B, K + 1), actions=actions,
+                    reward_target=torch.zeros(B, K), reward_mask=reward_mask,
+                    value_target=z, value_mask=torch.ones(B, K + 1),
+                    policy_target=torch.full((B, K + 1, spec.policy_width), 0.25),
+                    policy_mask=torch.ones(B, K + 1))
+    torch.manual_seed(0)  # z0's draw is the loss's first
+    terms = compute_losses(model, tb, cfg.train)
+    with torch.no_grad():
+        total, count = 0.0, 0.0
+        for k in range(K):
+            s_k = model.root_from_latent(model.representation.encode(obs[:, k])[0])
+            per = head_loss(model, model.q_raw(s_k, actions[:, k]), z[:, k])
+            total, count = total + float((per * reward_mask[:, k]).sum()), \
+                count + float(reward_mask[:, k].sum())
+        # the actor: the policy at the draw the unroll starts from, Q at step 0's mean
+        mu0, logvar0 = model.representation.encode(obs[:, 0])
+        torch.manual_seed(0)
+        z0 = mu0 + (0.5 * logvar0).exp() * torch.randn_like(mu0)
+        logp, _ = model.predict(model.root_from_latent(z0), per_actuator=True)
+        a = (logp.view(B, model.act_dim, model.bins).exp() * model.bin_values()).sum(-1)
+        q = model.q_of_values(model.root_from_latent(mu0), a)
+        want = -(q / q.abs().mean()).mean()
+    assert float(terms.q.detach()) == pytest.approx(total / count, rel=1e-5)
+    assert float(terms.actor.detach()) == pytest.approx(float(want), rel=1e-4)
+
+
+def test_q_states_must_be_known():
+    with pytest.raises(ConfigError, match="train.q_states"):
+        load_config("hopper-state", sets=["train.q_states=imagined"])

@@ -361,13 +361,15 @@ def compute_losses(model: LucidModel, b: TorchBatch, cfg: TrainConfig,
         if q_encoded:  # the real observations' encodings, at the mean (step 0's with grad)
             q_states = [model.root_from_latent(mu0)] + [
                 model.root_from_latent(mu_rest[:, k]) for k in range(K - 1)]
-        raw_q = model.q_raw(torch.cat(q_states, 0), b.actions.transpose(0, 1).reshape(-1))
-        raw_q = raw_q.view(K, B, *raw_q.shape[1:]).transpose(0, 1)
         if b.q_target is not None:  # train.q_target: a one-step TD target
             q_tgt, q_mask = b.q_target, b.q_mask
         else:
             q_tgt, q_mask = b.value_target[:, :K], b.value_mask[:, :K] * b.reward_mask
-        q_loss = _masked_mean(head_loss(model, raw_q, q_tgt), q_mask, w)
+        q_loss = zero
+        # each critic fitted to the same targets (model.q_twin: the sum of the two losses)
+        for raw_q in model.q_raws(torch.cat(q_states, 0), b.actions.transpose(0, 1).reshape(-1)):
+            raw_q = raw_q.view(K, B, *raw_q.shape[1:]).transpose(0, 1)
+            q_loss = q_loss + _masked_mean(head_loss(model, raw_q, q_tgt), q_mask, w)
 
     cmpo = None
     if cfg.cmpo_weight > 0 and not pretrain:

@@ -222,7 +222,8 @@ class Learner:
 
     def head_modules(self) -> list[torch.nn.Module]:
         """What `train.head_reset_every` resets: the prediction heads, and the Q head."""
-        return [m for m in (self.model.prediction, self.model.q_net) if m is not None]
+        return [m for m in (self.model.prediction, self.model.q_net, self.model.q_net2)
+                if m is not None]
 
     def reset_heads(self) -> None:
         """The prediction heads to fresh initial weights (the model's own initialisation, seeded
@@ -233,7 +234,7 @@ class Learner:
             torch.manual_seed(self.cfg.train.seed * 1_000_003 + self.step)
             fresh = build_model(self.spec, self.cfg.model,
                                 self.cfg.train.value_scale)
-        news = [m for m in (fresh.prediction, fresh.q_net) if m is not None]
+        news = [m for m in (fresh.prediction, fresh.q_net, fresh.q_net2) if m is not None]
         with torch.no_grad():
             for old, new in zip(self.head_modules(), news, strict=True):
                 for p, q in zip(old.parameters(), new.parameters(), strict=True):

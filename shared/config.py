@@ -133,6 +133,11 @@ class ModelConfig:
     n-step return as the value of the step it starts (train.q_loss_weight). It rates an action
     without a dynamics step and the value of the state it leads to, which is what
     `train.cmpo_source=q` ranks actions with."""
+    q_twin: bool = False
+    """model.q_head: two critics, each fitted to the same targets, and the smaller of their
+    two Qs where a Q is read for a TD target or the search (TD3's clipped double Q, Fujimoto
+    et al. 2018: one critic climbed by its own actor overestimates); train.actor_weight climbs
+    the first, as TD3's actor does."""
     support_bins: int = 101
     """Bins of the `twohot` support (an odd count puts a bin centre on 0)."""
     support_limit: float = 10.0
@@ -1015,6 +1020,7 @@ def validate(cfg: RunConfig) -> RunConfig:
     need(t.cmpo_weight >= 0, f"train.cmpo_weight: {t.cmpo_weight} must be >= 0")
     need(t.cmpo_source in ("model", "q"),
          f"train.cmpo_source: {t.cmpo_source!r} is not 'model' or 'q'")
+    need(not m.q_twin or m.q_head, "model.q_twin needs model.q_head=true: it is a second Q head")
     need(t.q_states in ("unroll", "encoded"),
          f"train.q_states: {t.q_states!r} is not 'unroll' or 'encoded'")
     need(t.actor_weight >= 0, f"train.actor_weight: {t.actor_weight} must be >= 0")

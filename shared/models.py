@@ -511,11 +511,17 @@ class LucidModel(nn.Module):
         # Q(s, a): the return of taking action a in s, read off the state and the action
         # directly (no dynamics step, no value at s'), in the value head's units
         self.q_net: ResidualMLP | None = None
+        self.q_net2: ResidualMLP | None = None  # model.q_twin: TD3's second critic
         if cfg.q_head:
             self.q_net = ResidualMLP(feat + shapes.act_dim, cfg.head_hidden, self.value_width,
                                      cfg.res_blocks)
             if self.twohot:
                 start_uniform(self.q_net.out, self.value_width)
+            if cfg.q_twin:
+                self.q_net2 = ResidualMLP(feat + shapes.act_dim, cfg.head_hidden,
+                                          self.value_width, cfg.res_blocks)
+                if self.twohot:
+                    start_uniform(self.q_net2.out, self.value_width)
 
     @property
     def num_actions(self) -> int:
@@ -609,6 +615,13 @@ class LucidModel(nn.Module):
         a_in = self.action_inputs(action).to(state.dtype)
         return self.q_net(torch.cat([self.features(state), a_in], -1))
 
+    def q_raws(self, state: torch.Tensor, action: torch.Tensor) -> list[torch.Tensor]:
+        """q_raw() of every critic: the Q head's, and model.q_twin's second one."""
+        if self.q_net is None:
+            raise ValueError("this model has no Q head (model.q_head=false)")
+        x = torch.cat([self.features(state), self.action_inputs(action).to(state.dtype)], -1)
+        return [net(x) for net in (self.q_net, self.q_net2) if net is not None]
+
     def bin_values(self) -> torch.Tensor:
         """Each actuator's bin values normalised to [-1, 1] (the dynamics' and the Q head's
         action inputs), [act_dim, bins]: a factorized head's grid or a sampled grid."""
@@ -694,8 +707,12 @@ class LucidModel(nn.Module):
 
     @torch.inference_mode()
     def q_inference(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """The Q head for the search: (state [B, S], action [B] long) -> Q in real units [B]."""
-        return self.real_units(self.q_raw(state, action))
+        """The Q head for the search and the TD targets: (state [B, S], action [B] long) -> Q
+        in real units [B]; with model.q_twin the smaller of the two critics' (TD3's clipped
+        double Q)."""
+        if self.q_net2 is None:
+            return self.real_units(self.q_raw(state, action))
+        return torch.minimum(*[self.real_units(r) for r in self.q_raws(state, action)])
 
     def dynamics_inference(self, state: torch.Tensor, action: torch.Tensor,
                            noise: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:

@@ -1299,3 +1299,47 @@ def test_q_on_encoded_states_fits_each_real_observations_mean_latent():
 def test_q_states_must_be_known():
     with pytest.raises(ConfigError, match="train.q_states"):
         load_config("hopper-state", sets=["train.q_states=imagined"])
+
+
+def test_twin_critics_give_the_smaller_q_and_are_both_fitted():
+    """model.q_twin: q_inference (the TD targets', the search's) is the minimum of the two
+    critics' Qs, each read off its own layers here; the Q term is the sum of the two critics'
+    losses; the actor climbs the first critic alone."""
+    cfg = _q_cfg(actor_weight=1.0)
+    cfg = replace(cfg, model=replace(cfg.model, q_twin=True))
+    spec = make_spec(cfg.env)
+    model = _perturbed(_model(cfg, spec, seed=3), seed=9)
+    assert model.q_net2 is not None
+    g = torch.Generator().manual_seed(1)
+    B, K = 6, 2
+    obs = torch.randn(B, K + 1, *spec.stacked_shape, generator=g)
+    actions = torch.randint(0, spec.num_actions, (B, K), generator=g)
+    z = torch.randn(B, K + 1, generator=g) * 30
+    tb = TorchBatch(obs=obs, obs_mask=torch.ones(B, K + 1), actions=actions,
+                    reward_target=torch.zeros(B, K), reward_mask=torch.ones(B, K),
+                    value_target=z, value_mask=torch.ones(B, K + 1),
+                    policy_target=torch.full((B, K + 1, spec.policy_width), 0.25),
+                    policy_mask=torch.ones(B, K + 1))
+    terms = compute_losses(model, tb, cfg.train)
+    with torch.no_grad():
+        state = model.root_from_latent(model.representation.encode(obs[:, 0])[0])
+        x = torch.cat([model.features(state), model.action_inputs(actions[:, 0])], -1)
+        q1, q2 = model.real_units(model.q_net(x)), model.real_units(model.q_net2(x))
+        assert float((q1 - q2).abs().max()) > 1e-3
+        torch.testing.assert_close(model.q_inference(state, actions[:, 0]), torch.minimum(q1, q2))
+        total = 0.0
+        for net in (model.q_net, model.q_net2):
+            s, per = state, []
+            for k in range(K):
+                xk = torch.cat([model.features(s), model.action_inputs(actions[:, k])], -1)
+                per.append(head_loss(model, net(xk), z[:, k]).mean())
+                s, _, _ = model.transition(s, actions[:, k], None)
+            total += float(torch.stack(per).mean())
+        logp, _ = model.predict(state, per_actuator=True)
+        a = (logp.view(B, model.act_dim, model.bins).exp() * model.bin_values()).sum(-1)
+        q = model.real_units(model.q_net(torch.cat([model.features(state), a], -1)))
+        want_actor = -(q / q.abs().mean()).mean()
+    assert float(terms.q.detach()) == pytest.approx(total, rel=1e-5)
+    assert float(terms.actor.detach()) == pytest.approx(float(want_actor), rel=1e-4)
+    with pytest.raises(ConfigError, match="q_twin needs model.q_head=true"):
+        load_config("hopper-state", sets=["model.q_twin=true"])

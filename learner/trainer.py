@@ -82,13 +82,15 @@ def reanalyse_policies(target: LucidModel, search: PolicySearch, tb: TorchBatch,
 
 
 def q_td_targets(target: LucidModel, tb: TorchBatch, terminal: np.ndarray, kind: str,
-                 discount: float) -> None:
-    """The Q head's one-step TD targets (train.q_target) for the unroll's K transitions:
-    y_k = r_k + gamma b(o_{k+1}), b the target network's value at the next observation
-    (`td_value`) or its Q head at its policy's mode there (`td_q`), and b = 0 where step k+1
-    is a terminated episode's final row or absorbing after it (`terminal`, the batch's
-    [B, K+1]). Masked where the transition's reward is (a row the replay does not hold yet, a
-    time-limit final row). Writes tb.q_target and tb.q_mask [B, K]."""
+                 discount: float, steps: int = 1) -> None:
+    """The Q head's TD targets (train.q_target) for the unroll's K transitions:
+    y_k = r_k + ... + gamma^(e-1-k) r_(e-1) + gamma^(e-k) b(o_e), e = min(k + steps, K)
+    (train.q_td_steps; 1: the one-step target), b the target network's value at o_e
+    (`td_value`) or its Q head at its policy's mode there (`td_q`). The sum stops early at a
+    terminated episode's final row (`terminal`, the batch's [B, K+1]; b = 0 there) and before
+    a transition the replay does not hold (b at the observation reached). Masked where step
+    k's own transition is not held or o_e is neither held nor terminal. Writes tb.q_target
+    and tb.q_mask [B, K]."""
     B, K1 = tb.obs_mask.shape
     K = K1 - 1
     dev = tb.reward_target.device
@@ -103,8 +105,27 @@ def q_td_targets(target: LucidModel, tb: TorchBatch, terminal: np.ndarray, kind:
         if kind == "td_q":
             v = target.q_inference(state, target.mode_action(logits))
         boot[need] = v.float()
-    tb.q_target = tb.reward_target + discount * boot.view(B, K)
-    tb.q_mask = tb.reward_mask * (live | term).float()
+    boot = boot.view(B, K)  # column j: b(o_(j+1)), 0 where o_(j+1) is terminal or missing
+    held = tb.reward_mask > 0
+    ends = live | term  # o_(j+1) can end a sum: bootstrapped, or 0 after a termination
+    y = torch.zeros(B, K, device=dev)
+    mask = torch.zeros(B, K, device=dev)
+    for k in range(K):
+        acc = torch.zeros(B, device=dev)
+        going = held[:, k].clone()  # still summing
+        ok = torch.zeros(B, dtype=torch.bool, device=dev)
+        for j in range(k, min(k + max(1, steps), K)):
+            g = discount ** (j - k)
+            acc = acc + torch.where(going, g * tb.reward_target[:, j], 0.0)
+            # o_(j+1) ends this row's sum: the last step, a termination, or no next transition
+            stop = going & (term[:, j] | (j + 1 == min(k + max(1, steps), K))
+                            | ~(held[:, j + 1] if j + 1 < K else torch.ones_like(going)))
+            y[:, k] = torch.where(stop, acc + discount ** (j + 1 - k) * boot[:, j], y[:, k])
+            ok = ok | (stop & ends[:, j])
+            going = going & ~stop
+        mask[:, k] = (held[:, k] & ok).float()
+    tb.q_target = y
+    tb.q_mask = tb.reward_mask * mask
 
 
 class Learner:
@@ -191,7 +212,8 @@ class Learner:
                     self.target_model, self.policy_search, tb, t.reanalyse_policy_fraction,
                     t.seed * 1_000_003 + self.step)
             if t.q_target != "return" and self.model.q_net is not None:
-                q_td_targets(self.target_model, tb, batch.terminal, t.q_target, t.discount)
+                q_td_targets(self.target_model, tb, batch.terminal, t.q_target, t.discount,
+                             t.q_td_steps)
         self.model.train()
         terms = compute_losses(self.model, tb, self.cfg.train, pretrain, clock,
                                batched_heads=not self.plain)

@@ -331,6 +331,14 @@ class TrainConfig:
     target network's policy mode there: the greedy policy's Q, learned off-policy from every
     move stored (TD3's target policy, without its smoothing). The target network is refreshed
     every `target_update_every` updates."""
+    q_td_steps: int = 1
+    """n of the Q head's TD target (train.q_target td_value / td_q): unroll step k's target
+    sums the stored rewards of steps k .. k+n-1 (as far as the unroll and the episode go) and
+    bootstraps from the target network there. A one-step target carries a return back one
+    step per target refresh (train.target_update_every): at 200 updates a refresh and
+    gamma 0.99 the Q head holds ~10% of the return after 2000 updates; n steps carry it n
+    times as fast, at the cost of the behaviour's own moves in the sum (near-greedy under
+    quiet play). At most train.unroll_steps."""
     q_loss_weight: float = 1.0
     """Weight of the Q head's loss (model.q_head): the cross-entropy (two-hot) or Huber
     (scalar) of Q(s_k, a_k) against the n-step return z_k, over the unroll's steps with a
@@ -1021,6 +1029,9 @@ def validate(cfg: RunConfig) -> RunConfig:
     need(t.cmpo_source in ("model", "q"),
          f"train.cmpo_source: {t.cmpo_source!r} is not 'model' or 'q'")
     need(not m.q_twin or m.q_head, "model.q_twin needs model.q_head=true: it is a second Q head")
+    need(1 <= t.q_td_steps <= max(1, t.unroll_steps),
+         f"train.q_td_steps: {t.q_td_steps} must be in 1..train.unroll_steps "
+         f"({t.unroll_steps}): the sum runs over the unroll's stored rewards")
     need(t.q_states in ("unroll", "encoded"),
          f"train.q_states: {t.q_states!r} is not 'unroll' or 'encoded'")
     need(t.actor_weight >= 0, f"train.actor_weight: {t.actor_weight} must be >= 0")

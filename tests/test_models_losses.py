@@ -1343,3 +1343,46 @@ def test_twin_critics_give_the_smaller_q_and_are_both_fitted():
     assert float(terms.actor.detach()) == pytest.approx(float(want_actor), rel=1e-4)
     with pytest.raises(ConfigError, match="q_twin needs model.q_head=true"):
         load_config("hopper-state", sets=["model.q_twin=true"])
+
+
+@pytest.mark.parametrize("steps", [2, 3, 5])
+def test_n_step_q_targets_equal_a_plain_loop(steps):
+    """train.q_td_steps=n: y_k sums r_k .. r_(k+n-1) discounted and bootstraps from the target
+    network's Q at the policy's mode where the sum ends; it ends early at a termination
+    (bootstrap 0) and before a transition the replay does not hold (bootstrap at the
+    observation reached), computed one row and one step at a time here."""
+    cfg = _q_cfg("hopper-state", q_target="td_q")
+    spec = make_spec(cfg.env)
+    target = _perturbed(_model(cfg, spec, seed=5), seed=8).eval()
+    B, K, gamma = 4, 5, cfg.train.discount
+    tb, terminal = _td_batch(spec, B, K, seed=6)
+    tb.reward_mask[2, 3] = 0  # a hole after step 2 in row 2: sums from 0..2 stop at o_3
+    q_td_targets(target, tb, terminal, "td_q", gamma, steps)
+
+    def boot(b: int, j: int) -> float:  # b(o_j)
+        state, logits, _ = target.initial_inference(tb.obs[b:b + 1, j])
+        return float(target.q_inference(state, logits.argmax(-1))[0])
+
+    for b in range(B):
+        for k in range(K):
+            if tb.reward_mask[b, k] == 0:
+                assert tb.q_mask[b, k] == 0
+                continue
+            y, j, want_mask = 0.0, k, 1.0
+            while True:
+                y += gamma ** (j - k) * float(tb.reward_target[b, j])
+                j += 1
+                if terminal[b, j]:
+                    break
+                if j == min(k + steps, K) or tb.reward_mask[b, j] == 0:
+                    if tb.obs_mask[b, j] > 0:
+                        y += gamma ** (j - k) * boot(b, j)
+                    else:
+                        want_mask = 0.0
+                    break
+            assert float(tb.q_mask[b, k]) == want_mask, (b, k)
+            if want_mask:
+                assert float(tb.q_target[b, k]) == pytest.approx(y, rel=1e-4, abs=1e-4), (b, k)
+    with pytest.raises(ConfigError, match="train.q_td_steps"):
+        load_config("hopper-state", sets=["model.q_head=true", "train.q_target=td_q",
+                                          "train.q_td_steps=6"])

@@ -68,6 +68,7 @@ class PlayStep:
     pred_reward: float  # g's reward for (root latent, action), real units
     root_value: float  # the search's root value
     net_value: float  # f's value at the root latent
+    q_value: float | None  # the Q head's Q(root latent, action played) (model.q_head), or None
     candidates: np.ndarray  # int64 [k] root candidates, most visited first
     shares: np.ndarray  # float64 [k] their share of the root's visits
     num_candidates: int  # root slots in use
@@ -153,6 +154,8 @@ def record_play(p: Player, episodes: int = 1, seed: int = 0, max_steps: int = 0,
             with torch.inference_mode():
                 noise = torch.zeros(1, model.noise_dim)
                 _, pred_r = model.dynamics_inference(state, torch.tensor([a]), noise)
+                q_value = None if model.q_net is None else \
+                    float(model.q_inference(state, torch.tensor([a]))[0])
             slots = res.root_actions[0]
             visits = np.where(slots >= 0, res.root_visits[0], 0.0)
             used = np.nonzero(slots >= 0)[0]
@@ -162,7 +165,7 @@ def record_play(p: Player, episodes: int = 1, seed: int = 0, max_steps: int = 0,
                 qpos=r["qpos"], qvel=r["qvel"], recon=recon, action=a,
                 actuators=np.asarray(spec.action_values(a), np.float32), reward=r["reward"],
                 pred_reward=float(pred_r[0]), root_value=float(res.root_value[0]),
-                net_value=float(value[0]), candidates=slots[order].astype(np.int64),
+                net_value=float(value[0]), q_value=q_value, candidates=slots[order].astype(np.int64),
                 shares=visits[order] / max(float(visits.sum()), 1e-12),
                 num_candidates=int(used.size)))
             done += 1
@@ -355,7 +358,8 @@ def clip_frames(p: Player, episodes: list[PlayedEpisode]) -> np.ndarray:
 
 def value_summary(ep: PlayedEpisode) -> dict[str, float]:
     """How the values the agent acts on compare with what it then collected, over one episode:
-    the means of the network's value f(h(o_t)), of the search's root value and of the real
+    the means of the network's value f(h(o_t)), of the search's root value (and, for a model
+    with a Q head, of its Q(h(o_t), a_t) of the move played) and of the real
     discounted return from each step (for an episode cut by max_steps, the return up to the
     cut: a lower bound), and the two ratios to the real mean (1 = calibrated; below 1 the
     values underestimate, and a search adding r + gamma v weighs the next reward more than
@@ -366,9 +370,13 @@ def value_summary(ep: PlayedEpisode) -> dict[str, float]:
     root = float(np.mean([s.root_value for s in ep.steps]))
     real = float(np.mean(ep.real_values)) if ep.real_values is not None else math.nan
     ok = math.isfinite(real) and abs(real) > 1e-9
-    return {"net_value_mean": net, "root_value_mean": root, "real_value_mean": real,
-            "net_to_real": net / real if ok else math.nan,
-            "root_to_real": root / real if ok else math.nan}
+    out = {"net_value_mean": net, "root_value_mean": root, "real_value_mean": real,
+           "net_to_real": net / real if ok else math.nan,
+           "root_to_real": root / real if ok else math.nan}
+    if ep.steps[0].q_value is not None:  # a Q head: its Q of each move played, likewise
+        q = float(np.mean([s.q_value for s in ep.steps]))
+        out.update(q_value_mean=q, q_to_real=q / real if ok else math.nan)
+    return out
 
 
 def summary_of(episodes: list[PlayedEpisode]) -> dict[str, Any]:

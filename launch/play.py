@@ -72,8 +72,9 @@ def run(args: argparse.Namespace) -> int:
     for i, ep in enumerate(summary["episodes"]):
         print(f"[play] episode {i + 1}: return {ep['return']:.2f}, length {ep['length']}"
               f"{'' if ep['ended'] else ' (cut by --max-steps)'}; values (mean over its steps):"
-              f" network {ep['net_value_mean']:.1f}, search root {ep['root_value_mean']:.1f},"
-              f" real discounted return {ep['real_value_mean']:.1f}"
+              f" network {ep['net_value_mean']:.1f}, search root {ep['root_value_mean']:.1f}"
+              + (f", Q head {ep['q_value_mean']:.1f}" if "q_value_mean" in ep else "") +
+              f", real discounted return {ep['real_value_mean']:.1f}"
               f" (network / real {ep['net_to_real']:.2f})", flush=True)
     print(f"[play] mean return {summary['return_mean']:.2f}, mean length "
           f"{summary['length_mean']:.1f}; {summary['frames']} frames "

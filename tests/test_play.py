@@ -247,3 +247,46 @@ def test_train_mode_plays_the_training_noise_and_values_are_summarised(runs, cap
     assert f"network {e['net_value_mean']:.1f}, search root {e['root_value_mean']:.1f}" in out
     with pytest.raises(SystemExit):
         cli(capsys, "play", "--run-dir", str(runs["ip-state"]), "--mode", "greedy")
+
+
+def test_a_q_head_is_summarised_beside_the_values(runs):
+    """With a Q head, each step of a played episode holds Q(root latent, move played) as the
+    search's model gives it, and the summary its mean and ratio to the real return; without
+    one there is no Q in either."""
+    from dataclasses import replace
+
+    import numpy as np
+    import torch
+
+    from explain.common import load_run
+    from explain.play import Player, record_play, value_summary
+    from shared.models import build_model
+
+    loaded = load_run(runs["ip-state"])
+    assert "q_value_mean" not in value_summary(record_play(
+        Player(cfg=loaded.cfg, spec=loaded.spec, model=loaded.model, title="t"), 1,
+        max_steps=5)[0])
+    cfg = replace(loaded.cfg, model=replace(loaded.cfg.model, q_head=True))
+    model = build_model(loaded.spec, cfg.model, cfg.train.value_scale)
+    model.load_state_dict(loaded.model.state_dict(), strict=False)  # a fresh Q head beside
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for p in model.q_net.parameters():
+            p.add_(torch.randn(p.shape, generator=g) * 0.3)
+    model.eval()
+    seen: list[tuple[int, float]] = []
+    real_q = model.q_inference
+
+    def spy(state, action):
+        q = real_q(state, action)
+        seen.append((int(action[0]), float(q[0])))
+        return q
+
+    model.q_inference = spy
+    ep = record_play(Player(cfg=cfg, spec=loaded.spec, model=model, title="t"), 1,
+                     max_steps=12)[0]
+    assert [(s.action, s.q_value) for s in ep.steps] == seen and len(seen) == ep.length
+    assert len({round(q, 6) for _, q in seen}) > 1
+    v = value_summary(ep)
+    assert v["q_value_mean"] == pytest.approx(np.mean([q for _, q in seen]))
+    assert v["q_to_real"] == pytest.approx(v["q_value_mean"] / v["real_value_mean"])

@@ -31,7 +31,7 @@ import torch.nn.functional as F
 
 from shared.config import TrainConfig
 from shared.models import LucidModel
-from shared.support import twohot
+from shared.support import twohot, twohot_real
 from shared.types import Batch
 
 
@@ -153,7 +153,8 @@ def head_loss(model: LucidModel, raw: torch.Tensor, target: torch.Tensor) -> tor
     Huber in value_scale units (scalar head), or the cross-entropy to the two-hot of the
     target (twohot head, raw = logits [..., bins])."""
     if model.twohot:
-        probs = twohot(target, model.cfg.support_bins, model.cfg.support_limit)
+        probs = twohot_real(target, model.value_support) if model.real_mean else \
+            twohot(target, model.cfg.support_bins, model.cfg.support_limit)
         return -(probs * F.log_softmax(raw, -1)).sum(-1)
     return F.smooth_l1_loss(raw, target / model.value_scale, reduction="none")
 

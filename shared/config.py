@@ -140,6 +140,14 @@ class ModelConfig:
     the first, as TD3's actor does."""
     support_bins: int = 101
     """Bins of the `twohot` support (an odd count puts a bin centre on 0)."""
+    support_mean: Literal["symlog", "real"] = "symlog"
+    """Where a `twohot` target is split and the prediction's mean is taken. `symlog`: the
+    target's two-hot has mean symlog(x) and the prediction is symexp of the mean symlog bin
+    centre (MuZero App. F's form, with symlog for its h): a head fitted to targets that are
+    spread (n-step returns of noisy play, states the latent does not tell apart) predicts
+    symexp(E[symlog z]), well below E[z] (targets -5 and 100 in equal parts: 3.1, not 47.5).
+    `real`: the same two bins split in real units and the prediction the mean of symexp(centre)
+    (DreamerV3's decoding), so the prediction is the targets' mean."""
     support_limit: float = 10.0
     """The `twohot` support spans [-limit, limit] in symlog space: |x| up to e^limit - 1 (~22000
     for 10); larger targets are clipped to the end bins."""
@@ -1028,6 +1036,8 @@ def validate(cfg: RunConfig) -> RunConfig:
     need(t.cmpo_weight >= 0, f"train.cmpo_weight: {t.cmpo_weight} must be >= 0")
     need(t.cmpo_source in ("model", "q"),
          f"train.cmpo_source: {t.cmpo_source!r} is not 'model' or 'q'")
+    need(m.support_mean in ("symlog", "real"),
+         f"model.support_mean: {m.support_mean!r} is not 'symlog' or 'real'")
     need(not m.q_twin or m.q_head, "model.q_twin needs model.q_head=true: it is a second Q head")
     need(1 <= t.q_td_steps <= max(1, t.unroll_steps),
          f"train.q_td_steps: {t.q_td_steps} must be in 1..train.unroll_steps "

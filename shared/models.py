@@ -32,7 +32,7 @@ from torch import nn
 
 from shared.config import ModelConfig
 from shared.fused_convs import conv_relu, deconv_relu, fused_available
-from shared.support import centres, decode_on, symexp, symlog
+from shared.support import centres, decode_on, decode_real_on, symexp, symlog
 
 
 @dataclass(frozen=True)
@@ -450,9 +450,14 @@ class LucidModel(nn.Module):
         self.kind = cfg.kind
         self.value_scale = float(value_scale)
         self.twohot = cfg.value_head == "twohot"
+        self.real_mean = False  # model.support_mean=real (twohot only)
         self.value_width, self.value_cols = value_width(cfg), value_cols(cfg)
         if self.twohot:  # not persistent: the state dict holds learned tensors only
             self.register_buffer("value_support", centres(cfg.support_bins, cfg.support_limit),
+                                 persistent=False)
+            # model.support_mean=real: the bins' real values, what a prediction averages
+            self.real_mean = cfg.support_mean == "real"
+            self.register_buffer("value_support_real", symexp(self.value_support),
                                  persistent=False)
         self.sampled = shapes.sampled
         self._num_actions = shapes.num_actions
@@ -578,6 +583,8 @@ class LucidModel(nn.Module):
         """The raw output of the value or reward head (predict(), transition()) in real units
         [B]: the scalar times value_scale, or the two-hot logits decoded (shared.support)."""
         if self.twohot:
+            if self.real_mean:
+                return decode_real_on(raw, self.value_support_real)
             return decode_on(raw, self.value_support)
         if self.value_scale != 1.0:  # x * 1.0 is x: skip a dispatch in the common case
             return raw * self.value_scale

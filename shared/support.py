@@ -54,3 +54,31 @@ def decode_on(logits: torch.Tensor, support: torch.Tensor) -> torch.Tensor:
 def decode(logits: torch.Tensor, bins: int, limit: float) -> torch.Tensor:
     """logits [..., bins] -> value [...]: symexp of the mean bin centre under softmax(logits)."""
     return decode_on(logits, centres(bins, limit, logits))
+
+
+def twohot_real(x: torch.Tensor, support: torch.Tensor) -> torch.Tensor:
+    """x [...] -> probabilities [..., bins] on the same two neighbouring bins as twohot(), split
+    in proportion to closeness in real units, so that the mean of symexp(centre) is x itself
+    (clipped to the support's ends). `support`: the symlog centres (centres())."""
+    bins = support.shape[0]
+    limit = float(support[-1])
+    y = symlog(x).clamp(-limit, limit)
+    pos = (y + limit) * ((bins - 1) / (2 * limit))
+    lo = pos.floor().clamp(0, bins - 2).long()
+    real = symexp(support)
+    b_lo, b_up = real[lo], real[lo + 1]
+    xc = x.clamp(float(real[0]), float(real[-1]))
+    up = ((xc - b_lo) / (b_up - b_lo)).clamp(0, 1).unsqueeze(-1)
+    lo = lo.unsqueeze(-1)
+    out = x.new_zeros(*x.shape, bins)
+    out.scatter_(-1, lo, 1 - up)
+    return out.scatter_(-1, lo + 1, up)
+
+
+def decode_real_on(logits: torch.Tensor, real_support: torch.Tensor) -> torch.Tensor:
+    """logits [..., bins] -> the mean of the bins' real values under softmax(logits) (DreamerV3's
+    decoding): `real_support` = symexp(centres). Unlike decode_on's symexp of the mean symlog
+    centre, it is the distribution's own mean, so a head fitted to spread targets predicts
+    their mean, not a value shrunk toward 0 (symexp(E[symlog x]) < E[x] for x > 0)."""
+    return logits.softmax(-1) @ real_support
+

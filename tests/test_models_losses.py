@@ -1386,3 +1386,24 @@ def test_n_step_q_targets_equal_a_plain_loop(steps):
     with pytest.raises(ConfigError, match="train.q_td_steps"):
         load_config("hopper-state", sets=["model.q_head=true", "train.q_target=td_q",
                                           "train.q_td_steps=6"])
+
+
+def test_real_support_mean_is_what_the_heads_fit_and_the_search_reads():
+    """model.support_mean=real: head_loss is the cross-entropy to twohot_real of the target,
+    and real_units decodes logits as the mean of the bins' real values, so the log of a
+    target's two-hot reads back as the target."""
+    from shared.support import twohot_real
+
+    cfg = preset("hopper-state")
+    cfg = replace(cfg, model=replace(cfg.model, support_mean="real"))
+    model = _model(cfg, make_spec(cfg.env))
+    x = torch.tensor([-250.0, -3.0, 0.0, 0.4, 17.0, 860.0])
+    p = twohot_real(x, model.value_support)
+    torch.testing.assert_close(model.real_units(p.clamp_min(1e-30).log()), x, rtol=1e-4, atol=1e-3)
+    raw = torch.randn(len(x), model.value_width, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(head_loss(model, raw, x),
+                               -(p * torch.log_softmax(raw, -1)).sum(-1))
+    symlog_model = _model(preset("hopper-state"), make_spec(cfg.env))
+    assert not torch.allclose(symlog_model.real_units(raw), model.real_units(raw))
+    with pytest.raises(ConfigError, match="model.support_mean"):
+        load_config("hopper-state", sets=["model.support_mean=geometric"])

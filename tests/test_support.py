@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from shared.support import centres, decode, symexp, symlog, twohot
+from shared.support import centres, decode, decode_real_on, symexp, symlog, twohot, twohot_real
 
 BINS, LIMIT = 101, 10.0
 
@@ -83,3 +83,47 @@ def test_decode_of_uniform_logits_is_zero_and_follows_batch_dims():
     assert out.shape == (3, 4)
     want = symexp((logits.softmax(-1) * centres(BINS, LIMIT)).sum(-1))
     torch.testing.assert_close(out, want)
+
+
+@pytest.mark.parametrize("bins,limit", [(BINS, LIMIT), (21, 5.0)])
+def test_real_twohot_has_mean_x_in_real_units_on_twohots_two_bins(bins, limit):
+    c = centres(bins, limit)
+    x = torch.tensor([-3000.0, -42.5, -1.0, -0.3, 0.0, 0.01, 0.7, 3.0, 55.0, 140.0, 9000.0])
+    x = x.clamp(float(symexp(c[0])), float(symexp(c[-1])))
+    p = twohot_real(x, c)
+    torch.testing.assert_close(p.sum(-1), torch.ones(len(x)))
+    torch.testing.assert_close(p @ symexp(c).double().float(), x, rtol=1e-5, atol=1e-4)
+    # the same two bins twohot() uses, each weight in [0, 1]
+    assert ((twohot(x, bins, limit) > 0) | (p == 0)).all()
+    assert (p >= 0).all() and ((p > 0).sum(-1) <= 2).all()
+    # decode_real_on of its log gives x back
+    back = decode_real_on(p.clamp_min(1e-30).log(), symexp(c))
+    torch.testing.assert_close(back, x, rtol=1e-4, atol=1e-3)
+    # outside the support: the end bin
+    ends = twohot_real(torch.tensor([-1e12, 1e12]), c)
+    assert float(ends[0, 0]) == 1.0 and float(ends[1, -1]) == 1.0
+
+
+def test_a_head_fitted_to_spread_targets_predicts_their_mean_only_in_real_units():
+    """Logits fitted by cross-entropy to targets -5 and 100 in equal parts: decoded in real
+    units they give the targets' mean, 47.5; the symlog decoding gives symexp of the mean
+    symlog, ~3.1: the shrinkage model.support_mean=real removes."""
+    c = centres(BINS, LIMIT)
+    targets = torch.tensor([-5.0, 100.0])
+    for kind in ("real", "symlog"):
+        logits = torch.zeros(BINS, requires_grad=True)
+        opt = torch.optim.Adam([logits], lr=0.1)
+        probs = twohot_real(targets, c) if kind == "real" else twohot(targets, BINS, LIMIT)
+        for _ in range(1500):
+            loss = -(probs * torch.log_softmax(logits, -1)).sum(-1).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        with torch.no_grad():
+            real = float(decode_real_on(logits, symexp(c)))
+            sym = float(decode(logits, BINS, LIMIT))
+        if kind == "real":
+            assert real == pytest.approx(47.5, abs=0.5)
+        else:
+            want = float(symexp((symlog(targets)).mean()))
+            assert sym == pytest.approx(want, abs=0.1) and want < 3.5

@@ -342,9 +342,9 @@ class TrainConfig:
     q_td_steps: int = 1
     """n of the Q head's TD target (train.q_target td_value / td_q): unroll step k's target
     sums the stored rewards of steps k .. k+n-1 (as far as the unroll and the episode go) and
-    bootstraps from the target network there. A one-step target carries a return back one
-    step per target refresh (train.target_update_every): at 200 updates a refresh and
-    gamma 0.99 the Q head holds ~10% of the return after 2000 updates; n steps carry it n
+    bootstraps from the target network there. A one-step target carries a return back at
+    most one step per target refresh (train.target_update_every): at 200 updates a refresh
+    and gamma 0.99, at most ~10% of the return after 2000 updates; n steps carry it up to n
     times as fast, at the cost of the behaviour's own moves in the sum (near-greedy under
     quiet play). At most train.unroll_steps."""
     q_loss_weight: float = 1.0

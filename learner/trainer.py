@@ -114,11 +114,12 @@ def q_td_targets(target: LucidModel, tb: TorchBatch, terminal: np.ndarray, kind:
         acc = torch.zeros(B, device=dev)
         going = held[:, k].clone()  # still summing
         ok = torch.zeros(B, dtype=torch.bool, device=dev)
-        for j in range(k, min(k + max(1, steps), K)):
+        end = min(k + max(1, steps), K)
+        for j in range(k, end):
             g = discount ** (j - k)
             acc = acc + torch.where(going, g * tb.reward_target[:, j], 0.0)
             # o_(j+1) ends this row's sum: the last step, a termination, or no next transition
-            stop = going & (term[:, j] | (j + 1 == min(k + max(1, steps), K))
+            stop = going & (term[:, j] | (j + 1 == end)
                             | ~(held[:, j + 1] if j + 1 < K else torch.ones_like(going)))
             y[:, k] = torch.where(stop, acc + discount ** (j + 1 - k) * boot[:, j], y[:, k])
             ok = ok | (stop & ends[:, j])

@@ -852,6 +852,15 @@ def test_cmpo_needs_a_factorized_head():
 # ----------------------------------------------------------------------------------------------
 
 
+def _fit(model, opt, tb: TorchBatch, train, steps: int) -> None:
+    """`steps` updates of the whole loss on one fixed batch."""
+    for _ in range(steps):
+        terms = compute_losses(model, tb, train)
+        opt.zero_grad()
+        terms.total.backward()
+        opt.step()
+
+
 def _q_cfg(name: str = "hopper-state", **train):
     cfg = preset(name)
     return replace(cfg, model=replace(cfg.model, q_head=True),
@@ -937,11 +946,7 @@ def test_q_head_learns_which_bin_pays_and_cmpo_from_it_moves_the_prior_there():
         return float(logp.view(B, -1, nb)[:, 0, nb - 1].exp().mean())
 
     before = top_prob()
-    for _ in range(150):
-        terms = compute_losses(model, tb, cfg.train)
-        opt.zero_grad()
-        terms.total.backward()
-        opt.step()
+    _fit(model, opt, tb, cfg.train, 150)
     with torch.no_grad():
         state = model.root_from_latent(model.representation.encode(obs[:, 0])[0])
         q = single_actuator_q_head(model, state, torch.zeros(B, model.act_dim, dtype=torch.long))
@@ -1236,11 +1241,7 @@ def test_actor_moves_the_policy_toward_the_bins_the_q_head_rates_higher():
         return logp.view(B, -1, nb).exp().mean(0)  # [act_dim, bins]
 
     before = probs()
-    for _ in range(200):
-        terms = compute_losses(model, tb, cfg.train)
-        opt.zero_grad()
-        terms.total.backward()
-        opt.step()
+    _fit(model, opt, tb, cfg.train, 200)
     after = probs()
     assert float(after[0, nb - 1]) > float(before[0, nb - 1]) + 0.4, (before[0], after[0])
     values = model.bin_values()

@@ -80,15 +80,23 @@ def run(args: argparse.Namespace, eval_video: EvalVideo | None = None) -> int:
                             stop=stop)
             if not rets:
                 break
+            prior = None
+            if cfg.eval.prior_episodes > 0:  # the same starts, no search
+                prior = evaluate(cfg, spec, model, cfg.eval.prior_episodes,
+                                 seed=10_000 + 97 * evals, stop=stop, mode="prior")
+                if not prior:
+                    break
             row = EvalRecord.of(rets, weights_version=snap.version,
                                 learner_step=snap.learner_step, env_steps=snap.env_steps,
-                                wall_s=time.monotonic() - t0, eval_s=time.monotonic() - te)
+                                wall_s=time.monotonic() - t0, eval_s=time.monotonic() - te,
+                                prior_returns=prior)
             out.write(row)
             evals += 1
             last_step = snap.learner_step
             say(f"weights v{snap.version} (learner step {snap.learner_step}, "
                 f"{snap.env_steps:.0f} env steps): return mean {row.return_mean:.1f} max "
-                f"{row.return_max:.1f} min {row.return_min:.1f} in {row.eval_s:.1f} s")
+                f"{row.return_max:.1f} min {row.return_min:.1f} in {row.eval_s:.1f} s"
+                + (f"; no search (policy's mode) {row.prior_return_mean:.1f}" if prior else ""))
             if cfg.eval.video_steps and eval_video is not None:
                 if tb is None:  # its own event file in the run's tb/, beside the learner's
                     tb = TensorBoardWriter(Path(args.run_dir) / "tb")

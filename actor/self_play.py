@@ -5,8 +5,11 @@ call, run the batched open-loop search, pick actions (by visit count with a pUCT
 root, `search.root = "gumbel"`, picks its own and its policy target is the improved policy), step
 the simulators and record rows. Finished pieces of episodes come out as `Segment`s
 (shared.types), the unit the replay ingests. Modes: `train` (root noise, temperature), `eval` (no
-noise, temperature 0: the paper's test episodes) and `random` (uniform actions: the bootstrap
-phase, no model needed). With a Gumbel root, `train` draws the Gumbel noise and `eval` does not.
+noise, temperature 0: the paper's test episodes), `prior` (no search: each move the policy
+head's most probable action, what the evaluation's `eval.prior_episodes` and `lucidzero play
+--mode prior` set beside the search's episodes to show what the search adds) and `random`
+(uniform actions: the bootstrap phase, no model needed). With a Gumbel root, `train` draws the
+Gumbel noise and `eval` does not.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ from shared.envs import (
 )
 from shared.types import Segment
 
-Mode = Literal["train", "eval", "random"]
+Mode = Literal["train", "eval", "prior", "random"]
 
 
 @dataclass
@@ -114,6 +117,22 @@ class SelfPlay:
         res = self.mcts.run(self.model, state, logits.numpy(), value.numpy(), self.rngs, add_noise)
         return res, value.numpy()
 
+    @torch.inference_mode()
+    def _prior_moves(self) -> tuple[list[int], np.ndarray, np.ndarray]:
+        """Mode `prior`: no search. Each env's move is the policy head's most probable action
+        (a factorized head's: each actuator's most probable bin), its policy row the head's
+        own distribution (per-actuator marginals where the run's targets are those), its root
+        value the value head's."""
+        obs = torch.as_tensor(np.stack([s.stacked() for s in self.stackers]))
+        state, logits, value = self.model.initial_inference(obs)
+        actions = [int(a) for a in self.model.mode_action(logits)]
+        if self.marginals:  # [N, act_dim * bins] log-probabilities per actuator
+            per, _ = self.model.predict(state, per_actuator=True)
+            policies = per.float().exp() / self.spec.act_dim
+        else:
+            policies = torch.softmax(logits.float(), -1)
+        return actions, policies.numpy().astype(np.float32), value.float().numpy()
+
     def play_move(self) -> tuple[MoveStats, list[Segment]]:
         """One decision in every environment; returns stats and the segments completed."""
         A, W = self.spec.num_actions, self.policy_width
@@ -123,6 +142,8 @@ class SelfPlay:
             actions = [int(r.integers(0, A)) for r in self.rngs]
             policies = np.full((self.num_envs, W), 1.0 / W, dtype=np.float32)
             root_values = np.full(self.num_envs, np.nan, dtype=np.float32)
+        elif self.mode == "prior":
+            actions, policies, root_values = self._prior_moves()
         else:
             train = self.mode == "train"
             res, _ = self.search(add_noise=train)
@@ -232,11 +253,14 @@ def search_grid(spec: EnvSpec) -> tuple[int, int] | None:
 
 
 def evaluate(cfg: RunConfig, spec: EnvSpec, model: torch.nn.Module, episodes: int, seed: int,
-             stop=None) -> list[float]:
+             stop=None, mode: Mode = "eval") -> list[float]:
     """Play `episodes` greedy test episodes (no noise, temperature 0) together, one per env;
     their returns. The one evaluation of inline training and of the evaluator role. `stop` (a
-    flag with `.set`) ends it between moves, returning [] then."""
-    sp = SelfPlay(cfg, spec, model, num_envs=episodes, seed=seed, mode="eval")
+    flag with `.set`) ends it between moves, returning [] then. `mode="prior"`: the policy
+    head's most probable actions, no search (eval.prior_episodes)."""
+    if mode not in ("eval", "prior"):
+        raise ValueError(f"evaluate: mode {mode!r} must be 'eval' or 'prior'")
+    sp = SelfPlay(cfg, spec, model, num_envs=episodes, seed=seed, mode=mode)
     returns: dict[int, float] = {}
     try:
         while len(returns) < episodes:

@@ -2,7 +2,9 @@
 
 Greedy test episodes are read from `eval.csv` (shared.metrics.EvalRecord rows, written by inline
 training and by the distributed runtime's evaluator alike). The maximum test reward (the paper's
-measure) is the solid line, the mean dashed, the band spans min..max; x is the learner step
+measure) is the solid line, the mean dashed, the band spans min..max; where the run also played
+episodes with no search (eval.prior_episodes: the policy head's most probable actions) their mean
+is dotted, so the gap between dashed and dotted is what the search adds. x is the learner step
 (left) and environment steps (right). Runs written before eval.csv had an env_steps column take
 their env steps from metrics.csv's (learner/step, actor/env_steps) pairs, interpolated.
 """
@@ -33,6 +35,7 @@ class Curve:
     mean: np.ndarray  # float64 [E]
     max: np.ndarray
     min: np.ndarray
+    prior_mean: np.ndarray | None = None  # float64 [E]: the no-search episodes' mean; None: none
 
 
 def _float(v: str | None) -> float:
@@ -69,6 +72,7 @@ def read_curve(run_dir: str | Path, label: str | None = None) -> Curve | None:
     mean = np.array([_float(r.get("return_mean")) for r in ev])
     mx = np.array([_float(r.get("return_max")) for r in ev])
     mn = np.array([_float(r.get("return_min")) for r in ev])
+    prior = np.array([_float(r.get("prior_return_mean")) for r in ev])
     env: np.ndarray | None = np.array([_float(r.get("env_steps")) for r in ev])
     if not np.isfinite(env).all():  # an older run: interpolate from metrics.csv
         pairs = sorted({(_float(r.get("learner/step")), _float(r.get("actor/env_steps")))
@@ -81,7 +85,8 @@ def read_curve(run_dir: str | Path, label: str | None = None) -> Curve | None:
     order = np.argsort(step, kind="stable")
     return Curve(label=label or run_label(run_dir), run_dir=str(run_dir), source="eval.csv",
                  learner_step=step[order], env_steps=None if env is None else env[order],
-                 mean=mean[order], max=mx[order], min=mn[order])
+                 mean=mean[order], max=mx[order], min=mn[order],
+                 prior_mean=prior[order] if np.isfinite(prior).any() else None)
 
 
 def curves_figure(curves: list[Curve], title: str) -> Figure:
@@ -102,6 +107,9 @@ def curves_figure(curves: list[Curve], title: str) -> Figure:
             ax.fill_between(x, c.min, c.max, color=col, alpha=0.12, lw=0)
             ax.plot(x, c.max, "-o", color=col, ms=3, lw=1.6, label=f"{c.label}: max")
             ax.plot(x, c.mean, "--", color=col, lw=1.2, label=f"{c.label}: mean")
+            if c.prior_mean is not None:
+                ax.plot(x, c.prior_mean, ":", color=col, lw=1.4,
+                        label=f"{c.label}: mean with no search")
         if c.env_steps is None:
             missing_env.append(c.label)
     axes[0].set_xlabel("learner step (updates)")
@@ -117,7 +125,8 @@ def curves_figure(curves: list[Curve], title: str) -> Figure:
                      transform=axes[1].transAxes, ha="center", fontsize=7, color="0.4")
     fig.text(0.01, 0.015, wrap("Greedy test episodes (no root noise, temperature 0). Solid: "
                                "maximum test return per evaluation (paper Fig. 5); dashed: mean; "
-                               "band: min..max. Sources: "
+                               "band: min..max; dotted (where played): mean of episodes with no "
+                               "search, the policy head's most probable actions. Sources: "
                                + "; ".join(f"{c.label} <- {c.source}" for c in curves), 12.0),
              fontsize=7, color="0.3")
     return fig
@@ -151,5 +160,6 @@ def run_curves(run_dirs: list[str | Path], out_dir: str | Path | None = None,
     paths.append(write_json(out / "curves.json", {"figure": "curves", "runs": [
         {"label": c.label, "run_dir": c.run_dir, "source": c.source,
          "learner_step": c.learner_step, "env_steps": c.env_steps, "return_mean": c.mean,
-         "return_max": c.max, "return_min": c.min} for c in curves], "runs_without_evals": empty}))
+         "return_max": c.max, "return_min": c.min, "prior_return_mean": c.prior_mean}
+        for c in curves], "runs_without_evals": empty}))
     return paths

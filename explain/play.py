@@ -69,6 +69,7 @@ class PlayStep:
     root_value: float  # the search's root value
     net_value: float  # f's value at the root latent
     q_value: float | None  # the Q head's Q(root latent, action played) (model.q_head), or None
+    policy_mode: bool  # the move played is the policy head's most probable action
     candidates: np.ndarray  # int64 [k] root candidates, most visited first
     shares: np.ndarray  # float64 [k] their share of the root's visits
     num_candidates: int  # root slots in use
@@ -125,9 +126,11 @@ def record_play(p: Player, episodes: int = 1, seed: int = 0, max_steps: int = 0,
     """Play `episodes` episodes, at most `max_steps` decisions in all (0: no limit; the last
     episode is then cut). Mode `eval`: greedy, the evaluation's SelfPlay; `train`: the training
     play's noise as the run's config sets it (root noise, temperature, actuator epsilon), so
-    the return of the policy the replay is filled with can be set beside the greedy one."""
-    if mode not in ("eval", "train"):
-        raise ValueError(f"mode {mode!r}: must be 'eval' or 'train'")
+    the return of the policy the replay is filled with can be set beside the greedy one;
+    `prior`: no search, each move the policy head's most probable action (the search panel
+    then shows that one action, and the root value is the network's)."""
+    if mode not in ("eval", "train", "prior"):
+        raise ValueError(f"mode {mode!r}: must be 'eval', 'train' or 'prior'")
     model, spec = p.model, p.spec
     sp = SelfPlay(p.cfg, spec, model, num_envs=1, seed=seed, mode=mode)
     rec = _RecordingEnv(sp.envs[0])
@@ -141,7 +144,8 @@ def record_play(p: Player, episodes: int = 1, seed: int = 0, max_steps: int = 0,
         while True:
             obs = torch.as_tensor(sp.stackers[0].stacked()[None])
             with torch.inference_mode():
-                state, _, value = model.initial_inference(obs)
+                state, logits, value = model.initial_inference(obs)
+                mode_move = int(model.mode_action(logits)[0])
                 recon = None
                 if lucid:
                     x = model.representation.decode(model.latent_of(state)).float().numpy()[0]
@@ -149,25 +153,31 @@ def record_play(p: Player, episodes: int = 1, seed: int = 0, max_steps: int = 0,
                         if x.ndim == 3 else x.astype(np.float32)
             stats, _ = sp.play_move()
             r, res = rec.last, stats.search
-            assert r is not None and res is not None
+            assert r is not None and (res is not None or mode == "prior")
             a = r["action"]
             with torch.inference_mode():
                 noise = torch.zeros(1, model.noise_dim)
                 _, pred_r = model.dynamics_inference(state, torch.tensor([a]), noise)
                 q_value = None if model.q_net is None else \
                     float(model.q_inference(state, torch.tensor([a]))[0])
-            slots = res.root_actions[0]
-            visits = np.where(slots >= 0, res.root_visits[0], 0.0)
-            used = np.nonzero(slots >= 0)[0]
-            # most visited first, ties to the lower action index (the order argmax plays)
-            order = used[np.lexsort((slots[used], -visits[used]))][:TOP_CANDIDATES]
+            if res is None:  # mode prior: the one action, no search
+                cands, shares, used_n = np.array([a], np.int64), np.ones(1), 1
+                root_value = float(value[0])
+            else:
+                slots = res.root_actions[0]
+                visits = np.where(slots >= 0, res.root_visits[0], 0.0)
+                used = np.nonzero(slots >= 0)[0]
+                # most visited first, ties to the lower action index (the order argmax plays)
+                order = used[np.lexsort((slots[used], -visits[used]))][:TOP_CANDIDATES]
+                cands, used_n = slots[order].astype(np.int64), int(used.size)
+                shares = visits[order] / max(float(visits.sum()), 1e-12)
+                root_value = float(res.root_value[0])
             out[-1].steps.append(PlayStep(
                 qpos=r["qpos"], qvel=r["qvel"], recon=recon, action=a,
                 actuators=np.asarray(spec.action_values(a), np.float32), reward=r["reward"],
-                pred_reward=float(pred_r[0]), root_value=float(res.root_value[0]),
-                net_value=float(value[0]), q_value=q_value, candidates=slots[order].astype(np.int64),
-                shares=visits[order] / max(float(visits.sum()), 1e-12),
-                num_candidates=int(used.size)))
+                pred_reward=float(pred_r[0]), root_value=root_value,
+                net_value=float(value[0]), q_value=q_value, policy_mode=a == mode_move,
+                candidates=cands, shares=shares, num_candidates=used_n))
             done += 1
             prog.update(done, f"episode {len(out)}/{episodes}")
             ep = out[-1]
@@ -372,7 +382,10 @@ def value_summary(ep: PlayedEpisode) -> dict[str, float]:
     ok = math.isfinite(real) and abs(real) > 1e-9
     out = {"net_value_mean": net, "root_value_mean": root, "real_value_mean": real,
            "net_to_real": net / real if ok else math.nan,
-           "root_to_real": root / real if ok else math.nan}
+           "root_to_real": root / real if ok else math.nan,
+           # how often the move played was the policy's own choice: 1 for mode prior; near 1
+           # in mode eval, the search changed little of what the policy head would have done
+           "policy_mode_frac": float(np.mean([s.policy_mode for s in ep.steps]))}
     if ep.steps[0].q_value is not None:  # a Q head: its Q of each move played, likewise
         q = float(np.mean([s.q_value for s in ep.steps]))
         out.update(q_value_mean=q, q_to_real=q / real if ok else math.nan)

@@ -190,16 +190,25 @@ def inline_loop(cfg: RunConfig, run_dir: str | Path, *, log: Callable[[str], Non
     if stop is None:
         stop = StopFlag().install(log=log, what="after this move")
 
-    def run_evaluation(model: torch.nn.Module, i: int) -> list[float]:
+    def cpu_model(model: torch.nn.Module) -> torch.nn.Module:
         nonlocal eval_model
         if next(model.parameters()).device.type != "cpu":
             if eval_model is None:
                 eval_model = build_model(spec, cfg.model, cfg.train.value_scale).eval()
             eval_model.load_state_dict(model.state_dict())
             model = eval_model
-        return evaluate(cfg, spec, model, cfg.eval.episodes, seed=10_000 + 97 * i, stop=stop)
+        return model
+
+    def run_evaluation(model: torch.nn.Module, i: int) -> list[float]:
+        return evaluate(cfg, spec, cpu_model(model), cfg.eval.episodes, seed=10_000 + 97 * i,
+                        stop=stop)
+
+    def run_prior(model: torch.nn.Module, i: int) -> list[float]:
+        # the search's episodes' seeds: the same starts, played with no search
+        return evaluate(cfg, spec, cpu_model(model), cfg.eval.prior_episodes,
+                        seed=10_000 + 97 * i, stop=stop, mode="prior")
     return TrainingLoop(cfg, spec, run_dir, source, ModelCopyPublisher(source), log=log,
-                        stop=stop, evaluate=run_evaluation,
+                        stop=stop, evaluate=run_evaluation, evaluate_prior=run_prior,
                         eval_video=_eval_video, role="inline",
                         policy_search=policy_search(cfg, spec)
                         if cfg.train.reanalyse_policy_fraction > 0 else None)

@@ -2,11 +2,14 @@
 believes and weighs (explain/play.py draws the panels).
 
     lucidzero play --run-dir D [--checkpoint F] [--episodes N] [--video out.mp4]
-                   [--max-steps S] [--seed K] [--fps 30] [--mode eval|train]
+                   [--max-steps S] [--seed K] [--fps 30] [--mode eval|train|prior]
 
 `--mode train` plays with the training play's noise (root noise, temperature, actuator epsilon,
 as the run's config sets them) instead of greedily: the policy whose moves fill the replay and
-whose returns the value targets hold. Each episode's line also gives the mean of the network's
+whose returns the value targets hold. `--mode prior` plays with no search: each move the policy
+head's most probable action. Set beside `--mode eval` with the same seed it shows what the
+search adds; each episode's line also says at what share of its moves the move played was the
+policy's most probable one (1 for `prior`). Each episode's line also gives the mean of the network's
 value, of the search's root value and of the real discounted return from each step: a ratio
 well below 1 says the values underestimate what the agent collects.
 
@@ -36,9 +39,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="stop after this many decisions in all (0: whole episodes)")
     p.add_argument("--seed", type=int, default=0, help="seed of the episodes")
     p.add_argument("--fps", type=float, default=30.0, help="frames per second of the video")
-    p.add_argument("--mode", choices=("eval", "train"), default="eval",
+    p.add_argument("--mode", choices=("eval", "train", "prior"), default="eval",
                    help="eval: greedy (the evaluation's episodes); train: the training play's "
-                        "noise")
+                        "noise; prior: no search, the policy head's most probable actions")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -75,7 +78,8 @@ def run(args: argparse.Namespace) -> int:
               f" network {ep['net_value_mean']:.1f}, search root {ep['root_value_mean']:.1f}"
               + (f", Q head {ep['q_value_mean']:.1f}" if "q_value_mean" in ep else "") +
               f", real discounted return {ep['real_value_mean']:.1f}"
-              f" (network / real {ep['net_to_real']:.2f})", flush=True)
+              f" (network / real {ep['net_to_real']:.2f}); the policy's most probable action"
+              f" played at {100 * ep['policy_mode_frac']:.0f}% of moves", flush=True)
     print(f"[play] mean return {summary['return_mean']:.2f}, mean length "
           f"{summary['length_mean']:.1f}; {summary['frames']} frames "
           f"{summary['frame_width']}x{summary['frame_height']} ({summary['codec']}, "

@@ -152,13 +152,17 @@ class TrainingLoop:
                  evaluate: Evaluate | None = None, pictures: Pictures | None = None,
                  pictures_every: int = 0, steps: int = 0, metrics_every_s: float = 10.0,
                  eval_video: Callable[..., None] | None = None, role: str = "learner",
-                 policy_search: PolicySearch | None = None) -> None:
+                 policy_search: PolicySearch | None = None,
+                 evaluate_prior: Evaluate | None = None) -> None:
+        """`evaluate_prior`: the evaluation's episodes with no search (eval.prior_episodes),
+        played after the search's when the config asks for them."""
         self.cfg, self.spec = cfg, spec
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.source, self.publisher = source, publisher
         self.log, self.stop = log, stop
         self.evaluate, self.pictures = evaluate, pictures
+        self.evaluate_prior = evaluate_prior if cfg.eval.prior_episodes > 0 else None
         self.eval_video = eval_video  # explain.play.write_eval_video, given by launch/inline.py
         self.pictures_every = max(0, pictures_every)
         self.steps = steps or cfg.train.training_steps
@@ -258,17 +262,22 @@ class TrainingLoop:
         self.learner.model.eval()
         te = time.monotonic()
         rets = self.evaluate(self.learner.model, len(self.evals))
-        if not rets:
+        prior = None
+        if rets and self.evaluate_prior is not None:
+            prior = self.evaluate_prior(self.learner.model, len(self.evals))
+        if not rets or prior == []:
             self.log(f"eval: step {self.learner.step} cut short by the stop; no row written")
             return None
         rec = EvalRecord.of(rets, weights_version=self.learner.weights_version,
                             learner_step=self.learner.step, env_steps=self.source.env_steps(),
-                            wall_s=self.wall(), eval_s=time.monotonic() - te)
+                            wall_s=self.wall(), eval_s=time.monotonic() - te,
+                            prior_returns=prior)
         self.evals.append(rec)
         self.eval_writer.write(rec)
         self.tb.write(rec.tensorboard_row())
         self.log(f"eval: step {rec.learner_step} env_steps {rec.env_steps:.0f} wall "
-                 f"{rec.wall_s / 60:.1f} min: mean {rec.return_mean:.1f} max {rec.return_max:.1f}")
+                 f"{rec.wall_s / 60:.1f} min: mean {rec.return_mean:.1f} max {rec.return_max:.1f}"
+                 + (f"; no search (policy's mode) {rec.prior_return_mean:.1f}" if prior else ""))
         if self.cfg.eval.video_steps and self.eval_video is not None:
             self.eval_video(self.tb, self.cfg, self.spec, self.learner.model, rec.learner_step,
                              seed=10_000 + 97 * (len(self.evals) - 1), log=self.log)

@@ -498,6 +498,12 @@ class EvalConfig:
     """Test episodes per evaluation (played greedily: no noise, temperature 0)."""
     every_updates: int = 1000
     """Evaluate after this many learner updates."""
+    prior_episodes: int = 0
+    """Episodes of each evaluation also played with no search: every move the policy head's
+    most probable action (actor.self_play mode `prior`). Their mean is eval.csv's
+    `prior_return_mean` beside the search's `return_mean`, so the curves show what the search
+    adds over the policy it starts from. Costs their env steps and one network call per move.
+    0: not played (the column is empty)."""
     every_seconds: float = 0.0
     """Also evaluate when this much wall time passed since the last evaluation (0 = off)."""
     video_steps: int = 0
@@ -625,7 +631,8 @@ def _pixel_locomotion(name: str, state: RunConfig) -> RunConfig:
         train=replace(state.train, pretrain_steps=2000, root_latent="sample",
                       recon_loss_weight=0.01, kl_weight=state.train.kl_weight * 0.01,
                       updates_per_env_step=0.25),
-        eval=replace(state.eval, every_updates=1000))
+        # no no-search episodes: from pixels their rendering would double each evaluation's cost
+        eval=replace(state.eval, every_updates=1000, prior_episodes=0))
 
 
 def _preset_hopper() -> RunConfig:
@@ -668,7 +675,9 @@ def _state_locomotion(name: str, env: EnvConfig) -> RunConfig:
         search=SearchConfig(simulations=20),
         train=TrainConfig(lr=1e-3, discount=0.99, td_steps=5, kl_weight=0.1,
                           pretrain_steps=300, updates_per_env_step=0.25),
-        eval=EvalConfig(episodes=4, every_updates=1000),
+        # the evaluation's 4 episodes also played with no search (eval.prior_episodes): a
+        # forward pass per move, so the curves show what the search adds at ~the env steps' cost
+        eval=EvalConfig(episodes=4, every_updates=1000, prior_episodes=4),
         max_env_steps=100_000,
         max_wall_seconds=7200.0,
     )
@@ -1065,6 +1074,8 @@ def validate(cfg: RunConfig) -> RunConfig:
     need(0 < t.discount <= 1, f"train.discount: {t.discount} must be in (0, 1]")
     need(t.unroll_steps >= 1, "train.unroll_steps must be at least 1")
     need(t.td_steps >= 1, "train.td_steps must be at least 1")
+    need(cfg.eval.prior_episodes >= 0,
+         f"eval.prior_episodes: {cfg.eval.prior_episodes} must be at least 0")
     need(t.replay_capacity >= 100, "train.replay_capacity must be at least 100")
     need(t.bootstrap_samples >= 0, "train.bootstrap_samples must be >= 0")
     need(t.value_scale > 0, "train.value_scale must be positive")

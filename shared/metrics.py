@@ -63,7 +63,7 @@ class MetricsWriter:
 
 
 EVAL_COLUMNS = ["weights_version", "learner_step", "env_steps", "return_mean", "return_max",
-                "return_min", "episodes", "wall_s", "eval_s", "time_unix"]
+                "return_min", "episodes", "wall_s", "eval_s", "time_unix", "prior_return_mean"]
 
 
 @dataclass(frozen=True)
@@ -80,25 +80,29 @@ class EvalRecord:
     return_min: float
     episodes: int
     wall_s: float  # run wall time (inline) or evaluator time since its start (distributed)
-    eval_s: float  # how long the episodes took
+    eval_s: float  # how long the episodes took (with the prior's)
     time_unix: float
+    # the mean return of the episodes played with no search (eval.prior_episodes), NaN: none
+    prior_return_mean: float = float("nan")
 
     @staticmethod
     def of(returns: list[float], *, weights_version: int, learner_step: int, env_steps: float,
-           wall_s: float, eval_s: float) -> EvalRecord:
+           wall_s: float, eval_s: float, prior_returns: list[float] | None = None) -> EvalRecord:
+        prior = float(sum(prior_returns) / len(prior_returns)) if prior_returns else float("nan")
         return EvalRecord(weights_version=int(weights_version), learner_step=int(learner_step),
                           env_steps=float(env_steps), return_mean=float(sum(returns) / len(returns)),
                           return_max=float(max(returns)), return_min=float(min(returns)),
                           episodes=len(returns), wall_s=float(wall_s), eval_s=float(eval_s),
-                          time_unix=round(time.time(), 3))
+                          time_unix=round(time.time(), 3), prior_return_mean=prior)
 
     @staticmethod
     def from_row(row: dict[str, str]) -> EvalRecord:
         """Back from an eval.csv row (KeyError / ValueError if incomplete). Rows written before
-        eval.csv had an env_steps column read it as NaN."""
+        eval.csv had an env_steps or a prior_return_mean column read them as NaN."""
         ints = ("weights_version", "learner_step", "episodes")
+        optional = ("env_steps", "prior_return_mean")
         return EvalRecord(**{k: int(float(row[k])) if k in ints else
-                             float(row.get(k) or "nan") if k == "env_steps" else float(row[k])
+                             float(row.get(k) or "nan") if k in optional else float(row[k])
                              for k in EVAL_COLUMNS})
 
     def as_dict(self) -> dict[str, Any]:
@@ -106,9 +110,10 @@ class EvalRecord:
 
     def tensorboard_row(self) -> dict[str, Any]:
         """eval/* scalars at the record's learner step."""
+        keys = ("return_mean", "return_max", "return_min", "weights_version") + \
+            (("prior_return_mean",) if self.prior_return_mean == self.prior_return_mean else ())
         return {"learner/step": self.learner_step,
-                **{f"eval/{k}": getattr(self, k) for k in ("return_mean", "return_max",
-                                                           "return_min", "weights_version")}}
+                **{f"eval/{k}": getattr(self, k) for k in keys}}
 
 
 class EvalWriter:
@@ -118,14 +123,19 @@ class EvalWriter:
         self.path = Path(run_dir) / "eval.csv"
         self.path.parent.mkdir(parents=True, exist_ok=True)
         new = not self.path.exists() or self.path.stat().st_size == 0
+        columns = EVAL_COLUMNS
+        if not new:  # a resumed run appends under the header its file already has
+            with open(self.path, newline="") as f:
+                columns = next(csv.reader(f), None) or EVAL_COLUMNS
         self._f = open(self.path, "a", newline="")
-        self._w = csv.DictWriter(self._f, fieldnames=EVAL_COLUMNS)
+        self._w = csv.DictWriter(self._f, fieldnames=columns, extrasaction="ignore")
         if new:
             self._w.writeheader()
             self._f.flush()
 
     def write(self, rec: EvalRecord) -> None:
-        self._w.writerow({k: (f"{v:.10g}" if isinstance(v, float) else v)
+        self._w.writerow({k: ("" if isinstance(v, float) and math.isnan(v) else
+                              f"{v:.10g}" if isinstance(v, float) else v)
                           for k, v in rec.as_dict().items()})
         self._f.flush()
 

@@ -10,6 +10,7 @@ and muzero checkpoints are untrained models saved directly (their pictures need 
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -239,14 +240,15 @@ def test_curves_one_run_and_overlay(smoke_run, capsys, tmp_path):
     assert one["source"] == "eval.csv" and one["label"] == "smoke / lucid (pixels)"
     assert len(one["return_max"]) >= 1 and one["env_steps"] is not None
 
-    other = tmp_path / "baseline"  # an older run's eval.csv (no env_steps column), muzero config
+    other = tmp_path / "baseline"  # an older run's eval.csv (no env_steps column), muzero config,
+    # with the no-search episodes' mean (eval.prior_episodes) at one evaluation of two
     other.mkdir()
     cfg = json.loads((smoke_run / "config.json").read_text())
     cfg["config"]["model"]["kind"] = "muzero"
     (other / "config.json").write_text(json.dumps(cfg))
     (other / "eval.csv").write_text(
         "weights_version,learner_step,return_mean,return_max,return_min,episodes,wall_s,eval_s,"
-        "time_unix\n1,100,3.0,5.0,1.0,4,10,1,0\n2,200,4.0,7.0,2.0,4,20,1,0\n")
+        "time_unix,prior_return_mean\n1,100,3.0,5.0,1.0,4,10,1,0,\n2,200,4.0,7.0,2.0,4,20,1,0,2.5\n")
     out = tmp_path / "overlay"
     rc, paths, err = explain(capsys, "curves", "--run-dir", str(smoke_run), "--run-dir",
                              str(other), "--out", str(out))
@@ -256,6 +258,8 @@ def test_curves_one_run_and_overlay(smoke_run, capsys, tmp_path):
     runs = json.loads(by_suffix(paths, "curves.json").read_text())["runs"]
     assert [r["label"] for r in runs] == ["smoke / lucid (pixels)", "smoke / muzero (pixels)"]
     assert runs[1]["source"] == "eval.csv" and runs[1]["return_max"] == [5.0, 7.0]
+    assert runs[0]["prior_return_mean"] is None
+    assert math.isnan(runs[1]["prior_return_mean"][0]) and runs[1]["prior_return_mean"][1] == 2.5
 
 
 def test_state_mode_renders_in_simulator(tmp_path, capsys):

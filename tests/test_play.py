@@ -19,6 +19,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -32,7 +33,8 @@ REPO = Path(__file__).resolve().parents[1]
 # name -> the smoke preset's overrides; budgets small enough to train in seconds
 RUNS = {
     "ip-pixels": ["eval.video_steps=6"],  # also checks the TensorBoard clip of inline training
-    "ip-state": ["env.obs_mode=state"],
+    # also checks the evaluation's episodes with no search (eval.prior_episodes)
+    "ip-state": ["env.obs_mode=state", "eval.prior_episodes=2"],
     "hopper-state": ["env.env_id=Hopper-v5", "env.obs_mode=state", "env.max_episode_steps=30"],
 }
 
@@ -290,3 +292,132 @@ def test_a_q_head_is_summarised_beside_the_values(runs):
     v = value_summary(ep)
     assert v["q_value_mean"] == pytest.approx(np.mean([q for _, q in seen]))
     assert v["q_to_real"] == pytest.approx(v["q_value_mean"] / v["real_value_mean"])
+
+
+def _dominant_action_model(loaded, bins_wanted):
+    """The run's model with its policy head's output made constant: each actuator's bin
+    `bins_wanted[i]` far the most probable (a factorized head), or the joint action of those
+    bins (a joint head); (model, that action's index)."""
+    import copy
+
+    import torch
+
+    from shared.envs import grid_index
+
+    model = copy.deepcopy(loaded.model)
+    spec = loaded.spec
+    target = grid_index(np.asarray(bins_wanted), spec.bins)
+    out = model.prediction.out
+    n_policy = out.out_features - model.value_width
+    with torch.no_grad():
+        out.weight[:n_policy] = 0.0
+        out.bias[:n_policy] = 0.0
+        if model.factorized:
+            bias = out.bias[:n_policy].view(spec.act_dim, spec.bins)
+            bias[torch.arange(spec.act_dim), torch.as_tensor(bins_wanted)] = 10.0
+        else:  # a joint head's logits are indexed by the action index
+            out.bias[target] = 10.0
+    model.eval()
+    return model, target
+
+
+def _constant_action_returns(cfg, spec, action, seeds):
+    """Episodes of one action held throughout, stepped on LucidEnv directly: (returns, lengths)."""
+    from shared.envs import LucidEnv
+
+    rets, lengths = [], []
+    for seed in seeds:
+        env = LucidEnv(cfg.env, spec, seed=seed)
+        env.reset()
+        total, n, done = 0.0, 0, False
+        while not done:
+            _, r, term, trunc = env.step(action)
+            total, n, done = total + r, n + 1, term or trunc
+        env.close()
+        rets.append(total)
+        lengths.append(n)
+    return rets, lengths
+
+
+def test_prior_mode_plays_the_policy_heads_most_probable_action(runs, capsys, tmp_path):
+    """Mode `prior` plays no search: on a model whose policy head puts one action far above
+    the rest, every move is that action, and the episodes' returns are those of the action held
+    on the real simulator (the evaluation's `mode="prior"` and `lucidzero play --mode prior`
+    alike). In mode `eval` each step says whether the search's move was that action."""
+    from dataclasses import replace
+
+    from actor.self_play import SelfPlay, evaluate
+    from explain.common import load_run
+    from explain.play import Player, record_play, value_summary
+    from shared.models import build_model
+
+    loaded = load_run(runs["hopper-state"])
+    cfg, spec = loaded.cfg, loaded.spec
+    wanted = [spec.bins - 1, 0, 1][:spec.act_dim]
+    assert not loaded.model.factorized  # the run's joint head; a factorized one below
+    model, target = _dominant_action_model(loaded, wanted)
+    assert list(spec.action_bins(target)) == wanted
+    fcfg = replace(cfg, model=replace(cfg.model, policy_head="factorized"))
+    fac = replace(loaded, cfg=fcfg, model=build_model(spec, fcfg.model, cfg.train.value_scale))
+    fmodel, ftarget = _dominant_action_model(fac, wanted)
+    assert fmodel.factorized and ftarget == target
+    for c, m in ((cfg, model), (fcfg, fmodel)):
+        sp = SelfPlay(c, spec, m, num_envs=1, seed=4, mode="prior")
+        segs = []
+        while not segs:
+            segs = sp.play_move()[1]
+        sp.close()
+        seg = segs[0]
+        assert list(seg.actions[seg.actions >= 0]) == [target] * int((seg.actions >= 0).sum())
+        # the rows' policies are the head's own: per-actuator marginals (each actuator's
+        # bins summing to 1 / act_dim) for the factorized head's targets, joint otherwise
+        top = np.exp(10.0) / (np.exp(10.0) + spec.bins - 1)
+        if m.factorized:
+            per = seg.policies[0].reshape(spec.act_dim, spec.bins) * spec.act_dim
+            assert per[np.arange(spec.act_dim), wanted] == pytest.approx([top] * spec.act_dim)
+        else:
+            assert seg.policies[0].sum() == pytest.approx(1.0, abs=1e-5)
+            assert seg.policies[0].argmax() == target
+        assert np.isfinite(seg.root_values[0])
+    p = Player(cfg=cfg, spec=spec, model=model, title="t")
+    ep = record_play(p, 1, seed=4, mode="prior")[0]
+    assert ep.ended and [s.action for s in ep.steps] == [target] * ep.length
+    assert all(s.policy_mode and s.root_value == s.net_value for s in ep.steps)
+    assert all(list(s.candidates) == [target] and s.num_candidates == 1 for s in ep.steps)
+    rets, lengths = _constant_action_returns(cfg, spec, target, [4, 5])
+    assert (ep.total_return, ep.length) == (pytest.approx(rets[0]), lengths[0])
+    assert value_summary(ep)["policy_mode_frac"] == 1.0
+    assert evaluate(cfg, spec, model, 2, seed=4, mode="prior") == pytest.approx(rets)
+    with pytest.raises(ValueError, match="mode 'train'"):
+        evaluate(cfg, spec, model, 1, seed=4, mode="train")
+    searched = record_play(p, 1, seed=4, max_steps=15)[0]
+    assert [s.policy_mode for s in searched.steps] == [s.action == target for s in searched.steps]
+    assert value_summary(searched)["policy_mode_frac"] == pytest.approx(
+        np.mean([s.action == target for s in searched.steps]))
+    # through the CLI, with the run's own model
+    rc, out, err = cli(capsys, "play", "--run-dir", str(runs["hopper-state"]), "--mode", "prior",
+                       "--max-steps", "10", "--video", str(tmp_path / "p.mp4"))
+    assert rc == 0, err
+    summary = json.loads((tmp_path / "p.json").read_text())
+    assert summary["mode"] == "prior" and summary["episodes"][0]["policy_mode_frac"] == 1.0
+    assert "most probable action played at 100% of moves" in out
+
+
+def test_evaluations_carry_the_no_search_return(runs):
+    """eval.prior_episodes: each inline evaluation also plays that many episodes with no
+    search, from the search episodes' seeds; the last row's mean is what the final
+    checkpoint's policy head returns played so."""
+    import csv
+
+    from actor.self_play import evaluate
+    from explain.common import load_run
+    from shared.metrics import EvalRecord
+
+    run = runs["ip-state"]
+    rows = [EvalRecord.from_row(r) for r in csv.DictReader(open(run / "eval.csv"))]
+    assert rows and all(np.isfinite(r.prior_return_mean) for r in rows)
+    loaded = load_run(run)
+    assert loaded.cfg.eval.prior_episodes == 2 and rows[-1].learner_step == loaded.step
+    prior = evaluate(loaded.cfg, loaded.spec, loaded.model, 2, seed=10_000 + 97 * (len(rows) - 1),
+                     mode="prior")
+    assert rows[-1].prior_return_mean == pytest.approx(np.mean(prior))

@@ -4,7 +4,9 @@ integration test (replay + learner + 2 actors + evaluator as real processes on r
 
 from __future__ import annotations
 
+import csv
 import json
+import math
 import multiprocessing as mp
 import os
 import subprocess
@@ -21,6 +23,7 @@ import zmq
 from actor.service import ActorOptions, ActorService, SegmentWindow
 from bench.procs import Procs, free_port, free_port_pair, last_row, num, wait_for
 from shared.config import preset
+from shared.metrics import EvalRecord
 from shared.process import StopFlag
 from shared.weights import (
     ShmWeightsReader,
@@ -415,7 +418,8 @@ def test_two_actors_replay_learner_evaluator_end_to_end(tmp_path):
     # A budget the learner cannot finish before the test stops it: what is tested is the stop
     # on SIGTERM. With smoke's 200 steps a fast learner was done (and exiting, its handlers
     # reset by the interpreter's shutdown) when the signal came, and died of it.
-    cfg = replace(cfg, train=replace(cfg.train, publish_every=10, training_steps=1_000_000))
+    cfg = replace(cfg, train=replace(cfg.train, publish_every=10, training_steps=1_000_000),
+                  eval=replace(cfg.eval, prior_episodes=1))  # the evaluator's no-search episode
     cfg.write(run_dir)
     cj = str(run_dir / "config.json")
     replay_port, learner_port = free_port(), free_port_pair()
@@ -467,6 +471,9 @@ def test_two_actors_replay_learner_evaluator_end_to_end(tmp_path):
         assert num(stats_rows, "replay/batches_served") > 0
         assert "[evaluator] weights v" in procs.log("evaluator")
         assert (run_dir / "eval.csv").read_text().count("\n") >= 2  # header + a row
+        evals = [EvalRecord.from_row(r) for r in csv.DictReader(open(run_dir / "eval.csv"))]
+        assert all(math.isfinite(e.prior_return_mean) for e in evals)
+        assert "no search (policy's mode)" in procs.log("evaluator")
         assert not Path(f"/dev/shm/{shm}").exists()  # the learner removed its slot
 
         # A learner resumed from the checkpoint continues its step count (replay restored from
@@ -495,7 +502,8 @@ def test_reanalyse_role_renews_stored_targets_with_the_learners_weights(tmp_path
     targets; every role stops cleanly on SIGTERM."""
     run_dir = tmp_path / "run"
     cfg = preset("smoke")
-    cfg = replace(cfg, train=replace(cfg.train, publish_every=10, training_steps=1_000_000))
+    cfg = replace(cfg, train=replace(cfg.train, publish_every=10, training_steps=1_000_000),
+                  eval=replace(cfg.eval, prior_episodes=1))  # the evaluator's no-search episode
     cfg.write(run_dir)
     cj = str(run_dir / "config.json")
     replay, learner = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port_pair()}"

@@ -1408,3 +1408,49 @@ def test_real_support_mean_is_what_the_heads_fit_and_the_search_reads():
     assert not torch.allclose(symlog_model.real_units(raw), model.real_units(raw))
     with pytest.raises(ConfigError, match="model.support_mean"):
         load_config("hopper-state", sets=["model.support_mean=geometric"])
+
+
+def test_td_targets_carry_values_one_discounted_step_per_target_refresh():
+    """On fixed data whose every reward is 1 (HalfCheetah random play cut at 100 steps: no
+    terminations), every value is 1 / (1 - gamma). Targets bootstrapped from a target network
+    refreshed every R updates can carry at most n discounted steps per refresh: after m
+    refreshes the Q head on one-step TD targets holds at most (1 - gamma^m) / (1 - gamma), the
+    value head on reanalysed 5-step targets (1 - gamma^(5m)) / (1 - gamma). The learner gets
+    near both bounds, and the Q head stays well below the fixed point: the TD path propagates
+    what its targets allow, and that rate is the critic's limit (train.q_td_steps,
+    train.target_update_every)."""
+    base = preset("halfcheetah-state")
+    R, refreshes, gamma = 50, 6, 0.9
+    cfg = replace(
+        base, env=replace(base.env, max_episode_steps=100),
+        model=replace(base.model, q_head=True),
+        train=replace(base.train, q_target="td_q", q_states="encoded", reanalyse_fraction=1.0,
+                      target_update_every=R, discount=gamma, td_steps=5, batch_size=128))
+    from replay.buffer import make_replay
+
+    spec = make_spec(cfg.env)
+    buf = make_replay(cfg, spec)
+    sp = SelfPlay(cfg, spec, None, num_envs=4, seed=3, mode="random")
+    for _ in range(300):
+        for seg in sp.play_move()[1]:
+            buf.add(seg)
+    sp.close()
+    buf.reward[:] = 1.0
+    torch.manual_seed(0)
+    learner = Learner(cfg, spec)
+    rng = np.random.default_rng(0)
+    t = cfg.train
+    for _ in range(R * refreshes):
+        learner.update(buf.sample(t.batch_size, t.unroll_steps, t.td_steps, gamma, rng,
+                                  bootstrap_obs=True))
+    b = buf.sample(512, t.unroll_steps, t.td_steps, gamma, rng)
+    with torch.no_grad():
+        state, _, v = learner.model.initial_inference(torch.as_tensor(b.obs[:, 0]))
+        q = learner.model.q_inference(state, torch.as_tensor(b.actions[:, 0]))
+    # the last refresh was at update R * (refreshes - 1): the Q head fits targets from a
+    # network that had `refreshes - 1` refreshes' worth, one more step on top
+    q_bound = (1 - gamma ** refreshes) / (1 - gamma)
+    v_bound = (1 - gamma ** (5 * refreshes)) / (1 - gamma)
+    fixed = 1 / (1 - gamma)
+    assert 0.75 * q_bound < float(q.mean()) < 1.05 * q_bound < 0.6 * fixed
+    assert 0.8 * v_bound < float(v.mean()) < 1.05 * fixed

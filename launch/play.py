@@ -9,9 +9,9 @@ as the run's config sets them) instead of greedily: the policy whose moves fill 
 whose returns the value targets hold. `--mode prior` plays with no search: each move the policy
 head's most probable action. Set beside `--mode eval` with the same seed it shows what the
 search adds; each episode's line also says at what share of its moves the move played was the
-policy's most probable one (1 for `prior`). Each episode's line also gives the mean of the network's
-value, of the search's root value and of the real discounted return from each step: a ratio
-well below 1 says the values underestimate what the agent collects.
+policy's most probable one (1 for `prior`), and the mean of the network's value, of the
+search's root value and of the real discounted return from each step: a ratio well below 1
+says the values underestimate what the agent collects.
 
 The video goes to <run_dir>/explain/play.mp4 unless --video names a file; the returns and lengths
 go beside it as JSON (play.json, or out.json) and are printed at the end. `lucidzero explain

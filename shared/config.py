@@ -636,7 +636,10 @@ def _pixel_locomotion(name: str, state: RunConfig) -> RunConfig:
 
 
 def _preset_hopper() -> RunConfig:
-    return _pixel_locomotion("hopper", _preset_hopper_state())
+    # The state preset's discount of 0.997 has not been measured from pixels: the pixel preset
+    # keeps the 0.99 its runs had.
+    state = _preset_hopper_state()
+    return _pixel_locomotion("hopper", replace(state, train=replace(state.train, discount=0.99)))
 
 
 def _preset_halfcheetah() -> RunConfig:
@@ -689,8 +692,15 @@ def _preset_hopper_state() -> RunConfig:
     # 4000 env steps, as before). Seeds 0, 1, 2: 0.25 learned to balance with seed 0 only
     # (1025.6, 38, 148); 1.0 with seeds 0 and 1 (README, "Does it learn?"); seed 2 stays at
     # ~195 either way.
+    # Discount 0.997 instead of 0.99: at 0.99 a dive forward at ~2 reward a step that falls
+    # after ~85 steps is worth 114 from the start, balancing for the 1000 steps at 1 a step
+    # 100, so the discounted objective prefers the fall; at 0.997, 150 against 316. On the
+    # third host (AMD EPYC with AVX512-BF16), where seed 0 fell at 0.99 (190.3 at 20k), it
+    # balanced from the first evaluation at 0.997 (1018 at 7k, 1016-1026 to 27k; run
+    # hop-g997-s0), as with an action repeat of 2 as well (hop-ar2g997-s0); seeds 1 and 2
+    # still fall (~168 and ~50; README, "Does it learn?").
     cfg = _state_locomotion("hopper-state", _HOPPER)
-    return replace(cfg, train=replace(cfg.train, updates_per_env_step=1.0),
+    return replace(cfg, train=replace(cfg.train, updates_per_env_step=1.0, discount=0.997),
                    eval=replace(cfg.eval, every_updates=4000))
 
 

@@ -25,7 +25,7 @@ from pathlib import Path
 from actor.self_play import evaluate
 from actor.service import open_links, start_role
 from shared.logs import say
-from shared.metrics import EvalRecord, EvalWriter, TensorBoardWriter
+from shared.metrics import EvalRecord, EvalWriter, TensorBoardWriter, eval_seed
 from shared.process import StopFlag, add_config_arguments
 from shared.security import add_security_arguments
 from shared.weights import load_snapshot
@@ -76,14 +76,14 @@ def run(args: argparse.Namespace, eval_video: EvalVideo | None = None) -> int:
             load_snapshot(model, snap)
             model.eval()
             te = time.monotonic()
-            rets = evaluate(cfg, spec, model, cfg.eval.episodes, seed=10_000 + 97 * evals,
+            rets = evaluate(cfg, spec, model, cfg.eval.episodes, seed=eval_seed(evals),
                             stop=stop)
             if not rets:
                 break
             prior = None
             if cfg.eval.prior_episodes > 0:  # the same starts, no search
                 prior = evaluate(cfg, spec, model, cfg.eval.prior_episodes,
-                                 seed=10_000 + 97 * evals, stop=stop, mode="prior")
+                                 seed=eval_seed(evals), stop=stop, mode="prior")
                 if not prior:
                     break
             row = EvalRecord.of(rets, weights_version=snap.version,
@@ -101,7 +101,7 @@ def run(args: argparse.Namespace, eval_video: EvalVideo | None = None) -> int:
                 if tb is None:  # its own event file in the run's tb/, beside the learner's
                     tb = TensorBoardWriter(Path(args.run_dir) / "tb")
                 eval_video(tb, cfg, spec, model, snap.learner_step,
-                           seed=10_000 + 97 * (evals - 1), log=say)
+                           seed=eval_seed(evals - 1), log=say)
                 tb.flush()
             if args.max_evals and evals >= args.max_evals:
                 break

@@ -32,7 +32,7 @@ from replay.limiter import limiter_for
 from shared.config import RunConfig
 from shared.envs import EnvSpec, make_spec
 from shared.logs import say
-from shared.metrics import Progress
+from shared.metrics import Progress, eval_seed
 from shared.models import build_model
 from shared.process import StopFlag  # the roles' signal flag; inline installs it too
 from shared.types import Batch, Segment
@@ -200,13 +200,13 @@ def inline_loop(cfg: RunConfig, run_dir: str | Path, *, log: Callable[[str], Non
         return model
 
     def run_evaluation(model: torch.nn.Module, i: int) -> list[float]:
-        return evaluate(cfg, spec, cpu_model(model), cfg.eval.episodes, seed=10_000 + 97 * i,
+        return evaluate(cfg, spec, cpu_model(model), cfg.eval.episodes, seed=eval_seed(i),
                         stop=stop)
 
     def run_prior(model: torch.nn.Module, i: int) -> list[float]:
         # the search's episodes' seeds: the same starts, played with no search
         return evaluate(cfg, spec, cpu_model(model), cfg.eval.prior_episodes,
-                        seed=10_000 + 97 * i, stop=stop, mode="prior")
+                        seed=eval_seed(i), stop=stop, mode="prior")
     return TrainingLoop(cfg, spec, run_dir, source, ModelCopyPublisher(source), log=log,
                         stop=stop, evaluate=run_evaluation, evaluate_prior=run_prior,
                         eval_video=_eval_video, role="inline",

@@ -49,6 +49,7 @@ from shared.metrics import (
     MetricsWriter,
     TeeWriter,
     TensorBoardWriter,
+    eval_seed,
     read_metrics,
 )
 from shared.types import Batch
@@ -280,7 +281,7 @@ class TrainingLoop:
                  + (f"; no search (policy's mode) {rec.prior_return_mean:.1f}" if prior else ""))
         if self.cfg.eval.video_steps and self.eval_video is not None:
             self.eval_video(self.tb, self.cfg, self.spec, self.learner.model, rec.learner_step,
-                             seed=10_000 + 97 * (len(self.evals) - 1), log=self.log)
+                             seed=eval_seed(len(self.evals) - 1), log=self.log)
         return rec
 
     def bootstrap(self) -> bool:
@@ -293,6 +294,8 @@ class TrainingLoop:
                  f"pretraining VAE + dynamics for {t.pretrain_steps} updates")
         m: dict[str, float] = {}
         for i in range(t.pretrain_steps):
+            if self.stop.set:  # a stop between updates (a pixel preset's 2000 take minutes)
+                return False
             batch = self.source.next_batch(self.stop)
             if batch is None:
                 return False

@@ -66,6 +66,13 @@ EVAL_COLUMNS = ["weights_version", "learner_step", "env_steps", "return_mean", "
                 "return_min", "episodes", "wall_s", "eval_s", "time_unix", "prior_return_mean"]
 
 
+def eval_seed(index: int) -> int:
+    """The seed of evaluation number `index` (0-based) of a run: its episodes start there (one
+    seed per episode from it), and so do its no-search episodes and its video, inline and in the
+    evaluator role alike, so that each evaluation plays the same starts with and without search."""
+    return 10_000 + 97 * index
+
+
 @dataclass(frozen=True)
 class EvalRecord:
     """One evaluation: greedy test episodes (no root noise, temperature 0) with one weights

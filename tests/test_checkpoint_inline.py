@@ -338,6 +338,41 @@ def test_inline_sigterm_stops_after_the_move_with_a_last_checkpoint(tmp_path):
     assert list((run_dir / "checkpoints").glob("ckpt-*.pt"))
 
 
+def test_inline_sigterm_during_pretraining_stops_at_the_next_update(tmp_path):
+    # one SIGTERM among the pretraining updates (a pixel preset's 2000 take minutes) stops the
+    # run at the next update, not after all of them; exit status 0 with a checkpoint
+    import signal
+    import time
+
+    run_dir = tmp_path / "run"
+    env = {**os.environ, "MUJOCO_GL": "egl", "LP_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "launch.cli", "train", "--inline", "--preset",
+                             "smoke", "--run-dir", str(run_dir),
+                             "--set", "train.pretrain_steps=1000000"],
+                            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    try:
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline:  # pretraining once its first metrics row is written
+            rows = (run_dir / "metrics.csv").read_text() if (run_dir / "metrics.csv").exists() else ""
+            if ",pretrain," in rows:
+                break
+            assert proc.poll() is None, proc.stdout.read()
+            time.sleep(0.2)
+        else:
+            raise AssertionError("the smoke run never got to pretraining")
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, out[-2000:]
+    assert out.count("SIGTERM") == 1 and "pretraining done" not in out, out[-2000:]
+    stopped = [ln for ln in out.splitlines() if "[inline] stopped at learner step" in ln]
+    assert stopped and int(stopped[0].split("learner step ")[1].split(",")[0]) < 1_000_000
+    assert list((run_dir / "checkpoints").glob("ckpt-*.pt"))
+
+
 def test_init_seed_takes_another_seeds_initial_weights_and_keeps_this_seeds_rng():
     # train.init_seed: the weights of seed 0's learner, the random stream after them of seed 1's
     cfg = load_config("halfcheetah-state")

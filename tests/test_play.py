@@ -411,13 +411,13 @@ def test_evaluations_carry_the_no_search_return(runs):
 
     from actor.self_play import evaluate
     from explain.common import load_run
-    from shared.metrics import EvalRecord
+    from shared.metrics import EvalRecord, eval_seed
 
     run = runs["ip-state"]
     rows = [EvalRecord.from_row(r) for r in csv.DictReader(open(run / "eval.csv"))]
     assert rows and all(np.isfinite(r.prior_return_mean) for r in rows)
     loaded = load_run(run)
     assert loaded.cfg.eval.prior_episodes == 2 and rows[-1].learner_step == loaded.step
-    prior = evaluate(loaded.cfg, loaded.spec, loaded.model, 2, seed=10_000 + 97 * (len(rows) - 1),
+    prior = evaluate(loaded.cfg, loaded.spec, loaded.model, 2, seed=eval_seed(len(rows) - 1),
                      mode="prior")
     assert rows[-1].prior_return_mean == pytest.approx(np.mean(prior))

@@ -636,8 +636,9 @@ def _pixel_locomotion(name: str, state: RunConfig) -> RunConfig:
 
 
 def _preset_hopper() -> RunConfig:
-    # The state preset's discount of 0.997 has not been measured from pixels: the pixel preset
-    # keeps the 0.99 its runs had.
+    # The state preset's discount of 0.997 from pixels fell at once at every evaluation to
+    # 18.8k (4.4; run px-hop-g997-s0) where 0.99 had 49 at 15k and 103 at 19k: the pixel
+    # preset keeps 0.99.
     state = _preset_hopper_state()
     return _pixel_locomotion("hopper", replace(state, train=replace(state.train, discount=0.99)))
 

@@ -304,35 +304,45 @@ def test_inline_policy_lag_is_never_negative(tmp_path):
     assert not negative, f"(policy_lag, newest row version) pairs: {negative[:5]}"
 
 
-def test_inline_sigterm_stops_after_the_move_with_a_last_checkpoint(tmp_path):
-    # kill / a job scheduler's SIGTERM stops an inline run as Ctrl-C does: the move finishes,
-    # the last evaluation and checkpoint are written, the exit status is 0
+def _sigterm_smoke_run(run_dir: Path, phase: str, sets: list[str], timeout: float
+                       ) -> tuple[int, str]:
+    """A real `lucidzero train --inline --preset smoke` sent one SIGTERM once metrics.csv has a
+    row of `phase`; its exit status and output."""
     import signal
     import time
 
-    run_dir = tmp_path / "run"
     env = {**os.environ, "MUJOCO_GL": "egl", "LP_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "launch.cli", "train", "--inline", "--preset",
-                             "smoke", "--run-dir", str(run_dir), "--set", "max_env_steps=1000000",
-                             "--set", "train.training_steps=1000000"],
-                            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
+    cmd = [sys.executable, "-m", "launch.cli", "train", "--inline", "--preset", "smoke",
+           "--run-dir", str(run_dir)]
+    for kv in sets:
+        cmd += ["--set", kv]
+    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
     try:
         deadline = time.monotonic() + 180
-        while time.monotonic() < deadline:  # training (past the bootstrap) once rows say so
+        while time.monotonic() < deadline:
             rows = (run_dir / "metrics.csv").read_text() if (run_dir / "metrics.csv").exists() else ""
-            if ",train," in rows:
+            if f",{phase}," in rows:
                 break
             assert proc.poll() is None, proc.stdout.read()
-            time.sleep(0.5)
+            time.sleep(0.2)
         else:
-            raise AssertionError("the smoke run never got to training")
+            raise AssertionError(f"the smoke run never got to {phase}")
         proc.send_signal(signal.SIGTERM)
-        out, _ = proc.communicate(timeout=120)
+        out, _ = proc.communicate(timeout=timeout)
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 0, out[-2000:]
+    return proc.returncode, out
+
+
+def test_inline_sigterm_stops_after_the_move_with_a_last_checkpoint(tmp_path):
+    # kill / a job scheduler's SIGTERM stops an inline run as Ctrl-C does: the move finishes,
+    # the last evaluation and checkpoint are written, the exit status is 0
+    run_dir = tmp_path / "run"
+    rc, out = _sigterm_smoke_run(run_dir, "train", ["max_env_steps=1000000",
+                                                    "train.training_steps=1000000"], 120)
+    assert rc == 0, out[-2000:]
     assert "SIGTERM: stopping after this move" in out
     assert "[inline] stopped at learner step" in out
     assert list((run_dir / "checkpoints").glob("ckpt-*.pt"))
@@ -341,32 +351,9 @@ def test_inline_sigterm_stops_after_the_move_with_a_last_checkpoint(tmp_path):
 def test_inline_sigterm_during_pretraining_stops_at_the_next_update(tmp_path):
     # one SIGTERM among the pretraining updates (a pixel preset's 2000 take minutes) stops the
     # run at the next update, not after all of them; exit status 0 with a checkpoint
-    import signal
-    import time
-
     run_dir = tmp_path / "run"
-    env = {**os.environ, "MUJOCO_GL": "egl", "LP_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "launch.cli", "train", "--inline", "--preset",
-                             "smoke", "--run-dir", str(run_dir),
-                             "--set", "train.pretrain_steps=1000000"],
-                            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
-    try:
-        deadline = time.monotonic() + 180
-        while time.monotonic() < deadline:  # pretraining once its first metrics row is written
-            rows = (run_dir / "metrics.csv").read_text() if (run_dir / "metrics.csv").exists() else ""
-            if ",pretrain," in rows:
-                break
-            assert proc.poll() is None, proc.stdout.read()
-            time.sleep(0.2)
-        else:
-            raise AssertionError("the smoke run never got to pretraining")
-        proc.send_signal(signal.SIGTERM)
-        out, _ = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 0, out[-2000:]
+    rc, out = _sigterm_smoke_run(run_dir, "pretrain", ["train.pretrain_steps=1000000"], 60)
+    assert rc == 0, out[-2000:]
     assert out.count("SIGTERM") == 1 and "pretraining done" not in out, out[-2000:]
     stopped = [ln for ln in out.splitlines() if "[inline] stopped at learner step" in ln]
     assert stopped and int(stopped[0].split("learner step ")[1].split(",")[0]) < 1_000_000

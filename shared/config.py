@@ -424,7 +424,7 @@ class TrainConfig:
     on HalfCheetah checkpoints returned a third to half of the greedy episodes with
     actuator_epsilon 0.05, and the value head sat at 0.07-0.35 of the greedy return. On the
     HalfCheetah preset it lifted seed 1 (791.6 at 100k, against 265.5) and not seeds 2 and 3
-    (-302.8 at 50k, -60.3 at 34k, below the preset there; README, "Does it learn?"), so it is
+    (-302.8 at 50k, -60.3 at 34k, below the preset there; docs/results/halfcheetah.md), so it is
     off. With train.reanalyse_fraction=1 as well the greedy values came to 0.40-0.68 of the
     return (0.07-0.35 without), and seeds 1 and 3 ended above the preset (485.6, 619.9) while
     seeds 0 and 2 held a posture from the start (73.3 at 43k, -437.6 at 50k; runs hc-cutrea-s*).
@@ -616,8 +616,8 @@ def _pixel_locomotion(name: str, state: RunConfig) -> RunConfig:
     # 24576 pixel values the reconstruction is ~700 against ~2 for the value and policy terms,
     # so at weight 1 the encoder serves the picture only. At weight 0.01, with the unroll from
     # a latent sample as on state, three Hopper runs got out of falling over at once (the
-    # preset: 128.6 at 100k env steps) where the three weight-1 runs did not (3.1-3.9; README,
-    # "Does it learn?"). The replay ratio stays 0.25 updates per transition: Hopper's state ratio
+    # preset: 128.6 at 100k env steps) where the three weight-1 runs did not (3.1-3.9;
+    # docs/results/pixels.md). The replay ratio stays 0.25 updates per transition: Hopper's state ratio
     # of 1 was no better on pixels (run pxd-hopper-r1, distributed: 48 at 25k env steps where
     # the preset had 98), and at the 14-16 updates/s the learner then made (a pixel update is
     # ~45 ms on a free core, `lucidzero bench learner`) 100k env steps do not fit in 2 hours.
@@ -660,13 +660,13 @@ _HALFCHEETAH = EnvConfig(env_id="HalfCheetah-v5", bins=4)  # 4^6 = 4096, factori
 # grid of 3 bins per actuator (Sampled MuZero; 3^17 fits the 32-bit action index, 4^17 does
 # not). Run hum-sampled reached 367 at 43k env steps where the 64-action K-means codebook (paper
 # Sec. V; env.action_mode=codebook, model.policy_head=joint) stayed at 205, what standing still
-# scores (README, "Does it learn?"); the preset's Gumbel root over sampled actions, 440.5.
+# scores (docs/results/humanoid.md); the preset's Gumbel root over sampled actions, 440.5.
 _HUMANOID = EnvConfig(env_id="Humanoid-v5", action_mode="sampled", bins=3)
 
 
 def _state_locomotion(name: str, env: EnvConfig) -> RunConfig:
-    # State observations on a 2-core CPU, 100k env steps in under 2 hours. What the runs in the
-    # README ("Does it learn?") showed: a two-hot value/reward head in symlog space (run hs-b
+    # State observations on a 2-core CPU, 100k env steps in under 2 hours. What the runs in
+    # docs/results/hopper.md showed: a two-hot value/reward head in symlog space (run hs-b
     # reached 977 on Hopper at 12k env steps where the same config with a scalar value head,
     # run hs-a, stayed at ~188), discount 0.99 (the healthy reward then is worth ~100), 5-step
     # value targets, lr 1e-3, the light model, and a factorized per-actuator policy head.
@@ -691,7 +691,7 @@ def _preset_hopper_state() -> RunConfig:
     # One update per transition instead of 0.25 (batch 32: 32 samples per transition, what
     # Sampled EfficientZero's batch 256 at 0.125 gives), evaluations every 4000 updates (every
     # 4000 env steps, as before). Seeds 0, 1, 2: 0.25 learned to balance with seed 0 only
-    # (1025.6, 38, 148); 1.0 with seeds 0 and 1 (README, "Does it learn?"); seed 2 stays at
+    # (1025.6, 38, 148); 1.0 with seeds 0 and 1 (docs/results/hopper.md); seed 2 stays at
     # ~195 either way.
     # Discount 0.997 instead of 0.99: at 0.99 a dive forward at ~2 reward a step that falls
     # after ~85 steps is worth 114 from the start, balancing for the 1000 steps at 1 a step
@@ -699,7 +699,7 @@ def _preset_hopper_state() -> RunConfig:
     # third host (AMD EPYC with AVX512-BF16), where seed 0 fell at 0.99 (190.3 at 20k), it
     # balanced from the first evaluation at 0.997 (1018 at 7k, 1016-1026 to 27k; run
     # hop-g997-s0), as with an action repeat of 2 as well (hop-ar2g997-s0); seeds 1 and 2
-    # still fall (~168 and ~50; README, "Does it learn?").
+    # still fall (~168 and ~50; docs/results/hopper.md).
     cfg = _state_locomotion("hopper-state", _HOPPER)
     return replace(cfg, train=replace(cfg.train, updates_per_env_step=1.0, discount=0.997),
                    eval=replace(cfg.eval, every_updates=4000))
@@ -715,7 +715,7 @@ def _preset_halfcheetah_state() -> RunConfig:
     # seeds gave 1054.8, 1449.7, -508.2 (16k), 412.8 (40k) and -434.5 (40k), seeds 2 and 4
     # pinned in one crouched posture, 67-69 min to 100k (runs hc-bsq-s*, second host: AMD EPYC
     # with AVX2 only). Neither batch 256 nor quiet play alone did as well as the two together
-    # (README, "Does it learn?").
+    # (docs/results/halfcheetah.md).
     cfg = _halfcheetah_state_base()
     return replace(cfg, env=replace(cfg.env, action_repeat=2),
                    train=replace(cfg.train, batch_size=256, updates_per_env_step=0.5,
@@ -726,11 +726,11 @@ def _preset_halfcheetah_state() -> RunConfig:
 
 def _halfcheetah_state_base() -> RunConfig:
     # State components standardised (model.normalize_state): run hc-norm doubled what the
-    # preset reached in raw units (537.6 at 100k; README, "Does it learn?"). A replay ratio
+    # preset reached in raw units (537.6 at 100k; docs/results/halfcheetah.md). A replay ratio
     # of 1 changed nothing in raw units (540 at 35k) and costs twice the wall time.
     # The search's dynamics at their mixture mean (search.latent=mean): seeds 0, 1, 2 gave
     # 409, 622 and -392 at 40k env steps where the sampled latents gave 177 and -161 (seeds 0
-    # and 1, runs hc-mean-s* against hc-base*; README, "Does it learn?").
+    # and 1, runs hc-mean-s* against hc-base*; docs/results/halfcheetah.md).
     cfg = _state_locomotion("halfcheetah-state", _HALFCHEETAH)
     return replace(cfg, model=replace(cfg.model, normalize_state=True),
                    search=replace(cfg.search, latent="mean"))
@@ -744,7 +744,7 @@ def _preset_humanoid_state() -> RunConfig:
     # Symlog'd state inputs (model.state_symlog): Humanoid's contact forces reach +-4300 in
     # raw units, and the reconstruction loss was theirs. Seeds 0, 1, 2 on one host gave
     # 198.8 (at 55k), 179.1 and 298.1 where raw units gave 301.1, 80.5 and 76.2 (runs
-    # hum-sl-s* against hum-preset-s*; README, "Does it learn?"): a lower best seed, but no
+    # hum-sl-s* against hum-preset-s*; docs/results/humanoid.md): a lower best seed, but no
     # seed falling within ~16 steps as two of three did in raw units.
     cfg = _state_locomotion("humanoid-state", _HUMANOID)
     cfg = replace(cfg, model=replace(cfg.model, state_symlog=True))
@@ -778,7 +778,7 @@ def _preset_inverted_pendulum_pixels() -> RunConfig:
     # frames so the latent holds both poses. On random play the latent's velocity content (R^2 of
     # a linear probe) grows from 0.45 to 0.86 between 2000 and 3000 pretraining updates, hence
     # the longer bootstrap. The unroll starts from the encoder mean, as the search does: the
-    # measured run (README, "Does it learn?") used it; its share of the result was not isolated
+    # measured run (docs/results/inverted-pendulum.md) used it; its share of the result was not isolated
     # from the camera's (envs.py, InvertedPendulum), which was the change that made it learn.
     cfg = _preset_inverted_pendulum()
     return dataclasses.replace(

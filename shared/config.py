@@ -639,8 +639,11 @@ def _preset_hopper() -> RunConfig:
     # The state preset's discount of 0.997 from pixels fell at once at every evaluation to
     # 18.8k (4.4; run px-hop-g997-s0) where 0.99 had 49 at 15k and 103 at 19k: the pixel
     # preset keeps 0.99.
+    # Nor does it take the state preset's reanalysis, unmeasured from pixels, where every
+    # reanalysed sample costs an encoder pass over a frame stack.
     state = _preset_hopper_state()
-    return _pixel_locomotion("hopper", replace(state, train=replace(state.train, discount=0.99)))
+    return _pixel_locomotion("hopper", replace(state, train=replace(
+        state.train, discount=0.99, reanalyse_fraction=0.0, target_update_every=200)))
 
 
 def _preset_halfcheetah() -> RunConfig:
@@ -700,8 +703,18 @@ def _preset_hopper_state() -> RunConfig:
     # balanced from the first evaluation at 0.997 (1018 at 7k, 1016-1026 to 27k; run
     # hop-g997-s0), as with an action repeat of 2 as well (hop-ar2g997-s0); seeds 1 and 2
     # still fall (~168 and ~50; docs/results/hopper.md).
+    # Every value target reanalysed from a target network refreshed every 50 updates
+    # (train.reanalyse_fraction=1, train.target_update_every=50; the default refresh is 200):
+    # without it a target bootstraps from the root value stored when its row was played, and
+    # the value head sat at 0.19 of the real discounted return on the preset's seed 0 at 100k.
+    # Seeds 0 / 1 / 2 on the third host (runs hopR-s*): 1000.7 / 1012.8 / 295.1 at 100k (seeds
+    # 0 and 1 balance, seed 2 hops forward and falls after ~180 steps), where the preset without
+    # it had 45.8 at 100k / 151.0 at 71k / 61.2 at 71k. On the last checkpoints the value came
+    # to 0.80 (seed 0) and 0.63-0.74 (seed 2) of the real discounted return. Seed 3 falls at
+    # once with it as without it (docs/results/hopper.md).
     cfg = _state_locomotion("hopper-state", _HOPPER)
-    return replace(cfg, train=replace(cfg.train, updates_per_env_step=1.0, discount=0.997),
+    return replace(cfg, train=replace(cfg.train, updates_per_env_step=1.0, discount=0.997,
+                                      reanalyse_fraction=1.0, target_update_every=50),
                    eval=replace(cfg.eval, every_updates=4000))
 
 

@@ -639,11 +639,12 @@ def _preset_hopper() -> RunConfig:
     # The state preset's discount of 0.997 from pixels fell at once at every evaluation to
     # 18.8k (4.4; run px-hop-g997-s0) where 0.99 had 49 at 15k and 103 at 19k: the pixel
     # preset keeps 0.99.
-    # Nor does it take the state preset's reanalysis, unmeasured from pixels, where every
-    # reanalysed sample costs an encoder pass over a frame stack.
+    # Nor does it take the state preset's reanalysis (it keeps TrainConfig's defaults), unmeasured
+    # from pixels, where every reanalysed sample costs an encoder pass over a frame stack.
     state = _preset_hopper_state()
     return _pixel_locomotion("hopper", replace(state, train=replace(
-        state.train, discount=0.99, reanalyse_fraction=0.0, target_update_every=200)))
+        state.train, discount=0.99, reanalyse_fraction=TrainConfig.reanalyse_fraction,
+        target_update_every=TrainConfig.target_update_every)))
 
 
 def _preset_halfcheetah() -> RunConfig:

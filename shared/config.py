@@ -655,7 +655,11 @@ def _preset_halfcheetah() -> RunConfig:
 
 
 def _preset_humanoid() -> RunConfig:
-    return _pixel_locomotion("humanoid", _preset_humanoid_state())
+    # Not the state preset's reanalysis (TrainConfig's defaults kept), unmeasured from pixels.
+    state = _preset_humanoid_state()
+    return _pixel_locomotion("humanoid", replace(state, train=replace(
+        state.train, reanalyse_fraction=TrainConfig.reanalyse_fraction,
+        target_update_every=TrainConfig.target_update_every)))
 
 
 _HOPPER = EnvConfig(env_id="Hopper-v5", bins=4)  # 4^3 = 64 joint actions
@@ -760,8 +764,16 @@ def _preset_humanoid_state() -> RunConfig:
     # 198.8 (at 55k), 179.1 and 298.1 where raw units gave 301.1, 80.5 and 76.2 (runs
     # hum-sl-s* against hum-preset-s*; docs/results/humanoid.md): a lower best seed, but no
     # seed falling within ~16 steps as two of three did in raw units.
+    # Every value target reanalysed from a target network refreshed every 50 updates, as in
+    # hopper-state (train.reanalyse_fraction=1, train.target_update_every=50). Seeds 0-4 on the
+    # third host (AMD EPYC with AVX512-BF16; runs hum-rea50-s*): 437.4 / 310.1 / 433.4 / 322.3 /
+    # 238.6 at 100k (mean 348.4), 28-39 min each with 2-3 runs on the cores, where without it
+    # seed 0 stood still there (209.9, hum-pre-s0; 198.8 / 179.1 / 298.1 on the second host).
+    # On seed 0's last checkpoint the value came to 0.85-0.87 of the real discounted return
+    # (docs/results/humanoid.md).
     cfg = _state_locomotion("humanoid-state", _HUMANOID)
-    cfg = replace(cfg, model=replace(cfg.model, state_symlog=True))
+    cfg = replace(cfg, model=replace(cfg.model, state_symlog=True),
+                  train=replace(cfg.train, reanalyse_fraction=1.0, target_update_every=50))
     return replace(cfg, search=replace(cfg.search, root="gumbel", sampled_actions=16,
                                        gumbel_considered=16, sampled_mode_first=True,
                                        gumbel_q_range="tree"))

@@ -768,7 +768,8 @@ def _preset_humanoid_state() -> RunConfig:
     # hopper-state (train.reanalyse_fraction=1, train.target_update_every=50). Seeds 0-4 on the
     # third host (AMD EPYC with AVX512-BF16; runs hum-rea50-s*): 437.4 / 310.1 / 433.4 / 322.3 /
     # 238.6 at 100k (mean 348.4), 28-39 min each with 2-3 runs on the cores, where without it
-    # seed 0 stood still there (209.9, hum-pre-s0; 198.8 / 179.1 / 298.1 on the second host).
+    # seeds 0 / 1 / 2 had 209.9 / 193.6 / 305.3 there (runs hum-pre-s*; 198.8 / 179.1 / 298.1 on
+    # the second host): seeds 0 and 1 stood still.
     # On seed 0's last checkpoint the value came to 0.85-0.87 of the real discounted return
     # (docs/results/humanoid.md).
     cfg = _state_locomotion("humanoid-state", _HUMANOID)

@@ -639,12 +639,8 @@ def _preset_hopper() -> RunConfig:
     # The state preset's discount of 0.997 from pixels fell at once at every evaluation to
     # 18.8k (4.4; run px-hop-g997-s0) where 0.99 had 49 at 15k and 103 at 19k: the pixel
     # preset keeps 0.99.
-    # Nor does it take the state preset's reanalysis (it keeps TrainConfig's defaults), unmeasured
-    # from pixels, where every reanalysed sample costs an encoder pass over a frame stack.
-    state = _preset_hopper_state()
-    return _pixel_locomotion("hopper", replace(state, train=replace(
-        state.train, discount=0.99, reanalyse_fraction=TrainConfig.reanalyse_fraction,
-        target_update_every=TrainConfig.target_update_every)))
+    state = _stored_targets(_preset_hopper_state())
+    return _pixel_locomotion("hopper", replace(state, train=replace(state.train, discount=0.99)))
 
 
 def _preset_halfcheetah() -> RunConfig:
@@ -655,11 +651,16 @@ def _preset_halfcheetah() -> RunConfig:
 
 
 def _preset_humanoid() -> RunConfig:
-    # Not the state preset's reanalysis (TrainConfig's defaults kept), unmeasured from pixels.
-    state = _preset_humanoid_state()
-    return _pixel_locomotion("humanoid", replace(state, train=replace(
-        state.train, reanalyse_fraction=TrainConfig.reanalyse_fraction,
-        target_update_every=TrainConfig.target_update_every)))
+    return _pixel_locomotion("humanoid", _stored_targets(_preset_humanoid_state()))
+
+
+def _stored_targets(cfg: RunConfig) -> RunConfig:
+    # A pixel preset does not take its state preset's reanalysis (TrainConfig's defaults kept):
+    # unmeasured from pixels, where every reanalysed sample costs an encoder pass over a frame
+    # stack.
+    return replace(cfg, train=replace(cfg.train,
+                                      reanalyse_fraction=TrainConfig.reanalyse_fraction,
+                                      target_update_every=TrainConfig.target_update_every))
 
 
 _HOPPER = EnvConfig(env_id="Hopper-v5", bins=4)  # 4^3 = 64 joint actions

@@ -305,7 +305,7 @@ class SearchResult:
     root_prior: np.ndarray | None  # float64 [T, A] the (noised) prior the search used
     # full trees: node 0 is the root; parent -1 for the root
     node_parent: np.ndarray  # int32 [T, N]
-    node_action: np.ndarray  # int32 [T, N] action from parent (-1 root)
+    node_action: np.ndarray  # int64 [T, N] action from parent (-1 root): a joint index
     node_visits: np.ndarray  # int64 [T, N]
     node_value_sum: np.ndarray  # float64 [T, N] sum of values backed up from this node on
     node_reward_sum: np.ndarray  # float64 [T, N] sum of sampled incoming rewards
@@ -421,7 +421,7 @@ class _Trees:
     q: np.ndarray  # float64 [T (N + 1)] mean Q of a visited node (selection reads it per slot)
     v: np.ndarray  # float64 [T (N + 1)] mean backed-up value, the network's until first visited
     parent: np.ndarray  # int32 [T, N] (node numbers within the tree from here on)
-    action_in: np.ndarray  # int32 [T, N]
+    action_in: np.ndarray  # int64 [T, N] incoming action (a sampled grid's passes 2^31)
     edge_prior: np.ndarray  # float64 [T, N]
     num_nodes: np.ndarray  # int32 [T]
     qmin: np.ndarray  # float64 [T]
@@ -509,7 +509,7 @@ class BatchedMCTS:
             q=np.zeros(M, dtype=np.float64),
             v=np.zeros(M, dtype=np.float64),
             parent=np.full((T, N), -1, dtype=np.int32),
-            action_in=np.full((T, N), -1, dtype=np.int32),
+            action_in=np.full((T, N), -1, dtype=np.int64),
             edge_prior=np.zeros((T, N), dtype=np.float64),
             num_nodes=np.ones(T, dtype=np.int32),
             qmin=np.full(T, np.inf), qmax=np.full(T, -np.inf))

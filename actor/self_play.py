@@ -217,7 +217,7 @@ class SelfPlay:
             actor_run_id=self.actor_run_id, seq=self.seq, episode_id=self.episode_ids[i],
             start_step=rows.start_step, weights_version=int(min(rows.min_version, self.weights_version)),
             obs=np.stack(frames).astype(self.spec.frame_dtype),
-            actions=np.asarray(actions, dtype=np.int32),
+            actions=np.asarray(actions, dtype=np.int64),
             rewards=np.asarray(rewards, dtype=np.float32),
             policies=np.stack(pol).astype(np.float32),
             root_values=np.asarray(rv, dtype=np.float32),

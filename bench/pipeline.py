@@ -68,7 +68,7 @@ def _sample_segments(cfg, spec, n: int) -> list:
     else:
         obs = rng.standard_normal((R, *spec.frame_shape)).astype(np.float32)
     return [Segment(actor_run_id="bench", seq=i, episode_id=i, start_step=0, weights_version=-1,
-                    obs=obs, actions=rng.integers(0, A, size=R).astype(np.int32),
+                    obs=obs, actions=rng.integers(0, A, size=R).astype(np.int64),
                     rewards=np.ones(R, np.float32), policies=np.full((R, A), 1 / A, np.float32),
                     root_values=np.zeros(R, np.float32), ends_episode=False, terminated=False)
             for i in range(n)]

@@ -54,7 +54,7 @@ def write_log(run_dir: Path, preset: str = "hopper", sets: list[str] | None = No
         n = min(seg_len, total - written)
         ends = segments % EPISODE_SEGMENTS == EPISODE_SEGMENTS - 1 or written + n >= total
         rows = n + 1 if ends else n
-        actions = rng.integers(0, spec.num_actions, size=rows).astype(np.int32)
+        actions = rng.integers(0, spec.num_actions, size=rows).astype(np.int64)
         rewards = rng.standard_normal(rows).astype(np.float32)
         if ends:
             actions[-1], rewards[-1] = -1, 0.0

@@ -57,7 +57,9 @@ class ReplayBuffer:
         cap = self.capacity
         # np.zeros maps untouched pages lazily: a 1.2 GiB ring costs only what is filled.
         self.frames = np.zeros((cap, *self.frame_shape), dtype=self.frame_dtype)
-        self.action = np.full(cap, -2, dtype=np.int32)  # -2 empty, -1 final row of an episode
+        # int64: a sampled grid's joint index passes 2^31 (5^17 for Humanoid); -2 empty, -1
+        # the final row of an episode
+        self.action = np.full(cap, -2, dtype=np.int64)
         self.reward = np.zeros(cap, dtype=np.float32)
         self.root_value = np.full(cap, np.nan, dtype=np.float32)
         self.policy_idx = np.zeros((cap, self.P), dtype=np.int32)

@@ -143,8 +143,10 @@ class ReplayCore:
         restore_limits = wire.Limits(max_frames=16, max_frame_bytes=1 << 31,
                                      max_total_bytes=1 << 32)
         for rec in self.log.replay():
+            # a log written before protocol version 2 holds int32 actions: widened on the way in
+            frames = wire.upgrade_v1_segment(rec.frames, restore_limits) or rec.frames
             try:
-                seg = wire.decode_segment(rec.frames, restore_limits,
+                seg = wire.decode_segment(frames, restore_limits,
                                           expected_obs_shape=self.spec.frame_shape,
                                           expected_num_actions=self.spec.num_actions,
                                           expected_policy_width=self.policy_width)

@@ -666,8 +666,8 @@ def _stored_targets(cfg: RunConfig) -> RunConfig:
 _HOPPER = EnvConfig(env_id="Hopper-v5", bins=4)  # 4^3 = 64 joint actions
 _HALFCHEETAH = EnvConfig(env_id="HalfCheetah-v5", bins=4)  # 4^6 = 4096, factorized policy head
 # 17 actuators: no grid can be enumerated (3^17 joint actions), so Humanoid searches a sampled
-# grid of 3 bins per actuator (Sampled MuZero; 3^17 fits the 32-bit action index, 4^17 does
-# not). Run hum-sampled reached 367 at 43k env steps where the 64-action K-means codebook (paper
+# grid of 3 bins per actuator (Sampled MuZero; the int64 action index would take up to 13 bins).
+# Run hum-sampled reached 367 at 43k env steps where the 64-action K-means codebook (paper
 # Sec. V; env.action_mode=codebook, model.policy_head=joint) stayed at 205, what standing still
 # scores (docs/results/humanoid.md); the preset's Gumbel root over sampled actions, 440.5.
 _HUMANOID = EnvConfig(env_id="Humanoid-v5", action_mode="sampled", bins=3)

@@ -213,6 +213,21 @@ def _check_env_id(env_id: str) -> None:
                    f"{', '.join(known)}")
 
 
+MAX_SAMPLED_ACTIONS = 2**63
+"""A sampled grid's bins^act_dim must stay below this: an action is one int64 index."""
+
+
+def max_sampled_bins(act_dim: int) -> int:
+    """The most bins per actuator whose sampled grid fits the int64 action index (bins^act_dim <
+    MAX_SAMPLED_ACTIONS), counted with Python ints; 0 if not even 2 bins fit."""
+    most = int(MAX_SAMPLED_ACTIONS ** (1 / act_dim)) + 1  # a float guess, made exact below
+    while most > 1 and most**act_dim >= MAX_SAMPLED_ACTIONS:
+        most -= 1
+    while (most + 1) ** act_dim < MAX_SAMPLED_ACTIONS:
+        most += 1
+    return most if most >= 2 else 0
+
+
 def grid_action_table(low: np.ndarray, high: np.ndarray, bins: int) -> np.ndarray:
     """float32 [bins**act_dim, act_dim]: `bins` evenly spaced values per actuator from low to
     high (both ends included), joint enumeration in itertools.product order (first actuator
@@ -331,11 +346,13 @@ def make_spec(cfg: EnvConfig) -> EnvSpec:
                 f"env.action_mode=codebook (build one with `lucidzero codebook`)")
         table: np.ndarray | None = grid_action_table(low, high, cfg.bins)
     elif cfg.action_mode == "sampled":
-        if cfg.bins**act_dim >= 2**31:  # segments and the replay hold int32 action indices
-            most = max(b for b in range(2, cfg.bins + 1) if b**act_dim < 2**31) \
-                if 2**act_dim < 2**31 else 0
+        # Segments, the wire and the replay hold int64 action indices: count with Python ints
+        # (never built, never overflowed) and refuse what an int64 cannot index.
+        if cfg.bins**act_dim >= MAX_SAMPLED_ACTIONS:
+            most = max_sampled_bins(act_dim)
             raise EnvError(f"{cfg.bins}^{act_dim} = {cfg.bins**act_dim} joint actions do not fit "
-                           f"the 32-bit action index; env.bins at most {most} for {cfg.env_id} "
+                           f"the 64-bit action index (bins^act_dim must be below 2^63 = "
+                           f"{MAX_SAMPLED_ACTIONS}); env.bins at most {most} for {cfg.env_id} "
                            f"with env.action_mode=sampled")
         table = None
     else:

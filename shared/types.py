@@ -28,7 +28,7 @@ class Segment:
     start_step: int  # step index (within the episode) of row 0
     weights_version: int  # version of the weights the actions were chosen with (-1: random)
     obs: np.ndarray  # uint8 [R, H, W, 3] (pixels) or float32 [R, D] (state)
-    actions: np.ndarray  # int32 [R]; -1 on the episode's final row
+    actions: np.ndarray  # int64 [R] joint action index (every action mode); -1 on the final row
     rewards: np.ndarray  # float32 [R]; reward after the row's action (0 on the final row)
     policies: np.ndarray  # float32 [R, A]; search visit distribution (uniform for random play)
     root_values: np.ndarray  # float32 [R]; search root value, NaN where there was no search

@@ -307,7 +307,7 @@ def test_tensorboard_images(smoke_run):
     ep = play_episodes(loaded, 6, policy="random", seed=1)[0]
     n = ep.length
     seg = Segment(actor_run_id="t", seq=0, episode_id=0, start_step=0, weights_version=0,
-                  obs=ep.frames, actions=np.r_[ep.actions, -1].astype(np.int32),
+                  obs=ep.frames, actions=np.r_[ep.actions, -1].astype(np.int64),
                   rewards=np.r_[ep.rewards, 0].astype(np.float32),
                   policies=np.zeros((n + 1, loaded.spec.num_actions), np.float32),
                   root_values=np.zeros(n + 1, np.float32), ends_episode=True, terminated=False)

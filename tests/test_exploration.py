@@ -89,7 +89,7 @@ def test_the_replay_finds_the_moves_the_noise_made():
             for _ in range(12):
                 sp.play_move()
             rows = sp.rows[0]
-            actions = np.asarray(rows.actions, np.int32)
+            actions = np.asarray(rows.actions, np.int64)
             off = off_policy_moves(actions, np.stack(rows.policies),
                                    np.asarray(rows.root_values, np.float32), grid)
         finally:

@@ -50,7 +50,8 @@ def _mutations(rng: np.random.Generator, header: dict, arrays: list[bytes], conf
         what = "grown_frame"
         frames[i] = frames[i] + rng.bytes(int(rng.integers(1, 64)))
     elif what == "version":
-        h["v"] = int(rng.choice([0, 2, 99, -1, 2**40]))
+        h["v"] = int(rng.choice([0, wire.PROTOCOL_VERSION - 1, wire.PROTOCOL_VERSION + 1, 99, -1,
+                                2**40]))
     elif what == "kind":
         h["k"] = int(rng.choice([0, 16, 99, -3, int(Kind.BATCH), int(Kind.ACK)]))
     elif what == "dtype" and specs:
@@ -103,7 +104,7 @@ def make_segment(spec, run_id: str, seq: int, rows: int = 10):
     return Segment(actor_run_id=run_id, seq=seq, episode_id=0, start_step=seq * rows,
                    weights_version=-1,
                    obs=rng.integers(0, 256, size=(rows, *spec.frame_shape), dtype=np.uint8),
-                   actions=rng.integers(0, A, size=rows).astype(np.int32),
+                   actions=rng.integers(0, A, size=rows).astype(np.int64),
                    rewards=rng.standard_normal(rows).astype(np.float32),
                    policies=pol / pol.sum(axis=1, keepdims=True),
                    root_values=rng.standard_normal(rows).astype(np.float32),

@@ -758,6 +758,42 @@ def test_single_actuator_q_equals_a_plain_loop_over_the_search_calls(name):
     torch.testing.assert_close(q, want, rtol=1e-4, atol=1e-4)
 
 
+def test_sampled_decode_of_joint_indices_past_32_bits_is_exact():
+    """Humanoid at env.bins=5 (5^17 ~ 7.6e11 joint actions): the model's decode of an int64
+    joint index into per-actuator bins (the dynamics' and the Q head's action input) is
+    shared.envs' numpy decode for indices past 2^31 and 2^32 (a float32 or int32 step on the
+    way would break it), action_of_bins inverts it, and the search's and the loss's dynamics
+    steps take such indices."""
+    from shared.envs import grid_bins as np_grid_bins
+
+    cfg = load_config("humanoid-state", None, ["env.bins=5", "model.q_head=true"])
+    spec = make_spec(cfg.env)
+    model = _model(cfg, spec).eval()
+    A, D, nb = spec.num_actions, spec.act_dim, spec.bins
+    assert A == 5**17 and model.action_radix.dtype == torch.int64
+    rng = np.random.default_rng(0)
+    idx = np.r_[[0, 1, 2**31 - 1, 2**31, 2**31 + 1, 2**32 - 1, 2**32, 2**32 + 1, 2**39 + 3,
+                 A - 2, A - 1], rng.integers(2**31, A, size=40)].astype(np.int64)
+    bins = np_grid_bins(idx, D, nb)  # int64 [n, 17]
+    action = torch.from_numpy(idx)
+    got = model.action_inputs(action)
+    torch.testing.assert_close(got, torch.from_numpy(bins).float() * (2.0 / (nb - 1)) - 1.0,
+                               rtol=0, atol=0)
+    assert model.action_of_bins(torch.from_numpy(bins)).tolist() == idx.tolist()
+    mid = (spec.action_high + spec.action_low) / 2
+    half = (spec.action_high - spec.action_low) / 2
+    np.testing.assert_allclose(got.numpy(), (spec.action_values(idx) - mid) / half, atol=1e-6)
+    # the search's step, the training unroll's and the Q head take them (no 5^17-wide table)
+    state = model.root_from_latent(torch.zeros(idx.size, model.latent_dim))
+    nxt, reward = model.dynamics_inference(state, action, None)
+    with torch.no_grad():
+        nxt2, _, _ = model.transition(state, action, None)
+        q = model.q_inference(state, action)
+    assert torch.isfinite(nxt).all() and torch.isfinite(reward).all()
+    assert torch.isfinite(nxt2).all() and torch.isfinite(q).all()
+    assert (got[9] != got[10]).sum() == 1  # A - 2 and A - 1 differ in the last actuator only
+
+
 def _single_actuator_changes(spec, drawn: torch.Tensor):
     """(row, actuator i, bin b, action index) of every single-actuator change of the joint
     actions `drawn` [B, act_dim], one at a time: the index found in the grid's table (an

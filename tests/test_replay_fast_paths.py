@@ -35,7 +35,7 @@ def make_segment(rows: int = 5, *, pixels: bool = True, ends: bool = False, seed
     rng = np.random.default_rng(seed)
     obs = rng.integers(0, 256, size=(rows, *OBS), dtype=np.uint8) if pixels else \
         rng.standard_normal((rows, 6)).astype(np.float32)
-    actions = rng.integers(0, A, size=rows).astype(np.int32)
+    actions = rng.integers(0, A, size=rows).astype(np.int64)
     policies = rng.random((rows, A)).astype(np.float32) + 0.05
     policies /= policies.sum(axis=1, keepdims=True)
     root = rng.standard_normal(rows).astype(np.float32)
@@ -61,15 +61,20 @@ def raw_frames(seg: Segment, **changes) -> list[bytes]:
     return [bytes(f) for f in frames]
 
 
-def decoder(obs_shape=OBS) -> wire.SegmentDecoder:
-    return wire.SegmentDecoder(LIMITS, config_hash=CFG, expected_obs_shape=obs_shape,
-                               expected_num_actions=A)
+NARROW = dict(expected_num_actions=A)
+# a sampled grid of Humanoid at env.bins=5: 5^17 joint actions, policy rows of width A
+BIG = 5**17
+WIDE = dict(expected_num_actions=BIG, expected_policy_width=A)
 
 
-def full(frames, obs_shape=OBS) -> Segment | None:
+def decoder(obs_shape=OBS, expect=NARROW) -> wire.SegmentDecoder:
+    return wire.SegmentDecoder(LIMITS, config_hash=CFG, expected_obs_shape=obs_shape, **expect)
+
+
+def full(frames, obs_shape=OBS, expect=NARROW) -> Segment | None:
     try:
         return wire.decode_segment(frames, LIMITS, config_hash=CFG, expected_obs_shape=obs_shape,
-                                   expected_num_actions=A)
+                                   **expect)
     except WireError:
         return None
 
@@ -85,11 +90,11 @@ def same_segment(a: Segment, b: Segment) -> None:
             assert type(x) is type(y) and x == y, f.name
 
 
-def check_agrees(messages: list[list[bytes]], obs_shape=OBS) -> list:
+def check_agrees(messages: list[list[bytes]], obs_shape=OBS, expect=NARROW) -> list:
     """Each message alone and all of them together: never accepted where the full decode
     refuses, and the same Segment where both accept."""
-    want = [full(m, obs_shape) for m in messages]
-    dec = decoder(obs_shape)
+    want = [full(m, obs_shape, expect) for m in messages]
+    dec = decoder(obs_shape, expect)
     alone = [dec.try_decode(m) for m in messages]
     parsed = [dec.parse(m) for m in messages]
     ok = [p for p in parsed if p is not None]
@@ -123,10 +128,10 @@ def test_valid_segments_take_the_fast_path():
 
 
 BREAKS = {
-    "action too large": dict(actions=np.array([0, 4, 1, 2, 1], np.int32)),
-    "action below -1": dict(actions=np.array([0, -2, 1, 2, 1], np.int32)),
-    "-1 before the last row": dict(actions=np.array([0, -1, 1, 2, 1], np.int32)),
-    "-1 without ends": dict(actions=np.array([0, 1, 1, 2, -1], np.int32)),
+    "action too large": dict(actions=np.array([0, 4, 1, 2, 1], np.int64)),
+    "action below -1": dict(actions=np.array([0, -2, 1, 2, 1], np.int64)),
+    "-1 before the last row": dict(actions=np.array([0, -1, 1, 2, 1], np.int64)),
+    "-1 without ends": dict(actions=np.array([0, 1, 1, 2, -1], np.int64)),
     "ends without -1": dict(ends_episode=True),
     "terminated without ends": dict(terminated=True),
     "negative policy": dict(policies=np.array([[1.1, -0.1, 0, 0]] + [[1, 0, 0, 0]] * 4,
@@ -138,7 +143,7 @@ BREAKS = {
     "NaN policy": dict(policies=np.array([[np.nan, 1, 0, 0]] + [[1, 0, 0, 0]] * 4, np.float32)),
     "obs of another env": dict(obs=np.zeros((5, 4, 4, 3), np.uint8)),
     "rows differ": dict(rewards=np.zeros(4, np.float32)),
-    "actions int64": dict(actions=np.zeros(5, np.int64)),
+    "actions int32": dict(actions=np.zeros(5, np.int32)),
     "empty run id": dict(actor_run_id=""),
 }
 
@@ -170,7 +175,8 @@ def test_header_oddities_are_left_to_the_full_decode():
         {**h, "meta": {**h["meta"], "extra": 1}},  # allowed by the full decode: slow path
         {**h, "arrays": [[n, d, [float(x) for x in s]] for n, d, s in h["arrays"]]},
         {**h, "cfg": "feedfeed"},
-        {**h, "v": 2},
+        {**h, "v": wire.PROTOCOL_VERSION + 1},
+        {**h, "v": 1},  # the int32 actions' version: refused by both (replay logs upgrade it)
         {**h, "k": int(Kind.SAMPLE)},
     ]
     dec = decoder()
@@ -183,6 +189,63 @@ def test_header_oddities_are_left_to_the_full_decode():
         assert dec.try_decode(message) is None
         check_agrees([message])
     assert dec.try_decode(frames) is not None  # and the cache of layouts was not spoiled
+
+
+def wide_segment(actions, seed: int = 0) -> list[bytes]:
+    """Frames of a segment whose joint indices are `actions` (int64; -1 last: it ends)."""
+    actions = np.asarray(actions, np.int64)
+    seg = make_segment(actions.size, ends=bool(actions[-1] == -1), seed=seed)
+    return raw_frames(seg, actions=actions)
+
+
+WIDE_VALID = [[BIG - 1, 2**31, 2**32 + 7, 2**31 - 1, 0], [BIG - 1, 3, -1], [2**32], [-1],
+              [2**33, BIG - 2, 1, 2**31 + 1, 5, -1]]
+
+
+def test_joint_indices_past_32_bits_take_the_fast_path():
+    messages = [wide_segment(a, seed=i) for i, a in enumerate(WIDE_VALID)]
+    alone = check_agrees(messages, expect=WIDE)
+    assert all(got is not None for got in alone)
+    dec = decoder(expect=WIDE)
+    together = dec.build([dec.parse(m) for m in messages])  # the joined-batch path
+    for got, want in zip(together, WIDE_VALID, strict=True):
+        assert got is not None and got.segment.actions.tolist() == want
+        assert got.segment.actions.dtype == np.int64
+
+
+WIDE_BREAKS = {
+    "action = A": [0, BIG, 1, 2, 1],
+    "last action = A": [0, 1, BIG],
+    "action 2^62": [0, 2**62, 1],
+    "action int64 max": [2**63 - 1, 1],
+    "action below -1": [0, -2, 1],
+    "action -2^40": [-(2**40), 1, 2],  # its uint64 view is huge, as is its uint32 view's
+    "action -2^32 + 1": [-(2**32) + 1, 1],  # its low 32 bits read 1: no uint32 view may pass it
+    "int64 min": [-(2**63), -1],
+    "-1 before the last row": [BIG - 1, -1, 1],
+}
+
+
+@pytest.mark.parametrize("case", sorted(WIDE_BREAKS))
+def test_broken_joint_indices_are_refused_on_both_paths(case):
+    broken = wide_segment(WIDE_BREAKS[case], seed=9)
+    assert full(broken, expect=WIDE) is None
+    with pytest.raises(WireError, match="action"):  # the full decode says why
+        wire.decode_segment(broken, LIMITS, config_hash=CFG, expected_obs_shape=OBS, **WIDE)
+    good = [wide_segment(a, seed=i) for i, a in enumerate(WIDE_VALID)]
+    alone = check_agrees([*good[:2], broken, *good[2:]], expect=WIDE)
+    assert alone[2] is None and sum(a is not None for a in alone) == len(good)
+
+
+EDGES = [-(2**63), -(2**32), -(2**31) - 1, -2, -1, 0, 1, 2**31 - 1, 2**31, 2**32 - 1, 2**32,
+         BIG - 1, BIG, BIG + 1, 2**63 - 1]
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=list(HealthCheck))
+@given(st.lists(st.lists(st.sampled_from(EDGES), min_size=1, max_size=6), min_size=1,
+                max_size=4))
+def test_fuzz_joint_indices_at_the_edges_agree(action_lists):
+    check_agrees([wide_segment(a, seed=i) for i, a in enumerate(action_lists)], expect=WIDE)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -56,7 +56,7 @@ def make_segment(spec, run_id: str, seq: int, *, episode: int = 0, start: int | 
         obs = rng.integers(0, 256, size=(rows, *shape), dtype=np.uint8)
     else:
         obs = rng.standard_normal((rows, *shape)).astype(np.float32)
-    actions = rng.integers(0, A, size=rows).astype(np.int32)
+    actions = rng.integers(0, A, size=rows).astype(np.int64)
     if ends:
         actions[-1] = -1
     policies = rng.random((rows, A)).astype(np.float32) + 0.1
@@ -102,7 +102,8 @@ def acks_for(client: ReplayClient, n: int, timeout_s: float = 10.0) -> list[tupl
 def log_seqs(run_dir: Path, spec) -> list[tuple[str, int]]:
     log = SegmentLog(run_dir / "replay")
     out = [(s.actor_run_id, s.seq) for s in
-           (wire.decode_segment(r.frames, expected_obs_shape=spec.frame_shape) for r in log.replay())]
+           (wire.decode_segment(wire.upgrade_v1_segment(r.frames) or r.frames,
+                                expected_obs_shape=spec.frame_shape) for r in log.replay())]
     log.close()
     return out
 
@@ -367,6 +368,57 @@ def test_restore_after_restart_keeps_transitions_and_dedupe(tmp_path, cfg, spec)
         assert sorted(acks_for(a, 2)) == [(2, True), (4, False)]
         assert a.stats()["replay/transitions"] == 99
         a.close()
+
+
+def version_1_record(seg: Segment, config_hash: str) -> list[bytes]:
+    """A SEGMENT as a replay log written before protocol version 2 holds it: int32 actions."""
+    frames = wire.encode(wire.Kind.SEGMENT, run_id=seg.actor_run_id, seq=seg.seq,
+                         config_hash=config_hash, weights_version=seg.weights_version,
+                         meta={"episode_id": seg.episode_id, "start_step": seg.start_step,
+                               "ends_episode": seg.ends_episode, "terminated": seg.terminated},
+                         arrays={"obs": seg.obs, "actions": seg.actions.astype(np.int32),
+                                 "rewards": seg.rewards, "policies": seg.policies,
+                                 "root_values": seg.root_values})
+    header = msgpack.unpackb(bytes(frames[0]), raw=False)
+    header["v"] = 1
+    return [msgpack.packb(header, use_bin_type=True), *(bytes(f) for f in frames[1:])]
+
+
+def test_restore_reads_a_version_1_log_with_int32_actions(tmp_path, cfg, spec):
+    """A run directory from before int64 actions: its logged segments are widened on restore
+    (the same rows as a version-2 log gives), and new ones are appended after them."""
+    h = cfg.config_hash()
+    segs = [make_segment(spec, "r", i, ends=i == 2) for i in range(3)]
+    log = SegmentLog(tmp_path / "old" / "replay", fsync="none")
+    list(log.replay())  # open for appends, as the server does
+    for seg in segs[:2]:
+        log.append(version_1_record(seg, h))
+    log.append([bytes(f) for f in wire.segment_to_frames(segs[2], h)])  # a mixed log
+    log.close()
+    new = SegmentLog(tmp_path / "new" / "replay", fsync="none")
+    list(new.replay())
+    for seg in segs:
+        new.append([bytes(f) for f in wire.segment_to_frames(seg, h)])
+    new.close()
+    old_srv = make_server(cfg, spec, tmp_path / "old")
+    new_srv = make_server(cfg, spec, tmp_path / "new")
+    try:
+        assert old_srv.restore_report.segments == 3 and old_srv.restore_report.skipped == 0
+        assert old_srv.buffer.action.dtype == np.int64
+        for k in ("frames", "action", "reward", "key", "step", "next", "version"):
+            assert np.array_equal(getattr(old_srv.buffer, k), getattr(new_srv.buffer, k)), k
+        assert old_srv.buffer.action[:3 * ROWS].tolist() == \
+            np.concatenate([s.actions for s in segs]).tolist()
+    finally:
+        old_srv.close()
+        new_srv.close()
+    with serving(make_server(cfg, spec, tmp_path / "old")) as srv:
+        assert srv.restore_report.segments == 3
+        a = ReplayClient(srv.address, "actor", h, "r")
+        a.send_segment(make_segment(spec, "r", 3, episode=1, start=0))
+        assert acks_for(a, 1) == [(3, False)]
+        a.close()
+    assert log_seqs(tmp_path / "old", spec) == [("r", 0), ("r", 1), ("r", 2), ("r", 3)]
 
 
 def test_torn_last_record_is_skipped_and_good_records_kept(tmp_path, cfg, spec):

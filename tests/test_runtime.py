@@ -259,7 +259,7 @@ def test_segment_window_bounds():
 
     def seg(seq):
         z = np.zeros(1, np.float32)
-        return Segment("r", seq, 0, 0, -1, np.zeros((1, 2), np.float32), np.zeros(1, np.int32),
+        return Segment("r", seq, 0, 0, -1, np.zeros((1, 2), np.float32), np.zeros(1, np.int64),
                        z, np.ones((1, 1), np.float32), z, False, False)
 
     w = SegmentWindow(max_segments=3, max_bytes=100)

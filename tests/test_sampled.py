@@ -1,11 +1,12 @@
 """Sampled search over a grid that is never enumerated (env.action_mode=sampled, Sampled MuZero):
 the candidate draws, the batched search against its one-tree twin, hand-made models whose best
 action is known (one of them continuous), the marginal policy target and its loss, the env and
-the wire with 3^17 Humanoid actions.
+the wire with 3^17 and 5^17 Humanoid actions.
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 
 import numpy as np
@@ -226,6 +227,34 @@ def _count(node) -> int:
     return 1 + sum(_count(c) for c in node.children.values())
 
 
+@pytest.mark.parametrize("root", ["puct", "gumbel"])
+def test_sampled_trees_keep_joint_indices_past_32_bits(root):
+    """Humanoid's grid at env.bins=5 (5^17 joint actions): every node of the batched trees
+    holds the int64 index of its incoming action (the pictures read them), the one the
+    one-tree twin expanded, and the root's candidates are the twin's."""
+    D, bins, T, sims = 17, 5, 2, 24
+    model = GridToy(D, bins, seed=2)
+    cfg = _scfg(sims, 8, max_depth=6, root=root, gumbel_considered=8)
+    g = torch.Generator().manual_seed(3)
+    root_state = torch.randn(T, 4, generator=g, dtype=torch.float64)
+    root_logits, root_value = (t.numpy() for t in model.prediction_inference(root_state))
+    res = BatchedMCTS(cfg, bins**D, GAMMA, grid=(D, bins)).run(
+        model, root_state, root_logits, root_value, [np.random.default_rng(s) for s in (1, 2)],
+        True)
+    assert res.node_action.dtype == np.int64
+    for t, s in enumerate((1, 2)):
+        _, _, ref = search_one(model, root_state[t:t + 1], root_logits[t], float(root_value[t]),
+                               cfg, GAMMA, np.random.default_rng(s), True, grid=(D, bins))
+        nodes = [ref]
+        for i in range(1, int(res.num_nodes[t])):
+            a = int(res.node_action[t, i])
+            parent = nodes[int(res.node_parent[t, i])]
+            assert 0 <= a < bins**D and a in parent.children, (i, a)
+            nodes.append(parent.children[a])
+        assert len(nodes) == _count(ref)
+        assert max(int(a) for a in res.node_action[t]) > 2**32
+
+
 @pytest.mark.parametrize("add_noise", [False, True])
 @pytest.mark.parametrize("max_depth,k,m,simulations", [(50, 8, 8, 20), (3, 16, 6, 32),
                                                        (50, 4, 16, 10)])
@@ -428,7 +457,7 @@ def test_sampled_grid_spec_matches_the_enumerated_grid():
     np.testing.assert_array_equal(s.action_values(np.arange(4096)), g.action_table)
 
 
-def test_humanoid_runs_sampled_with_no_joint_cap_and_refuses_a_grid_too_big_to_index():
+def test_humanoid_runs_sampled_with_no_joint_cap():
     from actor.self_play import SelfPlay
     from shared.models import build_model
 
@@ -447,8 +476,28 @@ def test_humanoid_runs_sampled_with_no_joint_cap_and_refuses_a_grid_too_big_to_i
         np.testing.assert_allclose(pol.reshape(17, 3).sum(1), 1 / 17, atol=1e-6)
     finally:
         sp.close()
-    with pytest.raises(EnvError, match="env.bins at most 3"):
-        make_spec(replace(cfg.env, bins=4))
+
+
+def test_humanoid_sampled_grid_takes_5_bins_and_refuses_one_too_big_for_int64():
+    """The joint index is int64: 5^17 (7.6e11) and 13^17 (8.7e18) fit, 14^17 passes 2^63."""
+    from shared.envs import MAX_SAMPLED_ACTIONS, max_sampled_bins
+
+    cfg = load_config("humanoid-state", None, ["env.bins=5"])
+    spec = make_spec(cfg.env)
+    assert spec.num_actions == 5**17 > 2**32 and spec.policy_width == 17 * 5
+    assert spec.action_table is None
+    last = spec.num_actions - 1  # every actuator at its top bin: the control range's high end
+    np.testing.assert_array_equal(spec.action_values(last), spec.action_high)
+    assert make_spec(replace(cfg.env, bins=13)).num_actions == 13**17
+    assert max_sampled_bins(17) == 13 and MAX_SAMPLED_ACTIONS == 2**63
+    for bins in (14, 1000):
+        with pytest.raises(EnvError) as info:
+            make_spec(replace(cfg.env, bins=bins))
+        text = str(info.value)
+        assert f"{bins}^17 = {bins**17}" in text and "2^63" in text, text
+        assert "env.bins at most 13 for Humanoid-v5" in text, text
+    assert max_sampled_bins(1) == 2**63 - 1 and max_sampled_bins(62) == 2
+    assert max_sampled_bins(63) == 0  # 2^63 itself does not fit
 
 
 def test_sampled_needs_a_factorized_head():
@@ -464,7 +513,7 @@ def test_wire_takes_marginal_policies_and_joint_actions_beyond_the_width():
     pol = np.full((R, W), 1 / W, dtype=np.float32)
     seg = Segment(actor_run_id="a", seq=0, episode_id=0, start_step=0, weights_version=1,
                   obs=np.zeros((R, 17), np.float32),
-                  actions=np.array([4095, 17, 300, 2, -1], np.int32),
+                  actions=np.array([4095, 17, 300, 2, -1], np.int64),
                   rewards=np.zeros(R, np.float32), policies=pol,
                   root_values=np.zeros(R, np.float32), ends_episode=True, terminated=False)
     frames = wire.segment_to_frames(seg, "h", num_actions=A)
@@ -476,7 +525,7 @@ def test_wire_takes_marginal_policies_and_joint_actions_beyond_the_width():
         np.testing.assert_array_equal(got.actions, seg.actions)
     with pytest.raises(wire.WireError, match="actions must be in"):  # the width is no bound
         wire.segment_to_frames(seg, "h")
-    bad = replace(seg, actions=np.array([4096, 17, 300, 2, -1], np.int32))
+    bad = replace(seg, actions=np.array([4096, 17, 300, 2, -1], np.int64))
     with pytest.raises(wire.WireError, match="actions must be in"):
         wire.decode_segment(wire.encode(wire.Kind.SEGMENT, run_id="a", seq=0, config_hash="h",
                                         weights_version=1,
@@ -514,7 +563,7 @@ def test_replay_server_and_client_carry_a_sampled_grid(tmp_path):
     try:
         R, W = 6, spec.policy_width
         rng = np.random.default_rng(0)
-        actions = rng.integers(W, spec.num_actions, size=R).astype(np.int32)
+        actions = rng.integers(W, spec.num_actions, size=R).astype(np.int64)
         res_visits = rng.random((R, 4))
         res_actions = rng.integers(0, spec.num_actions, size=(R, 4))
         pol = grid_marginals(res_actions, res_visits, spec.act_dim, spec.bins).astype(np.float32)
@@ -566,6 +615,36 @@ def test_inline_training_runs_on_a_sampled_grid(tmp_path):
     assert (run / "eval.csv").read_text().count("\n") >= 2
     spec = json.loads((run / "env_spec.json").read_text())
     assert spec["action_table"] is None and spec["num_actions"] == 3**17
+
+
+def test_inline_training_runs_on_humanoid_with_5_bins(tmp_path):
+    """Inline training (the loop `lucidzero train --inline` runs, in-process) on Humanoid's
+    5^17 sampled grid, whose joint indices pass 2^32: bootstrap, pretraining, a few hundred
+    updates on unrolls of those indices, search, evaluations; the replay holds them as played."""
+    from launch.inline import inline_loop
+    from shared.metrics import EvalRecord, read_metrics
+
+    class NoStop:
+        set = False
+
+    cfg = load_config("humanoid-state", None, [
+        "env.bins=5", "train.bootstrap_samples=100", "train.pretrain_steps=20",
+        "train.updates_per_env_step=1", "max_env_steps=330", "search.simulations=4",
+        "actor.num_envs=2", "eval.every_updates=120", "eval.episodes=1", "eval.prior_episodes=1",
+        "env.max_episode_steps=30", "train.batch_size=8"])
+    loop = inline_loop(cfg, tmp_path, log=lambda s: None, stop=NoStop())
+    summary = loop.run()
+    assert summary["env_steps"] >= 330 and summary["learner_step"] >= 200
+    evals = [EvalRecord.from_row(r) for r in read_metrics(tmp_path / "eval.csv")]
+    assert len(evals) >= 2 and all(np.isfinite(e.return_mean) for e in evals)
+    rows = read_metrics(tmp_path / "metrics.csv")
+    assert any(r["phase"] == "pretrain" for r in rows) and any(r["phase"] == "train" for r in rows)
+    replay = loop.source.replay
+    played = replay.action[replay.action >= 0]
+    assert replay.action.dtype == np.int64 and played.size >= 300
+    assert played.max() < 5**17 and (played > 2**32).mean() > 0.9  # nearly all pass 2^32
+    spec = json.loads((tmp_path / "env_spec.json").read_text())
+    assert spec["action_table"] is None and spec["num_actions"] == 5**17
 
 
 @pytest.mark.parametrize("search, text", [

@@ -211,7 +211,7 @@ spec = make_spec(cfg.env)
 out = {"run_id": run_id}
 rows = 5
 seg = Segment(run_id, 0, 0, 0, -1, np.zeros((rows, *spec.frame_shape), spec.frame_dtype),
-              np.zeros(rows, np.int32), np.zeros(rows, np.float32),
+              np.zeros(rows, np.int64), np.zeros(rows, np.float32),
               np.full((rows, spec.num_actions), 1 / spec.num_actions, np.float32),
               np.zeros(rows, np.float32), False, False)
 try:

@@ -64,7 +64,7 @@ def make_episode(rng: np.random.Generator, actor: str, eid: int, T: int, *, comp
         obs = np.empty((R, *pixels), dtype=np.uint8)
         for s in range(R):
             obs[s] = (eid * 37 + s * 5 + 1) % 256
-    actions = rng.integers(0, A, size=R).astype(np.int32)
+    actions = rng.integers(0, A, size=R).astype(np.int64)
     rewards = rng.normal(size=R).astype(np.float32)
     policies = rng.dirichlet(np.ones(A), size=R).astype(np.float32)
     root_values = rng.normal(size=R).astype(np.float32)
@@ -148,7 +148,7 @@ def test_nstep_targets_equal_plain_loop(n, seed):
 
 def test_nstep_targets_bootstrap_and_termination_by_hand():
     # rewards 1, 2, 3 then a terminal final row; values 10, 20, 30, (final NaN)
-    ep = Episode("a", 0, np.zeros((4, D), np.float32), np.array([0, 1, 2, -1], np.int32),
+    ep = Episode("a", 0, np.zeros((4, D), np.float32), np.array([0, 1, 2, -1], np.int64),
                  np.array([1, 2, 3, 0], np.float32), np.full((4, A), 0.2, np.float32),
                  np.array([10, 20, 30, np.nan], np.float32), complete=True, terminated=True)
     buf = _buffer()
@@ -546,7 +546,7 @@ def test_off_policy_moves_by_hand():
     from replay.buffer import off_policy_moves
 
     # joint policies over 5 actions: a move is off where its own entry is 0
-    actions = np.array([0, 3, 3, 2, -1], np.int32)
+    actions = np.array([0, 3, 3, 2, -1], np.int64)
     pol = np.full((5, A), 0.2, np.float32)
     pol[1, 3] = 0.0
     pol[2, 3] = 0.0
@@ -559,7 +559,7 @@ def test_off_policy_moves_by_hand():
                      [.5, 0, 0, 0, 0, .5]],   # actuator 0's bin 1 never visited
                     np.float32)
     np.testing.assert_array_equal(
-        off_policy_moves(np.array([5, 5, 5], np.int32), marg, np.ones(3, np.float32), (2, 3)),
+        off_policy_moves(np.array([5, 5, 5], np.int64), marg, np.ones(3, np.float32), (2, 3)),
         [False, True, True])
 
 
@@ -590,3 +590,54 @@ def test_cut_targets_equal_plain_loop(n, seed):
         own = ep.off & np.isfinite(want)
         np.testing.assert_allclose(z[own], v[own])
     assert cut_somewhere
+
+
+def test_joint_indices_past_32_bits_are_stored_and_sampled_unchanged():
+    """A sampled grid of Humanoid at env.bins=5 (5^17 joint actions, marginal policy rows of
+    17 x 5): the ring keeps each index as sent (add and add_many), unrolls carry them, and the
+    off-policy test decodes them into the bins their policies visited."""
+    from actor.mcts import grid_marginals
+    from shared.envs import grid_bins
+
+    act_dim, bins = 17, 5
+    big, W = bins**act_dim, act_dim * bins
+    rng = np.random.default_rng(0)
+
+    def segment(seq: int, actions: np.ndarray) -> Segment:
+        R = actions.shape[0]
+        pol = grid_marginals(np.maximum(actions, 0)[:, None], np.ones((R, 1)), act_dim, bins)
+        pol[actions < 0] = 0.0
+        return Segment(actor_run_id="a", seq=seq, episode_id=seq, start_step=0,
+                       weights_version=1, obs=rng.standard_normal((R, D)).astype(np.float32),
+                       actions=actions, rewards=np.ones(R, np.float32),
+                       policies=pol.astype(np.float32), root_values=np.zeros(R, np.float32),
+                       ends_episode=bool(actions[-1] == -1), terminated=False)
+
+    played = [np.array([big - 1, 2**31, 2**32 + 7, 2**31 - 1, -1], np.int64),
+              np.r_[rng.integers(2**31, big, size=6, dtype=np.int64), -1],
+              np.r_[rng.integers(0, big, size=4, dtype=np.int64), -1]]
+    one = ReplayBuffer(100, (D,), np.float32, W, policy_entries=W, frame_stack=1,
+                       grid=(act_dim, bins))
+    many = ReplayBuffer(100, (D,), np.float32, W, policy_entries=W, frame_stack=1,
+                        grid=(act_dim, bins))
+    segs = [segment(i, a) for i, a in enumerate(played)]
+    rows = [one.add(s) for s in segs]
+    many_rows = many.add_many(segs)
+    assert np.array_equal(one.action, many.action)
+    for buf in (one, many):
+        assert buf.action.dtype == np.int64
+        for r, a in zip(rows, played, strict=True):
+            assert buf.action[r].tolist() == a.tolist()
+        assert not buf.off_policy.any()  # every played index decodes to its visited bins
+    assert np.concatenate(rows).tolist() == many_rows.tolist()
+    # unrolls of K = 3 from every decision row: step k's action is the row k steps on
+    start = np.concatenate([r[:-1] for r in rows])
+    b = one.sample(start.size, 3, 2, GAMMA, rng, rows=start)
+    assert b.actions.dtype == np.int64
+    for i, row in enumerate(start.tolist()):
+        ep = next(j for j, r in enumerate(rows) if row in r.tolist())
+        t = rows[ep].tolist().index(row)
+        real = [a for a in played[ep][t:t + 3].tolist() if a >= 0]
+        assert b.actions[i, :len(real)].tolist() == real
+    np.testing.assert_array_equal(grid_bins(b.actions[:, 0], act_dim, bins),
+                                  grid_bins(one.action[start], act_dim, bins))

@@ -43,7 +43,7 @@ def make_segment(rows: int = 5, num_actions: int = 4, pixels: bool = True, ends:
         obs = rng.integers(0, 256, size=(rows, 8, 8, 3), dtype=np.uint8)
     else:
         obs = rng.standard_normal((rows, 6)).astype(np.float32)
-    actions = rng.integers(0, num_actions, size=rows).astype(np.int32)
+    actions = rng.integers(0, num_actions, size=rows).astype(np.int64)
     rewards = rng.standard_normal(rows).astype(np.float32)
     policies = rng.random((rows, num_actions)).astype(np.float32)
     policies /= policies.sum(axis=1, keepdims=True)
@@ -520,16 +520,16 @@ SEGMENT_BREAKS = {
     "state obs float64": (dict(obs=np.zeros((5, 6), np.float64)), "bad_dtype"),
     "state obs 3 dims": (dict(obs=np.zeros((5, 6, 1), np.float32)), "bad_shape"),
     "obs int16": (dict(obs=np.zeros((5, 6), np.int16)), "bad_dtype"),
-    "actions int64": (dict(actions=SEG.actions.astype(np.int64)), "bad_dtype"),
+    "actions int32": (dict(actions=SEG.actions.astype(np.int32)), "bad_dtype"),
     "rewards float64": (dict(rewards=SEG.rewards.astype(np.float64)), "bad_dtype"),
     "policies 1 dim": (dict(policies=SEG.policies[:, 0].copy()), "bad_shape"),
-    "action too large": (dict(actions=np.array([0, 4, 1, 2, -1], np.int32)), "bad_segment"),
-    "action below -1": (dict(actions=np.array([0, -2, 1, 2, -1], np.int32)), "bad_segment"),
-    "-1 before the last row": (dict(actions=np.array([0, -1, 1, 2, -1], np.int32)), "bad_segment"),
-    "ends without -1": (dict(actions=np.array([0, 1, 1, 2, 3], np.int32)), "bad_segment"),
+    "action too large": (dict(actions=np.array([0, 4, 1, 2, -1], np.int64)), "bad_segment"),
+    "action below -1": (dict(actions=np.array([0, -2, 1, 2, -1], np.int64)), "bad_segment"),
+    "-1 before the last row": (dict(actions=np.array([0, -1, 1, 2, -1], np.int64)), "bad_segment"),
+    "ends without -1": (dict(actions=np.array([0, 1, 1, 2, 3], np.int64)), "bad_segment"),
     "-1 without ends": (dict(ends_episode=False), "bad_segment"),
     "terminated without ends": (dict(ends_episode=False, terminated=True,
-                                     actions=np.array([0, 1, 1, 2, 3], np.int32)), "bad_segment"),
+                                     actions=np.array([0, 1, 1, 2, 3], np.int64)), "bad_segment"),
     "negative policy": (dict(policies=_policies(SEG, set={(0, 0): -0.1})), "bad_segment"),
     "policy sums to 2": (dict(policies=SEG.policies * 2), "bad_segment"),
     "empty run id": (dict(actor_run_id=""), "bad_segment"),
@@ -584,6 +584,69 @@ def test_segment_arrays_missing_or_extra():
     with pytest.raises(WireError) as info:
         wire.segment_from_message(decode(wire.sample_frames(3)))
     assert info.value.code == "unexpected_kind"
+
+
+# Humanoid's sampled grid at env.bins=5: 5^17 joint actions, indices past int32 and uint32,
+# policy rows of 17 x 5 per-actuator marginals
+BIG_A, BIG_W = 5**17, 17 * 5
+BIG_ACTIONS = np.array([BIG_A - 1, 2**31, 2**32 + 7, 2**31 - 1, -1], np.int64)
+
+
+def big_segment(actions: np.ndarray = BIG_ACTIONS) -> Segment:
+    seg = make_segment(rows=actions.shape[0], num_actions=BIG_W, pixels=False,
+                       ends=bool(actions[-1] == -1))
+    return dataclasses.replace(seg, actions=actions)
+
+
+def test_joint_indices_past_32_bits_round_trip_on_both_decoders():
+    seg = big_segment()
+    expect = dict(expected_num_actions=BIG_A, expected_policy_width=BIG_W)
+    frames = wire.segment_to_frames(seg, CFG, num_actions=BIG_A)
+    slow = wire.decode_segment([bytes(f) for f in frames], config_hash=CFG, **expect)
+    fast = wire.SegmentDecoder(config_hash=CFG, **expect).try_decode(frames)
+    assert fast is not None
+    for got in (slow, fast.segment):
+        assert_segments_equal(seg, got)
+        assert got.actions.dtype == np.int64 and got.actions.tolist() == BIG_ACTIONS.tolist()
+    # an index of A or more is still refused, by the sender and by both decoders
+    for past in (BIG_A, 2**62, 2**63 - 1):
+        bad = big_segment(np.array([0, past, 1, 2, -1], np.int64))
+        with pytest.raises(WireError, match="actions must be in"):
+            wire.segment_to_frames(bad, CFG, num_actions=BIG_A)
+        raw = raw_segment_frames(bad)
+        with pytest.raises(WireError, match="actions must be in") as info:
+            wire.decode_segment(raw, config_hash=CFG, **expect)
+        assert info.value.code == "bad_segment"
+        assert wire.SegmentDecoder(config_hash=CFG, **expect).try_decode(raw) is None
+
+
+def version_1_frames(seg: Segment) -> list:
+    """A SEGMENT as a protocol-version-1 sender wrote it (what old replay logs hold)."""
+    return with_header(raw_segment_frames(seg, actions=seg.actions.astype(np.int32)), v=1)
+
+
+def test_version_1_segments_are_refused_and_upgrade_to_int64_actions():
+    old = version_1_frames(SEG)
+    assert header_of(old)["arrays"][1][:2] == ["actions", "<i4"]
+    err = refused(old, "bad_version")
+    assert f"version {PROTOCOL_VERSION}" in str(err) and "version 1" in str(err)
+    assert wire.SegmentDecoder(config_hash=CFG).try_decode(old) is None
+    up = wire.upgrade_v1_segment(old)
+    assert up is not None and header_of(up)["v"] == PROTOCOL_VERSION
+    got = wire.decode_segment(up, config_hash=CFG)
+    assert_segments_equal(SEG, got)  # int64 actions, every other array as it was
+    assert wire.SegmentDecoder(config_hash=CFG).try_decode(up) is not None
+    # nothing else is rewritten: this version's segments, other kinds, odd frames
+    assert wire.upgrade_v1_segment(wire.segment_to_frames(SEG, CFG)) is None
+    assert wire.upgrade_v1_segment(with_header(simple(), v=1)) is None
+    assert wire.upgrade_v1_segment(with_header(raw_segment_frames(SEG), v=1)) is None  # <i8
+    assert wire.upgrade_v1_segment([b"\xc1", *old[1:]]) is None
+    assert wire.upgrade_v1_segment(old[:-1]) is None
+    assert wire.upgrade_v1_segment(with_header(old, v=True)) is None  # True == 1, not an int
+    # an upgraded segment is still checked like any other
+    bad = version_1_frames(dataclasses.replace(SEG, actions=np.array([0, 9, 1, 2, -1])))
+    with pytest.raises(WireError, match="actions must be in"):
+        wire.decode_segment(wire.upgrade_v1_segment(bad), expected_num_actions=4)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -20,7 +20,9 @@ from typing import Any
 import msgpack
 import numpy as np
 
-PROTOCOL_VERSION = 1
+# 2: SEGMENT actions are int64 (joint indices of a sampled grid pass 2^31); version 1 sent
+# int32. A version-1 SEGMENT kept in a replay log is read through `upgrade_v1_segment`.
+PROTOCOL_VERSION = 2
 
 _log = logging.getLogger("shared.wire")  # one logger name for the whole protocol
 

@@ -33,7 +33,7 @@ from shared.wire.messages import _POLICY_SUM_TOL, _SEGMENT_ARRAYS
 
 _SEGMENT_META_KEYS = frozenset(META_SCHEMA[Kind.SEGMENT])
 _SEGMENT_ORDER = ("obs", "actions", "rewards", "policies", "root_values")
-_F32, _I32, _U8 = np.dtype("<f4"), np.dtype("<i4"), np.dtype("|u1")
+_F32, _I64, _U8 = np.dtype("<f4"), np.dtype("<i8"), np.dtype("|u1")
 
 
 @dataclass(frozen=True)
@@ -205,8 +205,8 @@ class SegmentDecoder:
         last = int(actions[R - 1])
         if last < -1 or last >= A or (last == -1) != p.ends_episode:
             return None
-        # all rows before the last in [0, A): negatives read as huge unsigned values
-        if R > 1 and int(np.maximum.reduce(actions[:R - 1].view(np.uint32))) >= A:
+        # all rows before the last in [0, A): negatives read as huge unsigned values (A < 2^63)
+        if R > 1 and int(np.maximum.reduce(actions[:R - 1].view(np.uint64))) >= A:
             return None
         if lay.float_obs and not np.isfinite(obs).all():
             return None
@@ -245,7 +245,7 @@ class SegmentDecoder:
             return None
         A = W if self.expected_num_actions is None else self.expected_num_actions
         # Joined copies (bytes, so read-only); each item's arrays are slices of them.
-        actions = np.frombuffer(b"".join([p.views[ai] for p in items]), dtype=_I32)
+        actions = np.frombuffer(b"".join([p.views[ai] for p in items]), dtype=_I64)
         rewards = np.frombuffer(b"".join([p.views[ri] for p in items]), dtype=_F32)
         root = np.frombuffer(b"".join([p.views[vi] for p in items]), dtype=_F32)
         policies = np.frombuffer(b"".join([p.views[pi] for p in items]),
@@ -257,7 +257,7 @@ class SegmentDecoder:
             if p.ends_episode:
                 finals.append(off - 1)
         # Actions: outside [0, A) exactly on the final rows of ending segments, and -1 there.
-        if np.flatnonzero(actions.view(np.uint32) >= A).tolist() != finals:
+        if np.flatnonzero(actions.view(np.uint64) >= A).tolist() != finals:
             return None
         if finals and set(actions[finals].tolist()) != {-1}:
             return None
@@ -304,7 +304,7 @@ class SegmentDecoder:
         elif obs_dt != _F32 or len(obs_shape) != 2:
             return None
         rows = obs_shape[0]
-        want = {"actions": (_I32, 1), "rewards": (_F32, 1), "policies": (_F32, 2),
+        want = {"actions": (_I64, 1), "rewards": (_F32, 1), "policies": (_F32, 2),
                 "root_values": (_F32, 1)}
         for name, (dt, ndim) in want.items():
             if by[name][0] != dt or len(by[name][1]) != ndim or by[name][1][0] != rows:

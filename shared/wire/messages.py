@@ -8,6 +8,7 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import msgpack
 import numpy as np
 
 from shared.types import Segment
@@ -15,12 +16,14 @@ from shared.wire.codec import (
     _ERROR_TEXT_LEN,
     _MAX_NAME_LEN,
     DEFAULT_LIMITS,
+    PROTOCOL_VERSION,
     SEGMENT_ALLOW_NAN,
     Kind,
     Limits,
     Message,
     WireError,
     _is_int,
+    _refuse_ext,
     decode,
     encode,
 )
@@ -81,7 +84,7 @@ def validate_segment(seg: Segment, expected_obs_shape: Sequence[int] | None = No
 
     obs, actions = seg.obs, seg.actions
     policies, root_values = seg.policies, seg.root_values
-    want = {"obs": None, "actions": np.int32, "rewards": np.float32, "policies": np.float32,
+    want = {"obs": None, "actions": np.int64, "rewards": np.float32, "policies": np.float32,
             "root_values": np.float32}
     for name, dt in want.items():
         arr = getattr(seg, name)
@@ -190,6 +193,47 @@ def decode_segment(frames: Sequence[Any], limits: Limits = DEFAULT_LIMITS, *,
                  config_hash=config_hash)
     return segment_from_message(msg, expected_obs_shape, expected_num_actions,
                                 expected_policy_width)
+
+
+def upgrade_v1_segment(frames: Sequence[Any], limits: Limits = DEFAULT_LIMITS
+                       ) -> list[bytes | memoryview] | None:
+    """A protocol-version-1 SEGMENT (int32 actions; what replay logs written before version 2
+    hold) as this version's frames: the header says PROTOCOL_VERSION and "<i8" for the actions,
+    whose frame is widened to int64 (exact: every int32 is an int64); the other frames are
+    passed through. None when the frames are not a version-1 SEGMENT with int32 actions: decode
+    them as they are (the full decode says what is wrong). Nothing is validated here beyond
+    what the rewrite needs; the result goes through `decode_segment` like any message."""
+    if not isinstance(frames, (list, tuple)) or not 1 < len(frames) <= limits.max_frames:
+        return None
+    try:
+        head = memoryview(frames[0]).cast("B")
+        if head.nbytes > limits.max_header_bytes:
+            return None
+        n = limits.max_header_bytes
+        header = msgpack.unpackb(head, raw=False, strict_map_key=True, use_list=True,
+                                 ext_hook=_refuse_ext, max_str_len=n, max_bin_len=0,
+                                 max_array_len=n, max_map_len=n // 2, max_ext_len=0)
+    except Exception:  # not a msgpack header at all: the full decode refuses it
+        return None
+    if (not isinstance(header, dict) or type(header.get("v")) is not int or header["v"] != 1
+            or header.get("k") != Kind.SEGMENT or not isinstance(header.get("arrays"), list)
+            or len(header["arrays"]) != len(frames) - 1):
+        return None
+    specs = [list(spec) if isinstance(spec, (list, tuple)) else spec for spec in header["arrays"]]
+    at = [i for i, spec in enumerate(specs) if isinstance(spec, list) and len(spec) == 3
+          and spec[0] == "actions"]
+    if len(at) != 1 or specs[at[0]][1] != "<i4":
+        return None
+    i = at[0]
+    try:
+        old = np.frombuffer(memoryview(frames[i + 1]).cast("B"), dtype="<i4")
+    except (TypeError, ValueError):
+        return None
+    specs[i][1] = "<i8"
+    header = {**header, "v": PROTOCOL_VERSION, "arrays": specs}
+    out: list[bytes | memoryview] = [msgpack.packb(header, use_bin_type=True), *frames[1:]]
+    out[i + 1] = memoryview(old.astype("<i8").view(np.uint8))
+    return out
 
 
 _WEIGHT_DTYPES = (np.dtype(np.float32), np.dtype(np.int64))

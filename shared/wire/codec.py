@@ -214,6 +214,14 @@ def _check_id(name: str, value: Any) -> None:
                                       f"{_MAX_ID_LEN} characters, got {value!r:.80}")
 
 
+def header_unpack_options(limits: Limits) -> dict[str, Any]:
+    """msgpack.unpackb options for a header: no ext types (never unpickled), no bin, every
+    string, array and map bounded by the header size limit."""
+    n = limits.max_header_bytes
+    return dict(raw=False, strict_map_key=True, use_list=True, ext_hook=_refuse_ext,
+                max_str_len=n, max_bin_len=0, max_array_len=n, max_map_len=n // 2, max_ext_len=0)
+
+
 def _check_header(header: Any, limits: Limits, expect: Iterable[Kind] | None
                   ) -> tuple[Kind, list[tuple[str, np.dtype, tuple[int, ...]]]]:
     """Validate a decoded header map; return its kind and its array specs."""
@@ -374,11 +382,8 @@ def decode(frames: Sequence[Any], limits: Limits = DEFAULT_LIMITS,
         raise WireError("too_large", f"message of {total} bytes exceeds the limit of "
                                      f"{limits.max_total_bytes}")
 
-    n = limits.max_header_bytes
     try:
-        header = msgpack.unpackb(
-            views[0], raw=False, strict_map_key=True, use_list=True, ext_hook=_refuse_ext,
-            max_str_len=n, max_bin_len=0, max_array_len=n, max_map_len=n // 2, max_ext_len=0)
+        header = msgpack.unpackb(views[0], **header_unpack_options(limits))
     except WireError:
         raise
     except Exception as e:  # msgpack raises ValueError, FormatError, StackError, UnicodeError...

@@ -27,7 +27,7 @@ from shared.wire.codec import (
     Limits,
     WireError,
     _check_specs,
-    _refuse_ext,
+    header_unpack_options,
 )
 from shared.wire.messages import _POLICY_SUM_TOL, _SEGMENT_ARRAYS
 
@@ -102,10 +102,7 @@ class SegmentDecoder:
             else expected_policy_width
         self.max_layouts = max_layouts
         self._layouts: dict[bytes, _SegmentLayout] = {}
-        n = limits.max_header_bytes
-        self._unpack_kw = dict(raw=False, strict_map_key=True, use_list=True,
-                               ext_hook=_refuse_ext, max_str_len=n, max_bin_len=0,
-                               max_array_len=n, max_map_len=n // 2, max_ext_len=0)
+        self._unpack_kw = header_unpack_options(limits)
 
     def try_decode(self, frames: Sequence[Any]) -> FastSegment | None:
         p = self.parse(frames)

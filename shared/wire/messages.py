@@ -23,9 +23,9 @@ from shared.wire.codec import (
     Message,
     WireError,
     _is_int,
-    _refuse_ext,
     decode,
     encode,
+    header_unpack_options,
 )
 
 
@@ -209,10 +209,7 @@ def upgrade_v1_segment(frames: Sequence[Any], limits: Limits = DEFAULT_LIMITS
         head = memoryview(frames[0]).cast("B")
         if head.nbytes > limits.max_header_bytes:
             return None
-        n = limits.max_header_bytes
-        header = msgpack.unpackb(head, raw=False, strict_map_key=True, use_list=True,
-                                 ext_hook=_refuse_ext, max_str_len=n, max_bin_len=0,
-                                 max_array_len=n, max_map_len=n // 2, max_ext_len=0)
+        header = msgpack.unpackb(head, **header_unpack_options(limits))
     except Exception:  # not a msgpack header at all: the full decode refuses it
         return None
     if (not isinstance(header, dict) or type(header.get("v")) is not int or header["v"] != 1

@@ -651,7 +651,9 @@ def _preset_halfcheetah() -> RunConfig:
 
 
 def _preset_humanoid() -> RunConfig:
-    return _pixel_locomotion("humanoid", _stored_targets(_preset_humanoid_state()))
+    # From the state preset's model and search, not its action repeat and 5 bins: neither has
+    # been measured from pixels.
+    return _pixel_locomotion("humanoid", _stored_targets(_humanoid_state_base()))
 
 
 def _stored_targets(cfg: RunConfig) -> RunConfig:
@@ -666,7 +668,8 @@ def _stored_targets(cfg: RunConfig) -> RunConfig:
 _HOPPER = EnvConfig(env_id="Hopper-v5", bins=4)  # 4^3 = 64 joint actions
 _HALFCHEETAH = EnvConfig(env_id="HalfCheetah-v5", bins=4)  # 4^6 = 4096, factorized policy head
 # 17 actuators: no grid can be enumerated (3^17 joint actions), so Humanoid searches a sampled
-# grid of 3 bins per actuator (Sampled MuZero; the int64 action index would take up to 13 bins).
+# grid of bins per actuator (Sampled MuZero; the int64 action index takes up to 13 bins;
+# humanoid-state takes 5).
 # Run hum-sampled reached 367 at 43k env steps where the 64-action K-means codebook (paper
 # Sec. V; env.action_mode=codebook, model.policy_head=joint) stayed at 205, what standing still
 # scores (docs/results/humanoid.md); the preset's Gumbel root over sampled actions, 440.5.
@@ -756,6 +759,20 @@ def _halfcheetah_state_base() -> RunConfig:
 
 
 def _preset_humanoid_state() -> RunConfig:
+    # Each decision held for two simulator steps (env.action_repeat=2; 0.5 updates per decision
+    # and 1500 bootstrap decisions keep the updates and the random steps per env step) over 5
+    # bins per actuator (-0.4 / -0.2 / 0 / 0.2 / 0.4; 5^17 joint actions), where the base has
+    # 3 bins and no repeat. Seeds 4-9 on the second host (AMD EPYC with AVX2 only; runs
+    # hum-ar2b5-s*): 390.6 / 367.6 / 443.5 / 375.5 / 334.7 / 291.1 at 100k (mean 367.2), where the
+    # base had 210.8 / 272.3 / 286.8 / 283.5 / 351.5 / 324.5 (288.2; runs hum-pre2-s*), 5 bins alone
+    # 309.9 and the repeat alone 314.0 (docs/results/humanoid.md): four seeds up by 92-180, two
+    # down by 17 and 33. 15-16 min each, two at once.
+    cfg = _humanoid_state_base()
+    return replace(cfg, env=replace(cfg.env, action_repeat=2, bins=5),
+                   train=replace(cfg.train, updates_per_env_step=0.5, bootstrap_samples=1500))
+
+
+def _humanoid_state_base() -> RunConfig:
     # A Gumbel root over 16 distinct sampled actions, one of them the policy's mode (run hum-gs:
     # 440.5 at 99k env steps; pUCT over 16 sampled per node, run hum-sampled: 317.2). Measured
     # with q_hat normalised over the whole tree's range, which the preset keeps until a run

@@ -740,7 +740,7 @@ def test_single_actuator_q_equals_a_plain_loop_over_the_search_calls(name):
     """Every single-actuator change of a drawn joint action, scored in one batch, equals the
     search's own calls (dynamics_inference at the mixture mean, then the value head) made one
     action at a time, with the action index found in the grid's table (hopper-state, an
-    enumerated grid) or from its base-3 digits (humanoid-state, a sampled grid)."""
+    enumerated grid) or from its base-5 digits (humanoid-state, a sampled grid)."""
     cfg = preset(name)
     spec = make_spec(cfg.env)
     model = _model(cfg, spec, seed=3).eval()

@@ -462,18 +462,19 @@ def test_humanoid_runs_sampled_with_no_joint_cap():
     from shared.models import build_model
 
     cfg = load_config("humanoid-state", None, ["search.simulations=4", "actor.num_envs=2"])
-    assert cfg.env.action_mode == "sampled" and cfg.env.bins == 3  # the preset's own grid
+    assert cfg.env.action_mode == "sampled" and cfg.env.bins == 5  # the preset's own grid
+    assert cfg.env.action_repeat == 2
     spec = make_spec(cfg.env)
-    assert spec.num_actions == 3**17 and spec.policy_width == 51
+    assert spec.num_actions == 5**17 and spec.policy_width == 85
     sp = SelfPlay(cfg, spec, build_model(spec, cfg.model, 1.0), num_envs=2, seed=0,
                   mode="train")
     try:
         stats, _ = sp.play_move()
         rows = sp.rows[0]
-        assert 0 <= rows.actions[0] < 3**17
+        assert 0 <= rows.actions[0] < 5**17
         pol = rows.policies[0]
-        assert pol.shape == (51,) and pol.sum() == pytest.approx(1.0, abs=1e-5)
-        np.testing.assert_allclose(pol.reshape(17, 3).sum(1), 1 / 17, atol=1e-6)
+        assert pol.shape == (85,) and pol.sum() == pytest.approx(1.0, abs=1e-5)
+        np.testing.assert_allclose(pol.reshape(17, 5).sum(1), 1 / 17, atol=1e-6)
     finally:
         sp.close()
 
@@ -594,8 +595,8 @@ def test_replay_server_and_client_carry_a_sampled_grid(tmp_path):
 
 
 def test_inline_training_runs_on_a_sampled_grid(tmp_path):
-    """`lucidzero train --inline` end to end on Humanoid's 3^17 sampled grid: bootstrap,
-    pretraining, search, marginal targets, evaluation."""
+    """`lucidzero train --inline` end to end on the humanoid-state preset (a 5^17 sampled grid,
+    action repeat 2): bootstrap, pretraining, search, marginal targets, evaluation."""
     import json
     import subprocess
     import sys
@@ -614,7 +615,7 @@ def test_inline_training_runs_on_a_sampled_grid(tmp_path):
     assert summary["env_steps"] >= 400 and summary["learner_step"] > 3
     assert (run / "eval.csv").read_text().count("\n") >= 2
     spec = json.loads((run / "env_spec.json").read_text())
-    assert spec["action_table"] is None and spec["num_actions"] == 3**17
+    assert spec["action_table"] is None and spec["num_actions"] == 5**17
 
 
 def test_inline_training_runs_on_humanoid_with_5_bins(tmp_path):
@@ -629,12 +630,13 @@ def test_inline_training_runs_on_humanoid_with_5_bins(tmp_path):
 
     cfg = load_config("humanoid-state", None, [
         "env.bins=5", "train.bootstrap_samples=100", "train.pretrain_steps=20",
-        "train.updates_per_env_step=1", "max_env_steps=330", "search.simulations=4",
+        "train.updates_per_env_step=1", "max_env_steps=660", "search.simulations=4",
         "actor.num_envs=2", "eval.every_updates=120", "eval.episodes=1", "eval.prior_episodes=1",
-        "env.max_episode_steps=30", "train.batch_size=8"])
+        "env.max_episode_steps=60", "train.batch_size=8"])
+    assert cfg.env.action_repeat == 2  # the preset's: 660 simulator steps are 330 decisions
     loop = inline_loop(cfg, tmp_path, log=lambda s: None, stop=NoStop())
     summary = loop.run()
-    assert summary["env_steps"] >= 330 and summary["learner_step"] >= 200
+    assert summary["env_steps"] >= 660 and summary["learner_step"] >= 200
     evals = [EvalRecord.from_row(r) for r in read_metrics(tmp_path / "eval.csv")]
     assert len(evals) >= 2 and all(np.isfinite(e.return_mean) for e in evals)
     rows = read_metrics(tmp_path / "metrics.csv")

@@ -479,6 +479,31 @@ def test_humanoid_runs_sampled_with_no_joint_cap():
         sp.close()
 
 
+def test_humanoid_state_is_its_base_with_the_repeat_and_5_bins_and_the_pixel_preset_is_not():
+    """humanoid-state is its base (3 bins, no repeat) with an action repeat of 2 over 5 bins and
+    the updates and bootstrap per decision that keep them per env step; the documented command
+    for the base (docs/results/humanoid.md) gives the base to the last field; the pixel preset
+    `humanoid` keeps the base's grid and no repeat."""
+    from shared.config import _humanoid_state_base
+
+    def flat(cfg):
+        d = cfg.to_dict()
+        return {f"{k}.{f}": v for k, sec in d.items() if isinstance(sec, dict)
+                for f, v in sec.items()}
+
+    new, base = flat(load_config("humanoid-state", None, [])), flat(_humanoid_state_base())
+    changed = {k: (base[k], new[k]) for k in new if new[k] != base[k]}
+    assert changed == {"env.action_repeat": (1, 2), "env.bins": (3, 5),
+                       "train.updates_per_env_step": (0.25, 0.5),
+                       "train.bootstrap_samples": (3000, 1500)}
+    documented = ["env.bins=3", "env.action_repeat=1", "train.updates_per_env_step=0.25",
+                  "train.bootstrap_samples=3000"]
+    assert flat(load_config("humanoid-state", None, documented)) == base
+    pixels = load_config("humanoid", None, [])
+    assert pixels.env.bins == 3 and pixels.env.action_repeat == 1
+    assert pixels.env.obs_mode == "pixels" and pixels.env.action_mode == "sampled"
+
+
 def test_humanoid_sampled_grid_takes_5_bins_and_refuses_one_too_big_for_int64():
     """The joint index is int64: 5^17 (7.6e11) and 13^17 (8.7e18) fit, 14^17 passes 2^63."""
     from shared.envs import MAX_SAMPLED_ACTIONS, max_sampled_bins

@@ -484,12 +484,10 @@ def test_humanoid_state_is_its_base_with_the_repeat_and_5_bins_and_the_pixel_pre
     the updates and bootstrap per decision that keep them per env step; the documented command
     for the base (docs/results/humanoid.md) gives the base to the last field; the pixel preset
     `humanoid` keeps the base's grid and no repeat."""
-    from shared.config import _humanoid_state_base
+    from shared.config import _humanoid_state_base, flatten_toml
 
     def flat(cfg):
-        d = cfg.to_dict()
-        return {f"{k}.{f}": v for k, sec in d.items() if isinstance(sec, dict)
-                for f, v in sec.items()}
+        return flatten_toml(cfg.to_dict())  # every field as a dotted key, `train.lr`
 
     new, base = flat(load_config("humanoid-state", None, [])), flat(_humanoid_state_base())
     changed = {k: (base[k], new[k]) for k in new if new[k] != base[k]}

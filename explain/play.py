@@ -409,10 +409,12 @@ def player_of(loaded: Loaded) -> Player:
 
 
 def run_play(loaded: Loaded, episodes: int = 1, seed: int = 0, video: str | Path | None = None,
-             max_steps: int = 0, fps: float = 30.0, mode: str = "eval"
+             max_steps: int = 0, fps: float = 30.0, mode: str = "eval",
+             search_overrides: dict[str, str] | None = None
              ) -> tuple[Path, Path, dict[str, Any]]:
     """Play, write the MP4 (default <run_dir>/explain/play.mp4) and the JSON beside it (same
-    name, .json); (video path, JSON path, summary)."""
+    name, .json); (video path, JSON path, summary). search_overrides: the `--set` pairs
+    already applied to loaded.cfg, recorded in the JSON."""
     p = player_of(loaded)
     path = Path(video) if video is not None else explain_dir(loaded.run_dir) / "play.mp4"
     played = record_play(p, episodes, seed, max_steps, mode=mode)
@@ -435,6 +437,7 @@ def run_play(loaded: Loaded, episodes: int = 1, seed: int = 0, video: str | Path
         "checkpoint": str(loaded.checkpoint), "checkpoint_step": loaded.step,
         "env_id": loaded.spec.env_id, "obs_mode": loaded.spec.obs_mode,
         "model_kind": loaded.model.kind, "seed": seed, "mode": mode, "video": path.name,
+        "search_overrides": dict(search_overrides or {}),
         "codec": codec,
         "fps": fps, "frame_width": FRAME_W, "frame_height": FRAME_H, "frames": n,
         "video_bytes": path.stat().st_size, "write_s_per_frame": write_s / max(n, 1)})

@@ -3,6 +3,7 @@ believes and weighs (explain/play.py draws the panels).
 
     lucidzero play --run-dir D [--checkpoint F] [--episodes N] [--video out.mp4]
                    [--max-steps S] [--seed K] [--fps 30] [--mode eval|train|prior]
+                   [--set search.FIELD=VALUE ...]
 
 `--mode train` plays with the training play's noise (root noise, temperature, actuator epsilon,
 as the run's config sets them) instead of greedily: the policy whose moves fill the replay and
@@ -12,6 +13,12 @@ search adds; each episode's line also says at what share of its moves the move p
 policy's most probable one (1 for `prior`), and the mean of the network's value, of the
 search's root value and of the real discounted return from each step: a ratio well below 1
 says the values underestimate what the agent collects.
+
+`--set search.FIELD=VALUE` (repeatable) plays the checkpoint with another search than the one it
+was trained with (more simulations, another root, the mixture-mean latent): a test-time question
+that needs no training, e.g. whether 80 simulations would have done better than the run's 20. Only
+the search section can be changed (the others shape the model or the training); the overrides go
+into the JSON as `search_overrides`.
 
 The video goes to <run_dir>/explain/play.mp4 unless --video names a file; the returns and lengths
 go beside it as JSON (play.json, or out.json) and are printed at the end. `lucidzero explain
@@ -42,6 +49,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mode", choices=("eval", "train", "prior"), default="eval",
                    help="eval: greedy (the evaluation's episodes); train: the training play's "
                         "noise; prior: no search, the policy head's most probable actions")
+    p.add_argument("--set", dest="sets", action="append", default=[],
+                   metavar="search.FIELD=VALUE",
+                   help="play with this search setting instead of the run's (repeatable)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -49,10 +59,13 @@ def run(args: argparse.Namespace) -> int:
     warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
     # torch and explain/ (matplotlib, MuJoCo, PyAV) only when `lucidzero play` runs: launch.cli's
     # parser imports this module for every `lucidzero` command
+    from dataclasses import replace
+
     import torch
 
     from explain.common import ExplainError, load_run
     from explain.play import run_play
+    from shared.config import ConfigError, apply_overrides, parse_set_args
 
     torch.set_num_threads(1)  # several processes share the cores (launch.cli caps the others)
     bad = [f"--{name} {v}: must be at least {lo}" for name, v, lo in
@@ -66,12 +79,24 @@ def run(args: argparse.Namespace) -> int:
         print(f"lucidzero play: {'; '.join(bad)}", file=sys.stderr)
         return 2
     try:
+        overrides = parse_set_args(args.sets)
+    except ConfigError as e:
+        print(f"lucidzero play: {e}", file=sys.stderr)
+        return 2
+    others = [k for k in overrides if not k.startswith("search.")]
+    if others:
+        print(f"lucidzero play: --set {', '.join(others)}: only search.* fields can be changed "
+              f"at play (the other sections shape the model or the training)", file=sys.stderr)
+        return 2
+    try:
         loaded = load_run(args.run_dir, args.checkpoint)
-    except ExplainError as e:
+        if overrides:
+            loaded = replace(loaded, cfg=apply_overrides(loaded.cfg, overrides))
+    except (ExplainError, ConfigError) as e:
         print(f"lucidzero play: {e}", file=sys.stderr)
         return 2
     video, js, summary = run_play(loaded, args.episodes, args.seed, args.video, args.max_steps,
-                                  args.fps, args.mode)
+                                  args.fps, args.mode, search_overrides=overrides)
     for i, ep in enumerate(summary["episodes"]):
         print(f"[play] episode {i + 1}: return {ep['return']:.2f}, length {ep['length']}"
               f"{'' if ep['ended'] else ' (cut by --max-steps)'}; values (mean over its steps):"

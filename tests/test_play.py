@@ -209,6 +209,55 @@ def test_bad_input_is_named(tmp_path, capsys, runs):
     assert rc == 2 and "--episodes 0" in err and "x.avi" in err
 
 
+def test_set_plays_another_search_and_only_the_search_can_be_changed(runs, capsys, tmp_path,
+                                                                    monkeypatch):
+    from dataclasses import replace
+
+    import explain.play as play_mod
+    from actor.self_play import evaluate
+    from explain.common import load_run
+
+    seen = []  # the search config of every SelfPlay the CLI plays with
+    real = play_mod.SelfPlay
+
+    def spy(cfg, *a, **k):
+        seen.append(cfg.search)
+        return real(cfg, *a, **k)
+
+    monkeypatch.setattr(play_mod, "SelfPlay", spy)
+    loaded = load_run(runs["ip-state"])
+    assert loaded.cfg.search.simulations != 3
+    rc, out, err = cli(capsys, "play", "--run-dir", str(runs["ip-state"]), "--episodes", "2",
+                       "--seed", "3", "--set", "search.simulations=3", "--video",
+                       str(tmp_path / "s.mp4"))
+    assert rc == 0, err
+    summary = json.loads((tmp_path / "s.json").read_text())
+    assert summary["search_overrides"] == {"search.simulations": "3"}
+    assert [s.simulations for s in seen] == [3]
+    assert seen[0] == replace(loaded.cfg.search, simulations=3)  # nothing else changed
+    # the episodes are the evaluation's with that search
+    cfg = replace(loaded.cfg, search=replace(loaded.cfg.search, simulations=3))
+    assert evaluate(cfg, loaded.spec, loaded.model, 2, seed=3) == pytest.approx(
+        [e["return"] for e in summary["episodes"]])
+    # without --set: the run's own search, recorded as no overrides
+    rc, _, err = cli(capsys, "play", "--run-dir", str(runs["ip-state"]), "--max-steps", "3",
+                     "--video", str(tmp_path / "d.mp4"))
+    assert rc == 0, err
+    assert json.loads((tmp_path / "d.json").read_text())["search_overrides"] == {}
+    assert seen[-1] == loaded.cfg.search
+    # refused before anything plays, each with the reason named
+    for pair, says in (("train.lr=3e-4", "only search.* fields"),
+                       ("model.latent_dim=8", "only search.* fields"),
+                       ("search.simulatons=3", "unknown config field 'search.simulatons'"),
+                       ("search.simulations=0", "search.simulations"),
+                       ("search.simulations", "expected section.field=value")):
+        n = len(seen)
+        rc, _, err = cli(capsys, "play", "--run-dir", str(runs["ip-state"]), "--set", pair,
+                         "--video", str(tmp_path / "r.mp4"))
+        assert rc == 2 and says in err, (pair, err)
+        assert len(seen) == n
+
+
 def test_train_mode_plays_the_training_noise_and_values_are_summarised(runs, capsys, tmp_path):
     from dataclasses import replace
 

@@ -32,6 +32,9 @@ import argparse
 import json
 import sys
 import warnings
+from dataclasses import replace
+
+from shared.config import ConfigError, apply_overrides, parse_set_args
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -59,13 +62,10 @@ def run(args: argparse.Namespace) -> int:
     warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
     # torch and explain/ (matplotlib, MuJoCo, PyAV) only when `lucidzero play` runs: launch.cli's
     # parser imports this module for every `lucidzero` command
-    from dataclasses import replace
-
     import torch
 
     from explain.common import ExplainError, load_run
     from explain.play import run_play
-    from shared.config import ConfigError, apply_overrides, parse_set_args
 
     torch.set_num_threads(1)  # several processes share the cores (launch.cli caps the others)
     bad = [f"--{name} {v}: must be at least {lo}" for name, v, lo in

@@ -759,6 +759,23 @@ def _halfcheetah_state_base() -> RunConfig:
 
 
 def _preset_humanoid_state() -> RunConfig:
+    # Its December 23 form: each decision held for three simulator steps (env.action_repeat=3,
+    # 0.75 updates per decision and 1000 bootstrap decisions: 25k updates and 3000 random steps
+    # per 100k env steps as before), training play with no Gumbel noise at the root (it plays
+    # the searched best candidate, as evaluations do) and an improved-policy target three times
+    # as sharp (search.gumbel_c_scale=0.3). Seeds 6-23 on the second host's kind (runs
+    # hum-nogcs3-s*): mean 392.0 against 370.0 for the form below on the same seeds (+22.0,
+    # paired SE ~17; runs hum-ar2b5-s*, hum-new-s10, hum-pre-s16..s23; docs/results/humanoid.md);
+    # on seeds 16-23, run after the choice, 381.8 against 369.9 (+12.0, SE ~26): level on the
+    # return. The policy's mode alone (no search) rose on 7 of those 8 seeds, 353.8 against
+    # 264.5, and a run takes ~10% less wall time (13-18 min against 13-20, two at once).
+    cfg = _preset_humanoid_state_ar2()
+    return replace(cfg, env=replace(cfg.env, action_repeat=3),
+                   search=replace(cfg.search, gumbel_noise=False, gumbel_c_scale=0.3),
+                   train=replace(cfg.train, updates_per_env_step=0.75, bootstrap_samples=1000))
+
+
+def _preset_humanoid_state_ar2() -> RunConfig:
     # Each decision held for two simulator steps (env.action_repeat=2; 0.5 updates per decision
     # and 1500 bootstrap decisions keep the updates and the random steps per env step) over 5
     # bins per actuator (-0.4 / -0.2 / 0 / 0.2 / 0.4; 5^17 joint actions), where the base has

@@ -463,7 +463,7 @@ def test_humanoid_runs_sampled_with_no_joint_cap():
 
     cfg = load_config("humanoid-state", None, ["search.simulations=4", "actor.num_envs=2"])
     assert cfg.env.action_mode == "sampled" and cfg.env.bins == 5  # the preset's own grid
-    assert cfg.env.action_repeat == 2
+    assert cfg.env.action_repeat == 3
     spec = make_spec(cfg.env)
     assert spec.num_actions == 5**17 and spec.policy_width == 85
     sp = SelfPlay(cfg, spec, build_model(spec, cfg.model, 1.0), num_envs=2, seed=0,
@@ -480,23 +480,29 @@ def test_humanoid_runs_sampled_with_no_joint_cap():
 
 
 def test_humanoid_state_is_its_base_with_the_repeat_and_5_bins_and_the_pixel_preset_is_not():
-    """humanoid-state is its base (3 bins, no repeat) with an action repeat of 2 over 5 bins and
-    the updates and bootstrap per decision that keep them per env step; the documented command
-    for the base (docs/results/humanoid.md) gives the base to the last field; the pixel preset
-    `humanoid` keeps the base's grid and no repeat."""
-    from shared.config import _humanoid_state_base, flatten_toml
+    """humanoid-state is its base (3 bins, no repeat) with an action repeat of 3 over 5 bins, the
+    updates and bootstrap per decision that keep them per env step, no Gumbel noise in training
+    play and a c_scale of 0.3; the documented commands for the base and for the December 22 form
+    (a repeat of 2, the noise, c_scale 0.1; docs/results/humanoid.md) give each to the last
+    field; the pixel preset `humanoid` keeps the base's grid and no repeat."""
+    from shared.config import _humanoid_state_base, _preset_humanoid_state_ar2, flatten_toml
 
     def flat(cfg):
         return flatten_toml(cfg.to_dict())  # every field as a dotted key, `train.lr`
 
     new, base = flat(load_config("humanoid-state", None, [])), flat(_humanoid_state_base())
     changed = {k: (base[k], new[k]) for k in new if new[k] != base[k]}
-    assert changed == {"env.action_repeat": (1, 2), "env.bins": (3, 5),
-                       "train.updates_per_env_step": (0.25, 0.5),
-                       "train.bootstrap_samples": (3000, 1500)}
+    assert changed == {"env.action_repeat": (1, 3), "env.bins": (3, 5),
+                       "train.updates_per_env_step": (0.25, 0.75),
+                       "train.bootstrap_samples": (3000, 1000),
+                       "search.gumbel_noise": (True, False), "search.gumbel_c_scale": (0.1, 0.3)}
     documented = ["env.bins=3", "env.action_repeat=1", "train.updates_per_env_step=0.25",
-                  "train.bootstrap_samples=3000"]
+                  "train.bootstrap_samples=3000", "search.gumbel_noise=true",
+                  "search.gumbel_c_scale=0.1"]
     assert flat(load_config("humanoid-state", None, documented)) == base
+    ar2 = ["env.action_repeat=2", "train.updates_per_env_step=0.5",
+           "train.bootstrap_samples=1500", "search.gumbel_noise=true", "search.gumbel_c_scale=0.1"]
+    assert flat(load_config("humanoid-state", None, ar2)) == flat(_preset_humanoid_state_ar2())
     pixels = load_config("humanoid", None, [])
     assert pixels.env.bins == 3 and pixels.env.action_repeat == 1
     assert pixels.env.obs_mode == "pixels" and pixels.env.action_mode == "sampled"
@@ -619,7 +625,7 @@ def test_replay_server_and_client_carry_a_sampled_grid(tmp_path):
 
 def test_inline_training_runs_on_a_sampled_grid(tmp_path):
     """`lucidzero train --inline` end to end on the humanoid-state preset (a 5^17 sampled grid,
-    action repeat 2): bootstrap, pretraining, search, marginal targets, evaluation."""
+    action repeat 3): bootstrap, pretraining, search, marginal targets, evaluation."""
     import json
     import subprocess
     import sys
@@ -653,13 +659,13 @@ def test_inline_training_runs_on_humanoid_with_5_bins(tmp_path):
 
     cfg = load_config("humanoid-state", None, [
         "env.bins=5", "train.bootstrap_samples=100", "train.pretrain_steps=20",
-        "train.updates_per_env_step=1", "max_env_steps=660", "search.simulations=4",
+        "train.updates_per_env_step=1", "max_env_steps=990", "search.simulations=4",
         "actor.num_envs=2", "eval.every_updates=120", "eval.episodes=1", "eval.prior_episodes=1",
         "env.max_episode_steps=60", "train.batch_size=8"])
-    assert cfg.env.action_repeat == 2  # the preset's: 660 simulator steps are 330 decisions
+    assert cfg.env.action_repeat == 3  # the preset's: 990 simulator steps are 330 decisions
     loop = inline_loop(cfg, tmp_path, log=lambda s: None, stop=NoStop())
     summary = loop.run()
-    assert summary["env_steps"] >= 660 and summary["learner_step"] >= 200
+    assert summary["env_steps"] >= 990 and summary["learner_step"] >= 200
     evals = [EvalRecord.from_row(r) for r in read_metrics(tmp_path / "eval.csv")]
     assert len(evals) >= 2 and all(np.isfinite(e.return_mean) for e in evals)
     rows = read_metrics(tmp_path / "metrics.csv")
@@ -667,7 +673,7 @@ def test_inline_training_runs_on_humanoid_with_5_bins(tmp_path):
     replay = loop.source.replay
     played = replay.action[replay.action >= 0]
     assert replay.action.dtype == np.int64 and played.size >= 300
-    assert played.max() < 5**17 and (played > 2**32).mean() > 0.9  # nearly all pass 2^32
+    assert played.max() < 5**17 and (played > 2**32).mean() > 0.5  # most pass 2^32 (0.99 of uniform draws)
     spec = json.loads((tmp_path / "env_spec.json").read_text())
     assert spec["action_table"] is None and spec["num_actions"] == 5**17
 

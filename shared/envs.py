@@ -22,6 +22,7 @@ and several processes sharing 2 cores then fight over them (measured: 434 -> 549
 
 from __future__ import annotations
 
+import functools
 import os
 
 # EGL is the headless GL backend; it must be chosen before mujoco (or gymnasium's MuJoCo envs)
@@ -70,6 +71,7 @@ __all__ = [
     "EnvSpec",
     "FrameStacker",
     "LucidEnv",
+    "Ruler",
     "camera_view",
     "grid_action_table",
     "grid_index",
@@ -379,6 +381,40 @@ def make_spec(cfg: EnvConfig) -> EnvSpec:
 
 
 @dataclass(frozen=True)
+class Ruler:
+    """Marks drawn into the scene at fixed points along x (not part of the MuJoCo model: the
+    simulation is unchanged). Under a camera that follows a body along x, a plain background
+    shows neither where the body is nor how fast it moves; the marks slide through the frame at
+    the body's speed, and their colour (magenta at `x_from` to yellow at `x_to`) says where it is.
+    """
+
+    x_from: float
+    x_to: float
+    step: float  # metres between marks
+    y: float  # depth: > 0 puts the marks behind the track as the camera sees it
+    z: float  # height of the marks' centre
+    half_size: tuple[float, float, float] = (0.02, 0.01, 0.04)  # box half-extents, metres
+
+    @functools.cached_property
+    def _marks(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(position, rgba) of each mark, made once."""
+        xs = np.arange(self.x_from, self.x_to + 1e-9, self.step)
+        t = (xs - self.x_from) / max(self.x_to - self.x_from, 1e-9)
+        return [(np.array([x, self.y, self.z]), np.array([0.9, 0.1 + 0.8 * f, 0.9 - 0.8 * f, 1.0],
+                                                        np.float32)) for x, f in zip(xs, t, strict=True)]
+
+    def add_to(self, scene: Any) -> None:
+        """Append the marks to `scene` (after mjv_updateScene, before rendering)."""
+        size = np.asarray(self.half_size, np.float64)
+        mat = np.eye(3).ravel()
+        for pos, rgba in self._marks[: max(0, scene.maxgeom - scene.ngeom)]:
+            geom = scene.geoms[scene.ngeom]
+            mujoco.mjv_initGeom(geom, mujoco.mjtGeom.mjGEOM_BOX, size, pos, mat, rgba)
+            geom.emission = 0.6  # flat, bright colour whatever the light
+            scene.ngeom += 1
+
+
+@dataclass(frozen=True)
 class CameraView:
     """Where the render camera sits for one task family.
 
@@ -393,6 +429,7 @@ class CameraView:
     azimuth: float = 90.0  # degrees; 90 looks along +y, i.e. sees the x-z plane side-on
     lookat: tuple[float, float, float] = (0.0, 0.0, 0.0)  # fixed cameras only
     follow_x: bool = False  # with track_body: a fixed-height camera, its look-at x that body's
+    ruler: Ruler | None = None  # marks drawn along x, so a following camera shows motion
 
 
 # Chosen by rendering each task at 64x64 and looking at the frames (the body must fill the
@@ -404,9 +441,14 @@ _CAMERA_VIEWS: dict[str, CameraView] = {
     # showing most of the rail (distance 2) drew the pole 25 px tall: a 0.01 rad tilt moved its
     # tip 0.2 px, and the learned search did nothing until the tilt was past 0.1 rad. The black
     # background shows no motion, so the cart's own speed is not visible; the rail's end comes
-    # into view 0.4 m before the cart reaches it.
+    # into view 0.4 m before the cart reaches it. So a ruler is drawn above the pole's tip:
+    # marks every 0.1 m, coloured by x, that slide through the frame at the cart's speed. Without it
+    # the pixel agent kept the pole up by drifting one way and ran into the rail's end after
+    # ~60 steps (six episodes of six); with it, it still did, at both ends (docs/results/
+    # inverted-pendulum.md): the ruler makes the state visible, it did not by itself teach it.
     "InvertedPendulum": CameraView("cart", distance=1.0, elevation=0.0, lookat=(0.0, 0.0, 0.28),
-                                   follow_x=True),
+                                   follow_x=True,
+                                   ruler=Ruler(x_from=-1.0, x_to=1.0, step=0.1, y=0.15, z=0.64)),
     "InvertedDoublePendulum": CameraView(None, distance=2.6, elevation=0.0, lookat=(0.0, 0.0, 0.55)),
     "Hopper": CameraView("torso", distance=2.6, elevation=-10.0),
     "Walker2d": CameraView("torso", distance=2.7, elevation=-10.0),
@@ -470,6 +512,7 @@ class _FastRenderer:
         flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = 0
         self.camera = _make_camera(model, view)
+        self.ruler = view.ruler
         self.follow_body = -1  # follow_x: the body whose x the look-at point takes each frame
         if view.follow_x and view.track_body and self.camera.type == mujoco.mjtCamera.mjCAMERA_FREE:
             self.follow_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, view.track_body)
@@ -479,6 +522,8 @@ class _FastRenderer:
         if self.follow_body >= 0:
             self.camera.lookat[0] = data.xpos[self.follow_body][0]
         self.renderer.update_scene(data, camera=self.camera)
+        if self.ruler is not None:
+            self.ruler.add_to(self.renderer.scene)
         return self.renderer.render()
 
     def close(self) -> None:

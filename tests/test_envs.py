@@ -176,6 +176,41 @@ def test_pendulum_camera_follows_the_cart_and_shows_small_tilts():
         env.close()
 
 
+def test_pendulum_ruler_shows_where_the_cart_is_and_that_it_moves():
+    # The camera follows the cart, so without the ruler a frame is the same wherever the cart is
+    # and a moving cart looks still. The ruler's marks (drawn above the pole's tip, coloured from
+    # magenta at x = -1 to yellow at x = +1) slide through the frame as the cart moves.
+    cfg = EnvConfig(env_id=PENDULUM, obs_mode="pixels", image_size=64, bins=3)
+    env = _make(cfg)
+    try:
+        env.reset()
+        _, qvel = env.get_state()
+
+        def strip(x: float) -> np.ndarray:
+            env.set_state(np.array([x, 0.0]), qvel)
+            return env.render_rgb()[:12].astype(int)  # the top rows: marks, no pole
+
+        def marks(f: np.ndarray) -> np.ndarray:
+            return f[(f[..., 0] > 120)]  # lit mark pixels (red is high in every mark)
+
+        left, right = marks(strip(-0.5)), marks(strip(0.5))
+        assert len(left) > 40 and len(right) > 40  # ~7 marks of ~3x6 px in view
+        # Green rises and blue falls with x: the colour says where the cart is.
+        assert right[:, 1].mean() > left[:, 1].mean() + 60
+        assert right[:, 2].mean() < left[:, 2].mean() - 60
+        # A 3 cm move (a cart at 0.75 m/s between two frames) changes the strip.
+        a, b = strip(0.0), strip(0.03)
+        assert (np.abs(a - b).max(-1) > 60).sum() >= 10
+        # The same camera without the ruler draws nothing there.
+        plain = envs._FastRenderer(env._model, 64, replace(envs.camera_view(PENDULUM), ruler=None))
+        try:
+            assert len(marks(plain.render(env._data)[:12].astype(int))) == 0
+        finally:
+            plain.close()
+    finally:
+        env.close()
+
+
 def test_same_seed_gives_the_same_frames_and_rewards():
     cfg = EnvConfig(env_id="Hopper-v5", obs_mode="pixels", image_size=32, bins=3)
     spec = make_spec(cfg)

@@ -842,12 +842,18 @@ def _preset_inverted_pendulum_pixels() -> RunConfig:
     # the longer bootstrap. The unroll starts from the encoder mean, as the search does: the
     # measured run (docs/results/inverted-pendulum.md) used it; its share of the result was not isolated
     # from the camera's (envs.py, InvertedPendulum), which was the change that made it learn.
+    # The reconstruction term weighs 0.01 (as in the Hopper pixel preset), so the latent is
+    # shaped more by the dynamics, reward and value losses than by the frames' pixels: with the
+    # ruler (envs.py), seeds 0 / 1 had 195.7 / 239.5 at the 60-minute limit (runs
+    # ipx-rw001f-s*, two at once on the second host's kind), where weight 1 had 85.8 on seed 0
+    # (ipx-ruler-s0) and weight 0.1 69.4 at 30 minutes (ipx-rw01-s0).
     cfg = _preset_inverted_pendulum()
     return dataclasses.replace(
         cfg, preset="inverted-pendulum-pixels",
         env=dataclasses.replace(cfg.env, obs_mode="pixels", frame_stack=2),
         model=dataclasses.replace(cfg.model, decode_stack=True),
-        train=dataclasses.replace(cfg.train, pretrain_steps=2000, root_latent="mean"))
+        train=dataclasses.replace(cfg.train, pretrain_steps=2000, root_latent="mean",
+                                  recon_loss_weight=0.01))
 
 
 def _preset_smoke() -> RunConfig:

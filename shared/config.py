@@ -846,7 +846,9 @@ def _preset_inverted_pendulum_pixels() -> RunConfig:
     # shaped more by the dynamics, reward and value losses than by the frames' pixels: with the
     # ruler (envs.py), seeds 0 / 1 had 195.7 / 239.5 at the 60-minute limit (runs
     # ipx-rw001f-s*, two at once on the second host's kind), where weight 1 had 85.8 on seed 0
-    # (ipx-ruler-s0) and weight 0.1 69.4 at 30 minutes (ipx-rw01-s0).
+    # (ipx-ruler-s0) and weight 0.1 69.4 at 30 minutes (ipx-rw01-s0). Seeds 2 / 3 at this
+    # preset: 205.1 / 195.8 (ipxp-s*); the four seeds' mean 209.0. Its episodes still end with
+    # the cart at the rail's stops, later than before.
     cfg = _preset_inverted_pendulum()
     return dataclasses.replace(
         cfg, preset="inverted-pendulum-pixels",

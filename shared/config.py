@@ -769,10 +769,17 @@ def _preset_humanoid_state() -> RunConfig:
     # on seeds 16-23, run after the choice, 381.8 against 369.9 (+12.0, SE ~26): level on the
     # return. The policy's mode alone (no search) rose on 7 of those 8 seeds, 353.8 against
     # 264.5, and a run takes ~10% less wall time (13-18 min against 13-20, two at once).
+    # Since December 24, l_h (reconstruction and KL) weighted 0.1 of the base's: the latent of
+    # 32 numbers is shaped less by rebuilding the 348 symlog'd inputs and more by the dynamics,
+    # reward, value and policy terms (as the pixel presets weight it at 0.01). Seeds 16-23
+    # (runs hum-lh01-s*, by a rule written as they started): 437.3 against 381.8 for the form
+    # without it on the same seeds (+55.4, paired SE ~26.5; seven of eight up;
+    # docs/results/humanoid.md).
     cfg = _preset_humanoid_state_ar2()
     return replace(cfg, env=replace(cfg.env, action_repeat=3),
                    search=replace(cfg.search, gumbel_noise=False, gumbel_c_scale=0.3),
-                   train=replace(cfg.train, updates_per_env_step=0.75, bootstrap_samples=1000))
+                   train=replace(cfg.train, updates_per_env_step=0.75, bootstrap_samples=1000,
+                                 recon_loss_weight=0.1, kl_weight=0.01))
 
 
 def _preset_humanoid_state_ar2() -> RunConfig:

@@ -482,9 +482,10 @@ def test_humanoid_runs_sampled_with_no_joint_cap():
 def test_humanoid_state_is_its_base_with_the_repeat_and_5_bins_and_the_pixel_preset_is_not():
     """humanoid-state is its base (3 bins, no repeat) with an action repeat of 3 over 5 bins, the
     updates and bootstrap per decision that keep them per env step, no Gumbel noise in training
-    play and a c_scale of 0.3; the documented commands for the base and for the December 22 form
-    (a repeat of 2, the noise, c_scale 0.1; docs/results/humanoid.md) give each to the last
-    field; the pixel preset `humanoid` keeps the base's grid and no repeat."""
+    play, a c_scale of 0.3 and l_h at 0.1 of the base's weights; the documented commands for the
+    base, the December 22 form (a repeat of 2, the noise, c_scale 0.1) and the December 23 form
+    (l_h at the base's weights; docs/results/humanoid.md) give each to the last field; the pixel
+    preset `humanoid` keeps the base's grid and no repeat."""
     from shared.config import _humanoid_state_base, _preset_humanoid_state_ar2, flatten_toml
 
     def flat(cfg):
@@ -495,14 +496,20 @@ def test_humanoid_state_is_its_base_with_the_repeat_and_5_bins_and_the_pixel_pre
     assert changed == {"env.action_repeat": (1, 3), "env.bins": (3, 5),
                        "train.updates_per_env_step": (0.25, 0.75),
                        "train.bootstrap_samples": (3000, 1000),
-                       "search.gumbel_noise": (True, False), "search.gumbel_c_scale": (0.1, 0.3)}
+                       "search.gumbel_noise": (True, False), "search.gumbel_c_scale": (0.1, 0.3),
+                       "train.recon_loss_weight": (1.0, 0.1), "train.kl_weight": (0.1, 0.01)}
+    lh = ["train.recon_loss_weight=1", "train.kl_weight=0.1"]
     documented = ["env.bins=3", "env.action_repeat=1", "train.updates_per_env_step=0.25",
                   "train.bootstrap_samples=3000", "search.gumbel_noise=true",
-                  "search.gumbel_c_scale=0.1"]
+                  "search.gumbel_c_scale=0.1", *lh]
     assert flat(load_config("humanoid-state", None, documented)) == base
     ar2 = ["env.action_repeat=2", "train.updates_per_env_step=0.5",
-           "train.bootstrap_samples=1500", "search.gumbel_noise=true", "search.gumbel_c_scale=0.1"]
+           "train.bootstrap_samples=1500", "search.gumbel_noise=true", "search.gumbel_c_scale=0.1",
+           *lh]
     assert flat(load_config("humanoid-state", None, ar2)) == flat(_preset_humanoid_state_ar2())
+    dec23 = flat(load_config("humanoid-state", None, lh))
+    assert {k: v for k, v in dec23.items() if v != new[k]} == {"train.recon_loss_weight": 1.0,
+                                                               "train.kl_weight": 0.1}
     pixels = load_config("humanoid", None, [])
     assert pixels.env.bins == 3 and pixels.env.action_repeat == 1
     assert pixels.env.obs_mode == "pixels" and pixels.env.action_mode == "sampled"

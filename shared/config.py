@@ -773,8 +773,9 @@ def _preset_humanoid_state() -> RunConfig:
     # 32 numbers is shaped less by rebuilding the 348 symlog'd inputs and more by the dynamics,
     # reward, value and policy terms (as the pixel presets weight it at 0.01). Seeds 16-23
     # (runs hum-lh01-s*, by a rule written as they started): 437.3 against 381.8 for the form
-    # without it on the same seeds (+55.4, paired SE ~26.5; seven of eight up;
-    # docs/results/humanoid.md).
+    # without it on the same seeds (+55.4, paired SE ~26.5; seven of eight up); seeds 26-31
+    # 431.2 against 357.9; over the fourteen 434.7 against 371.6 (+63.1, SE ~20.7), ten seeds
+    # at 400 or more (docs/results/humanoid.md).
     cfg = _preset_humanoid_state_ar2()
     return replace(cfg, env=replace(cfg.env, action_repeat=3),
                    search=replace(cfg.search, gumbel_noise=False, gumbel_c_scale=0.3),

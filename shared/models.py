@@ -760,11 +760,20 @@ class LucidModel(nn.Module):
         z = torch.addcmul(mu, log_std.clamp(fp.min_log_std, 2.0).exp(), eps)
         return torch.cat([z, h, c], 1), self.real_units(out[:, fp.reward_cols])
 
+    def weights_changed(self) -> None:
+        """Say that the parameters were changed in place by something that does not bump their
+        version counters: the fused Adam (learner/trainer.py) does not, so without this call the
+        cached action embedding below kept the weights of its first use, and every inline
+        evaluation searched with it (fixed December 24; tests/test_fast_update.py checks it)."""
+        self._weights_epoch = getattr(self, "_weights_epoch", 0) + 1
+
     def _action_embedding(self) -> torch.Tensor:
-        """relu(action_in(a)) for every discrete action, cached until the weights change."""
+        """relu(action_in(a)) for every discrete action, cached until the weights change: a
+        load_state_dict or plain optimiser step bumps the tensors' version counters, the fused
+        Adam calls weights_changed()."""
         fp = self._fast_params()
         w, b = fp.emb_weight, fp.emb_bias
-        key = (w._version, b._version, w.data_ptr())
+        key = (w._version, b._version, w.data_ptr(), getattr(self, "_weights_epoch", 0))
         if getattr(self, "_emb_key", None) != key:
             with torch.inference_mode():
                 self._emb = F.relu(F.linear(self.action_norm, w, b))

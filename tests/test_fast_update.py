@@ -15,6 +15,7 @@ from learner.trainer import Learner
 from shared.config import ConfigError, apply_overrides, preset
 from shared.device import cuda_available, resolve_conv_dtype, resolve_device
 from shared.envs import make_spec
+from shared.models import build_model
 
 TERMS = ("total", "latent_nll", "reward", "value", "policy", "recon", "kl")
 
@@ -114,3 +115,30 @@ def test_device_setting_resolves_and_refuses():
     assert resolve_conv_dtype("fp32", torch.device("cpu")) is None
     assert resolve_conv_dtype("bf16", torch.device("cpu")) == torch.bfloat16
     assert resolve_conv_dtype("auto", torch.device("cuda")) == torch.bfloat16
+
+
+def test_learners_own_model_searches_with_its_current_weights():
+    """Inline evaluation searches with the learner's own model between updates. The fused Adam
+    changes the weights in place without bumping their version counters, which the search's
+    cached action embedding was keyed on: before December 24 the embedding kept the weights of
+    its first use, so inline evaluations of enumerated-grid presets searched a stale model
+    (hop-lh01-s3: 4.4 in eval.csv where its checkpoint scores 1013). Here the dynamics step the
+    search calls, after real updates, equals a fresh copy's to the last bit."""
+    cfg = apply_overrides(preset("hopper-state"), {"device": "cpu", "train.batch_size": 8})
+    spec = make_spec(cfg.env)
+    learner = Learner(cfg, spec)
+    assert learner.opt.defaults.get("fused"), "the path under test is the fused Adam"
+    batch = synthetic_batch(cfg, spec, seed=3)
+    model = learner.model
+    gen = torch.Generator().manual_seed(0)
+    state = torch.randn(6, sum(model._fast_params().sizes), generator=gen)
+    actions = torch.arange(6)
+    before = model.dynamics_inference(state, actions, None)  # builds the cache
+    for _ in range(3):
+        learner.update(batch)
+    fresh = build_model(spec, cfg.model, cfg.train.value_scale)
+    fresh.load_state_dict(model.state_dict())
+    got, want = model.dynamics_inference(state, actions, None), fresh.dynamics_inference(
+        state, actions, None)
+    assert not torch.equal(before[0], want[0])  # the updates moved the dynamics
+    assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])

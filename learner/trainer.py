@@ -226,8 +226,7 @@ class Learner:
             clock.mark("backward")
         gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.train.grad_clip)
         self.opt.step()
-        if hasattr(self.model, "weights_changed"):  # the fused Adam bumps no version counter
-            self.model.weights_changed()
+        self.model.weights_changed()  # the fused Adam bumps no version counter
         if clock is not None:
             clock.mark("optimizer")
         self.step += 1

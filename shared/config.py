@@ -856,7 +856,10 @@ def _preset_inverted_pendulum_pixels() -> RunConfig:
     # ipx-rw001f-s*, two at once on the second host's kind), where weight 1 had 85.8 on seed 0
     # (ipx-ruler-s0) and weight 0.1 69.4 at 30 minutes (ipx-rw01-s0). Seeds 2 / 3 at this
     # preset: 205.1 / 195.8 (ipxp-s*); the four seeds' mean 209.0. Its episodes still end with
-    # the cart at the rail's stops, later than before.
+    # the cart at the rail's stops, later than before. Those figures were measured by the faulty
+    # inline evaluation (README, "A fault in the inline evaluations"); with the fix seed 0 reached
+    # 1000 at 45.6k env steps and 664.8 on the mean of the last three at the 60-minute limit
+    # (run ipxF-s0).
     cfg = _preset_inverted_pendulum()
     return dataclasses.replace(
         cfg, preset="inverted-pendulum-pixels",

@@ -720,7 +720,9 @@ def _preset_hopper_state() -> RunConfig:
     # 0 and 1 balance, seed 2 hops forward and falls after ~180 steps), where the preset without
     # it had 45.8 at 100k / 151.0 at 71k / 61.2 at 71k. On the last checkpoints the value came
     # to 0.80 (seed 0) and 0.63-0.74 (seed 2) of the real discounted return. Seed 3 falls at
-    # once with it as without it (docs/results/hopper.md).
+    # once with it as without it (docs/results/hopper.md). Those figures were measured by the
+    # faulty inline evaluation (README, "A fault in the inline evaluations"); the same training
+    # evaluated with the fix (runs hopF-s*): 1003.3 / 1011.4 / 351.7 for seeds 0 / 1 / 2.
     cfg = _state_locomotion("hopper-state", _HOPPER)
     return replace(cfg, train=replace(cfg.train, updates_per_env_step=1.0, discount=0.997,
                                       reanalyse_fraction=1.0, target_update_every=50),

@@ -739,7 +739,8 @@ def _preset_halfcheetah_state() -> RunConfig:
     # seeds gave 1054.8, 1449.7, -508.2 (16k), 412.8 (40k) and -434.5 (40k), seeds 2 and 4
     # pinned in one crouched posture, 67-69 min to 100k (runs hc-bsq-s*, second host: AMD EPYC
     # with AVX2 only). Neither batch 256 nor quiet play alone did as well as the two together
-    # (docs/results/halfcheetah.md).
+    # (docs/results/halfcheetah.md). Those figures were measured by the faulty inline
+    # evaluation (README, "A fault in the inline evaluations"); seed 0 with the fix: 2094.2 (hcF-s0).
     cfg = _halfcheetah_state_base()
     return replace(cfg, env=replace(cfg.env, action_repeat=2),
                    train=replace(cfg.train, batch_size=256, updates_per_env_step=0.5,

@@ -723,6 +723,9 @@ def _preset_hopper_state() -> RunConfig:
     # once with it as without it (docs/results/hopper.md). Those figures were measured by the
     # faulty inline evaluation (README, "A fault in the inline evaluations"); the same training
     # evaluated with the fix (runs hopF-s*): 1003.3 / 1011.4 / 351.7 for seeds 0 / 1 / 2.
+    # The pUCT root stays: with the fix, the Gumbel root (search.root=gumbel; runs hopG-s*)
+    # balanced seed 3 (860.6 at 100k, where this preset falls after ~87 steps: 170.1) but
+    # not seeds 2 and 4, and lost seeds 0 and 1 (270.2 and 186.1 at 35k against 1007.1).
     cfg = _state_locomotion("hopper-state", _HOPPER)
     return replace(cfg, train=replace(cfg.train, updates_per_env_step=1.0, discount=0.997,
                                       reanalyse_fraction=1.0, target_update_every=50),

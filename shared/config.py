@@ -743,8 +743,8 @@ def _preset_halfcheetah_state() -> RunConfig:
     # pinned in one crouched posture, 67-69 min to 100k (runs hc-bsq-s*, second host: AMD EPYC
     # with AVX2 only). Neither batch 256 nor quiet play alone did as well as the two together
     # (docs/results/halfcheetah.md). Those figures were measured by the faulty inline
-    # evaluation (README, "A fault in the inline evaluations"); with the fix seeds 0, 1, 2, 4:
-    # 2094.2, 646.6, 760.9, 933.3 (hcF-s*).
+    # evaluation (README, "A fault in the inline evaluations"); with the fix seeds 0-4:
+    # 2094.2, 646.6, 760.9, 287.8, 933.3 (hcF-s*; seed 3 resumed from 33.6k).
     cfg = _halfcheetah_state_base()
     return replace(cfg, env=replace(cfg.env, action_repeat=2),
                    train=replace(cfg.train, batch_size=256, updates_per_env_step=0.5,

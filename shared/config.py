@@ -61,6 +61,15 @@ class EnvConfig:
     """Simulator steps per agent decision (rewards summed; the observation is the last step's).
     Env steps (`max_env_steps`, the curves' x axis) count simulator steps, decisions x repeat;
     replay rows, `train.bootstrap_samples` and the replay ratio count decisions."""
+    camera_distance: float = 0.0
+    """Pixels only: metres from the render camera to its look-at point; 0 keeps the task's own
+    camera (shared/envs.py, `_CAMERA_VIEWS`: Hopper's sits 2.6 m away)."""
+    camera_lookat_z: float = 0.0
+    """Pixels only: > 0 holds the camera's look-at point at this height (metres) while it
+    follows the tracked body along x alone, so the body's rise, fall and tilt move it in the
+    frame; 0 keeps the task's own camera, which for a tracked body (Hopper, HalfCheetah,
+    Humanoid) follows its centre of mass in all three axes. For a fixed camera: its look-at
+    height."""
 
 
 @dataclass(frozen=True)

@@ -32,7 +32,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import itertools  # noqa: E402
 import logging  # noqa: E402
 from collections import deque  # noqa: E402
-from dataclasses import dataclass  # noqa: E402
+from dataclasses import dataclass, replace  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 
@@ -201,6 +201,13 @@ def _check_config(cfg: EnvConfig) -> None:
         raise EnvError(f"env.max_episode_steps: {cfg.max_episode_steps} must be positive")
     if cfg.action_repeat < 1:
         raise EnvError(f"env.action_repeat: {cfg.action_repeat} must be positive")
+    if cfg.camera_distance < 0:
+        raise EnvError(f"env.camera_distance: {cfg.camera_distance} must be 0 (the task's own "
+                       f"camera) or a positive distance in metres")
+    if cfg.camera_lookat_z < 0:
+        raise EnvError(f"env.camera_lookat_z: {cfg.camera_lookat_z} must be 0 (the task's own "
+                       f"camera) or a positive height in metres")
+    camera_view(cfg.env_id, cfg.camera_distance, cfg.camera_lookat_z)  # a family to move
 
 
 def _check_env_id(env_id: str) -> None:
@@ -465,10 +472,25 @@ _CAMERA_VIEWS: dict[str, CameraView] = {
 _DEFAULT_VIEW = CameraView(None, distance=0.0, elevation=-20.0)
 
 
-def camera_view(env_id: str) -> CameraView:
-    """The camera of env_id's task family (`Hopper-v5` -> `Hopper`), or a default view."""
+def camera_view(env_id: str, distance: float = 0.0, lookat_z: float = 0.0) -> CameraView:
+    """The camera of env_id's task family (`Hopper-v5` -> `Hopper`), or a default view; a
+    `distance` or `lookat_z` above 0 replaces the view's own (env.camera_distance,
+    env.camera_lookat_z): a tracked body is then followed along x only, at that look-at
+    height."""
     family = env_id.split("-v")[0]
-    return _CAMERA_VIEWS.get(family, _DEFAULT_VIEW)
+    view = _CAMERA_VIEWS.get(family, _DEFAULT_VIEW)
+    if distance <= 0 and lookat_z <= 0:
+        return view
+    if view is _DEFAULT_VIEW:
+        raise EnvError(f"env.camera_distance / env.camera_lookat_z: {env_id} has no camera of its "
+                       f"own to move (known families: {', '.join(sorted(_CAMERA_VIEWS))})")
+    if distance > 0:
+        view = replace(view, distance=float(distance))
+    if lookat_z > 0:
+        x, y, _ = view.lookat
+        view = replace(view, lookat=(x, y, float(lookat_z)),
+                       follow_x=view.follow_x or view.track_body is not None)
+    return view
 
 
 def _make_camera(model: Any, view: CameraView) -> mujoco.MjvCamera:
@@ -561,7 +583,7 @@ class LucidEnv:
         self._env = gymnasium.make(cfg.env_id).unwrapped
         self._model = self._env.model
         self._data = self._env.data
-        self._view = camera_view(cfg.env_id)
+        self._view = camera_view(cfg.env_id, cfg.camera_distance, cfg.camera_lookat_z)
         self._renderers: dict[int, _FastRenderer] = {}
         self._seeded = False
         self._t = 0  # agent steps in the current episode

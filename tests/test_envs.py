@@ -211,6 +211,40 @@ def test_pendulum_ruler_shows_where_the_cart_is_and_that_it_moves():
         env.close()
 
 
+def test_hopper_camera_knobs_draw_it_larger_and_show_its_height():
+    # env.camera_distance and env.camera_lookat_z: closer, the Hopper fills more of the frame;
+    # at a fixed look-at height a raised body moves up in the frame, where the task's own
+    # camera follows the centre of mass up and draws it in the same rows.
+    base = EnvConfig(env_id="Hopper-v5", obs_mode="pixels", image_size=64, bins=3)
+    moved = replace(base, camera_distance=2.1, camera_lookat_z=0.85)
+
+    def body_rows(cfg: EnvConfig, lift: float) -> np.ndarray:
+        env = _make(cfg)
+        try:
+            env.reset()
+            qpos, qvel = env.get_state()
+            qpos = qpos.copy()
+            qpos[1] += lift
+            env.set_state(qpos, qvel)
+            f = env.render_rgb().astype(int)
+            body = (f[..., 0] - f[..., 2]) > 40  # brown and orange; floor and sky are grey
+            return np.nonzero(body.any(1))[0]
+        finally:
+            env.close()
+
+    own, close = body_rows(base, 0.0), body_rows(moved, 0.0)
+    assert len(close) >= len(own) + 8, (len(own), len(close))  # ~42 rows tall against ~52
+    assert close.min() >= 1 and close.max() <= 62  # the whole standing body stays in frame
+    assert abs(body_rows(base, 0.15).min() - own.min()) <= 1  # the tracking camera rises along
+    assert body_rows(moved, 0.15).min() <= close.min() - 3  # the fixed height shows the lift
+    # The defaults are the task's own camera, and a camera that is not a task's is refused.
+    assert envs.camera_view("Hopper-v5", 0.0, 0.0) is envs.camera_view("Hopper-v5")
+    with pytest.raises(EnvError, match="camera_distance"):
+        make_spec(replace(moved, camera_distance=-1.0))
+    with pytest.raises(EnvError, match="no camera of its own"):  # an id outside the families
+        envs.camera_view("MyRobot-v0", 2.0, 0.0)
+
+
 def test_same_seed_gives_the_same_frames_and_rewards():
     cfg = EnvConfig(env_id="Hopper-v5", obs_mode="pixels", image_size=32, bins=3)
     spec = make_spec(cfg)

@@ -70,6 +70,11 @@ class EnvConfig:
     frame; 0 keeps the task's own camera, which for a tracked body (Hopper, HalfCheetah,
     Humanoid) follows its centre of mass in all three axes. For a fixed camera: its look-at
     height."""
+    floor_contrast: float = 1.0
+    """Pixels only: the floor texture's contrast about its mean grey, as drawn (physics is not
+    touched): 1 keeps the task's checkerboard (black and 0.8 grey on the locomotion tasks), 0
+    draws a plain grey floor. A low contrast leaves the squares' motion visible (the body's
+    speed) while the reconstruction term no longer spends the latent on the floor."""
 
 
 @dataclass(frozen=True)

@@ -208,6 +208,9 @@ def _check_config(cfg: EnvConfig) -> None:
         raise EnvError(f"env.camera_lookat_z: {cfg.camera_lookat_z} must be 0 (the task's own "
                        f"camera) or a positive height in metres")
     camera_view(cfg.env_id, cfg.camera_distance, cfg.camera_lookat_z)  # a family to move
+    if not 0.0 <= cfg.floor_contrast <= 1.0:
+        raise EnvError(f"env.floor_contrast: {cfg.floor_contrast} must be in [0, 1] (1 keeps "
+                       f"the task's floor, 0 draws it plain)")
 
 
 def _check_env_id(env_id: str) -> None:
@@ -341,6 +344,8 @@ def make_spec(cfg: EnvConfig) -> EnvSpec:
         low = np.asarray(act_space.low, np.float32).copy()
         high = np.asarray(act_space.high, np.float32).copy()
         state_shape = tuple(int(n) for n in obs_space.shape)
+        if cfg.obs_mode == "pixels" and cfg.floor_contrast != 1.0:
+            floor_textures(env.unwrapped.model, cfg.env_id)  # refused before anything starts
     finally:
         env.close()
     act_dim = int(low.shape[0])
@@ -517,6 +522,29 @@ def _make_camera(model: Any, view: CameraView) -> mujoco.MjvCamera:
     return cam
 
 
+def floor_textures(model: Any, env_id: str) -> list[int]:
+    """Ids of the textures on `model`'s planes (its floor); EnvError where there are none, so
+    that env.floor_contrast below 1 is refused for a task without a textured floor."""
+    planes = np.nonzero(model.geom_type == mujoco.mjtGeom.mjGEOM_PLANE)[0]
+    mats = {int(model.geom_matid[g]) for g in planes} - {-1}
+    texs = {int(t) for m in mats for t in np.atleast_1d(model.mat_texid[m]) if t >= 0}
+    if not texs:
+        raise EnvError(f"env.floor_contrast: {env_id} has no textured floor to change; leave it at 1")
+    return sorted(texs)
+
+
+def set_floor_contrast(model: Any, contrast: float, env_id: str) -> None:
+    """Scale the contrast of the textures on `model`'s planes (its floor) about their mean, in
+    place, before any renderer uploads them: what is drawn changes, the simulation does not."""
+    if contrast == 1.0:
+        return
+    for t in floor_textures(model, env_id):
+        a = int(model.tex_adr[t])
+        n = int(model.tex_width[t] * model.tex_height[t] * model.tex_nchannel[t])
+        d = model.tex_data[a:a + n].astype(np.float64)
+        model.tex_data[a:a + n] = np.clip(np.rint(d.mean() + contrast * (d - d.mean())), 0, 255)
+
+
 class _FastRenderer:
     """mujoco.Renderer set up for speed (docs/DESIGN.md Sec. 6): offscreen buffer of the frame's own
     size, no MSAA, no shadows/reflections/skybox; renders from a per-task camera."""
@@ -584,6 +612,8 @@ class LucidEnv:
         self._model = self._env.model
         self._data = self._env.data
         self._view = camera_view(cfg.env_id, cfg.camera_distance, cfg.camera_lookat_z)
+        if cfg.obs_mode == "pixels":
+            set_floor_contrast(self._model, cfg.floor_contrast, cfg.env_id)
         self._renderers: dict[int, _FastRenderer] = {}
         self._seeded = False
         self._t = 0  # agent steps in the current episode

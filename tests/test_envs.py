@@ -245,6 +245,38 @@ def test_hopper_camera_knobs_draw_it_larger_and_show_its_height():
         envs.camera_view("MyRobot-v0", 2.0, 0.0)
 
 
+def test_floor_contrast_quiets_the_checkerboard_and_leaves_the_physics_alone():
+    # env.floor_contrast 0.3: the floor's squares stay visible but their spread of grey falls
+    # ~3x, the body is drawn as before, and the simulation gives the same states and rewards.
+    base = EnvConfig(env_id="HalfCheetah-v5", obs_mode="pixels", image_size=64, bins=3)
+    quiet = replace(base, floor_contrast=0.3)
+
+    def run(cfg: EnvConfig) -> tuple[np.ndarray, list[float], np.ndarray]:
+        env = _make(cfg, seed=3)
+        try:
+            env.reset()
+            rewards = [env.step(a)[1] for a in (0, 5, 11, 20)]
+            return env.render_rgb().astype(int), rewards, env.get_state()[0]
+        finally:
+            env.close()
+
+    (f1, r1, q1), (f2, r2, q2) = run(base), run(quiet)
+    assert r1 == r2
+    np.testing.assert_array_equal(q1, q2)
+    floor = (np.abs(f1[..., 0] - f1[..., 2]) < 12) & (np.arange(64)[:, None] > 40)  # grey, low
+    assert floor.sum() > 300
+    spread1, spread2 = f1[floor].std(), f2[floor].std()
+    assert 0.2 * spread1 < spread2 < 0.45 * spread1, (spread1, spread2)
+    body = (f1[..., 0] - f1[..., 2]) > 40  # the cheetah: brown and pink, never grey
+    assert body.sum() > 40
+    assert np.abs(f1[body] - f2[body]).mean() < 8
+    # A task without a textured floor, or a contrast outside [0, 1], is refused up front.
+    with pytest.raises(EnvError, match="no textured floor"):
+        make_spec(EnvConfig(env_id=PENDULUM, obs_mode="pixels", bins=3, floor_contrast=0.5))
+    with pytest.raises(EnvError, match="floor_contrast"):
+        make_spec(replace(base, floor_contrast=1.5))
+
+
 def test_same_seed_gives_the_same_frames_and_rewards():
     cfg = EnvConfig(env_id="Hopper-v5", obs_mode="pixels", image_size=32, bins=3)
     spec = make_spec(cfg)

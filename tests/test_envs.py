@@ -233,7 +233,7 @@ def test_hopper_camera_knobs_draw_it_larger_and_show_its_height():
             env.close()
 
     own, close = body_rows(base, 0.0), body_rows(moved, 0.0)
-    assert len(close) >= len(own) + 8, (len(own), len(close))  # ~42 rows tall against ~52
+    assert len(close) >= len(own) + 8, (len(own), len(close))  # 44 rows tall against 53
     assert close.min() >= 1 and close.max() <= 62  # the whole standing body stays in frame
     assert abs(body_rows(base, 0.15).min() - own.min()) <= 1  # the tracking camera rises along
     assert body_rows(moved, 0.15).min() <= close.min() - 3  # the fixed height shows the lift

@@ -16,13 +16,35 @@ from shared.models import LucidModel, build_model
 from shared.types import Batch
 
 
-def reanalyse_values(target: LucidModel, tb: TorchBatch, batch: Batch, fraction: float) -> int:
+def backup_values(target: LucidModel, state: torch.Tensor, logits: torch.Tensor,
+                  discount: float, actions: int) -> torch.Tensor:
+    """max_a r(s, a) + gamma v(s'_a) at each state [N, S] (train.value_backup=max), s'_a the
+    mixture-mean next state: over every joint action where there are at most `actions`, else
+    over the `actions` most likely under the prior `logits` [N, A]. Returns [N]."""
+    N, A = logits.shape
+    if A <= actions:
+        cand = torch.arange(A, device=state.device).expand(N, A)
+    else:
+        cand = logits.topk(actions, dim=1).indices
+    k = cand.shape[1]
+    with torch.inference_mode():
+        nxt, reward = target.dynamics_inference(state.repeat_interleave(k, 0),
+                                                cand.reshape(-1), None)
+        _, value = target.prediction_inference(nxt)
+    q = reward.float() + discount * value.float()
+    return q.view(N, k).max(1).values
+
+
+def reanalyse_values(target: LucidModel, tb: TorchBatch, batch: Batch, fraction: float,
+                     backup: str = "value", discount: float = 1.0,
+                     backup_actions: int = 64) -> int:
     """Fresh value targets for the first ceil(fraction B) samples of the batch (they are drawn
     at random, so which ones does not matter): z = reward sum + gamma^m v_target(s_{t+n}), where
     the target network's value of the bootstrap observation replaces the root value stored when
     the row was played (MuZero Reanalyse's value part; EfficientZero). Rows of random bootstrap
     play, which stored no root value, get a target too. Writes tb.value_target / value_mask in
-    place; returns how many samples were reanalysed."""
+    place; returns how many samples were reanalysed. `backup="max"` (train.value_backup): the
+    bootstrap is the best one-step lookahead at s_{t+n} instead (backup_values)."""
     B = batch.size
     n = min(B, int(np.ceil(fraction * B)))
     if n == 0:
@@ -34,7 +56,9 @@ def reanalyse_values(target: LucidModel, tb: TorchBatch, batch: Batch, fraction:
     need = disc.reshape(-1) > 0
     v = torch.zeros(flat.shape[0], device=dev)
     if bool(need.any()):
-        _, _, v_need = target.initial_inference(flat[need])
+        state, logits, v_need = target.initial_inference(flat[need])
+        if backup == "max":
+            v_need = backup_values(target, state, logits, discount, backup_actions)
         v[need] = v_need.float()
     z = torch.as_tensor(batch.value_reward_sum[:n]).to(dev) + disc * v.view(disc.shape)
     tb.value_target = tb.value_target.clone()
@@ -207,7 +231,8 @@ class Learner:
                 self.target_model.load_state_dict(self.model.state_dict())
                 self._target_step = self.step
             if t.reanalyse_fraction > 0 and batch.bootstrap_obs.size:
-                reanalysed = reanalyse_values(self.target_model, tb, batch, t.reanalyse_fraction)
+                reanalysed = reanalyse_values(self.target_model, tb, batch, t.reanalyse_fraction,
+                                              t.value_backup, t.discount, t.backup_actions)
             if t.reanalyse_policy_fraction > 0:
                 policies_reanalysed = reanalyse_policies(
                     self.target_model, self.policy_search, tb, t.reanalyse_policy_fraction,

@@ -419,6 +419,18 @@ class TrainConfig:
     instead of the root value stored when the row was played (stale, and missing for random
     bootstrap rows). 0: the paper's targets only. Costs one encoder + value-head pass over the
     bootstrap observations per reanalysed sample."""
+    value_backup: Literal["value", "max"] = "value"
+    """What a reanalysed value target bootstraps from at s_{t+n}: the target network's value
+    v(s_{t+n}) (`value`: the value of the policy that played, MuZero Reanalyse's), or the best
+    one-step lookahead there, max_a r(s, a) + gamma v(s'_a), with the target network's
+    mixture-mean dynamics (`max`: a value-iteration backup, off-policy like Q-learning's, so that
+    an action the behaviour seldom took but the model says keeps the agent alive raises the
+    value). Over every joint action where there are at most `train.backup_actions`, else over
+    the target prior's most likely ones. Needs train.reanalyse_fraction > 0."""
+    backup_actions: int = 64
+    """`value_backup=max`: how many actions the max runs over at each bootstrap state (all of
+    them where the task has this many or fewer). Costs one dynamics and prediction call on
+    this many rows per bootstrap state."""
     reanalyse_policy_fraction: float = 0.0
     """Share of each batch whose policy targets are reanalysed (MuZero Reanalyse's policy part,
     EfficientZero): the stored observation of every unroll step is searched again with the
@@ -1152,6 +1164,12 @@ def validate(cfg: RunConfig) -> RunConfig:
          f"train.reanalyse_policy_fraction: {t.reanalyse_policy_fraction} must be in [0, 1]")
     need(0 <= t.reanalyse_fraction <= 1,
          f"train.reanalyse_fraction: {t.reanalyse_fraction} must be in [0, 1]")
+    need(t.value_backup in ("value", "max"),
+         f"train.value_backup: {t.value_backup!r} is not 'value' or 'max'")
+    need(t.value_backup == "value" or t.reanalyse_fraction > 0,
+         "train.value_backup=max changes reanalysed targets only: it needs "
+         "train.reanalyse_fraction > 0")
+    need(t.backup_actions >= 1, f"train.backup_actions: {t.backup_actions} must be at least 1")
     need(t.target_update_every >= 1, "train.target_update_every must be at least 1")
     need(t.head_reset_every >= 0, "train.head_reset_every must be 0 (off) or positive")
     need(t.head_resets >= 0, "train.head_resets must be at least 0")

@@ -641,3 +641,54 @@ def test_joint_indices_past_32_bits_are_stored_and_sampled_unchanged():
         assert b.actions[i, :len(real)].tolist() == real
     np.testing.assert_array_equal(grid_bins(b.actions[:, 0], act_dim, bins),
                                   grid_bins(one.action[start], act_dim, bins))
+
+
+# ----------------------------------------------------------------------------------------------
+# the max backup (train.value_backup=max: learner.trainer.backup_values)
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("actions", [64, 10])
+def test_max_backup_is_the_best_one_step_lookahead_by_a_plain_loop(actions):
+    # a real hopper-state network (64 joint actions, two-hot heads): backup_values against a
+    # loop over the candidate actions through the training path, transition() at the mixture
+    # mean and predict(); all 64 where actions >= 64, else the prior's `actions` likeliest
+    import torch
+
+    from learner.trainer import backup_values
+    from shared.config import preset
+    from shared.envs import make_spec
+    from shared.models import build_model
+
+    cfg = preset("hopper-state")
+    spec = make_spec(cfg.env)
+    torch.manual_seed(3)
+    model = build_model(spec, cfg.model).eval()
+    obs = torch.as_tensor(np.random.default_rng(3).normal(size=(4, *spec.frame_shape)),
+                          dtype=torch.float32)
+    state, logits, _ = model.initial_inference(obs)
+    got = backup_values(model, state, logits, 0.97, actions).numpy()
+    for i in range(obs.shape[0]):
+        order = np.argsort(-logits[i].numpy(), kind="stable")
+        cand = np.arange(64) if actions >= 64 else order[:actions]
+        best = -np.inf
+        with torch.no_grad():
+            for a in cand:
+                nxt, r, _ = model.transition(state[i:i + 1], torch.tensor([int(a)]), None)
+                _, v = model.predict(nxt)
+                best = max(best, float(model.real_units(r)) + 0.97 * float(model.real_units(v)))
+        np.testing.assert_allclose(got[i], best, rtol=1e-4, atol=1e-4)
+    if actions < 64:  # fewer candidates can only lower the max
+        assert np.all(got <= backup_values(model, state, logits, 0.97, 64).numpy() + 1e-5)
+
+
+def test_max_backup_needs_reanalysis_and_names_bad_values():
+    from shared.config import ConfigError, apply_overrides, preset, validate
+
+    with pytest.raises(ConfigError, match="value_backup=max.*needs train.reanalyse_fraction"):
+        validate(apply_overrides(preset("hopper"), {"train.value_backup": "max"}))
+    with pytest.raises(ConfigError, match="train.value_backup"):
+        validate(apply_overrides(preset("hopper-state"), {"train.value_backup": "min"}))
+    with pytest.raises(ConfigError, match="train.backup_actions"):
+        validate(apply_overrides(preset("hopper-state"), {"train.backup_actions": 0}))
+    validate(apply_overrides(preset("hopper-state"), {"train.value_backup": "max"}))

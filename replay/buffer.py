@@ -47,8 +47,9 @@ class ReplayBuffer:
 
     def __init__(self, capacity: int, frame_shape: tuple[int, ...], frame_dtype: np.dtype,
                  num_actions: int, policy_entries: int, frame_stack: int,
-                 grid: tuple[int, int] | None = None) -> None:
+                 grid: tuple[int, int] | None = None, terminal_reward: float = 0.0) -> None:
         self.capacity = int(capacity)
+        self.terminal_reward = float(terminal_reward)  # train.terminal_reward
         self.frame_shape = tuple(frame_shape)
         self.frame_dtype = np.dtype(frame_dtype)
         self.num_actions = int(num_actions)
@@ -281,6 +282,15 @@ class ReplayBuffer:
         valid = ok & (nxt >= 0) & (self.key[n] == self.key[r]) & (self.step[n] == self.step[r] + delta)
         return np.where(valid, nxt, -1)
 
+    def terminal_bonus(self, next_rows: np.ndarray) -> np.ndarray:
+        """train.terminal_reward where a transition's next row (-1 = none) is the final row of
+        an episode ended by termination, else 0: what the targets add to its reward."""
+        if self.terminal_reward == 0.0:
+            return np.zeros(next_rows.shape, dtype=np.float64)
+        safe = np.where(next_rows >= 0, next_rows, 0)
+        term = (next_rows >= 0) & (self.action[safe] == -1) & self.terminated[safe]
+        return np.where(term, self.terminal_reward, 0.0)
+
     def next_rows(self, rows: np.ndarray) -> np.ndarray:
         return self._follow(rows, self.next, +1)
 
@@ -367,7 +377,9 @@ class ReplayBuffer:
         # transitions k = 0..K-1
         actions = np.where(act[:, :K] >= 0, act[:, :K], rng.integers(0, A, size=(B, K)))
         trans = exists[:, :K] & (act[:, :K] >= 0) & exists[:, 1:]
-        reward_target = np.where(trans, self.reward[safe[:, :K]], 0.0).astype(np.float32)
+        reward_target = np.where(trans, self.reward[safe[:, :K]]
+                                 + self.terminal_bonus(np.where(trans, r[:, 1:], -1)),
+                                 0.0).astype(np.float32)
         reward_mask = (trans | absorbing[:, 1:]).astype(np.float32)
         # the last real transition into a terminal row: its reward is known even without obs
         # (exists[:, k+1] is true there because the final row is stored)
@@ -437,7 +449,8 @@ def make_replay(cfg, spec) -> ReplayBuffer:
     width = policy_width_for(spec, cfg.model.policy_head)
     return ReplayBuffer(cfg.train.replay_capacity, spec.frame_shape, spec.frame_dtype, width,
                         policy_entries=policy_entries_for(cfg, spec),
-                        frame_stack=spec.frame_stack, grid=policy_grid(cfg, spec))
+                        frame_stack=spec.frame_stack, grid=policy_grid(cfg, spec),
+                        terminal_reward=cfg.train.terminal_reward)
 
 
 def policy_grid(cfg, spec) -> tuple[int, int] | None:

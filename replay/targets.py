@@ -58,7 +58,7 @@ def nstep_value_parts(buf: ReplayBuffer, rows: np.ndarray, n: int, discount: flo
         stop = live & (nxt < 0)  # the replay holds no further row: bootstrap here
         boot = np.where(stop, cur, boot)
         live &= ~stop
-        acc = np.where(live, acc + disc * buf.reward[safe], acc)
+        acc = np.where(live, acc + disc * (buf.reward[safe] + buf.terminal_bonus(nxt)), acc)
         disc = np.where(live, disc * discount, disc)
         cur = np.where(live, nxt, cur)
     # n full steps summed: bootstrap from the row reached, unless it is a terminal final row

@@ -294,6 +294,11 @@ class TrainConfig:
     """Unrolls per update (paper Sec. IV)."""
     discount: float = 0.999
     """gamma of the n-step value targets and of the search backups (paper Sec. IV)."""
+    terminal_reward: float = 0.0
+    """Added to the training targets' reward of every transition into a termination (a fall):
+    the reward head's target and the n-step value sums, never the stored rewards, the logged
+    returns or the evaluations, which stay the environment's. 0 (default) is off; negative is
+    a penalty for ending the episode, shaping the targets toward staying alive."""
     unroll_steps: int = 5
     """K: dynamics steps unrolled per sample, trained by backpropagation through time."""
     td_steps: int = 10

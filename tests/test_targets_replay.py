@@ -167,6 +167,35 @@ def test_nstep_targets_bootstrap_and_termination_by_hand():
     np.testing.assert_allclose(z[0], 1 + g * 2 + g * g * 30)
 
 
+def test_terminal_reward_reaches_the_targets_of_the_fall_only():
+    # rewards 1, 2, 3 then a terminal final row, with train.terminal_reward = -100: the
+    # transition into the fall carries 3 - 100 in the reward target and in every n-step sum
+    # that reaches it; the stored rewards stay the environment's, and a truncated episode's
+    # end is no fall
+    ep = Episode("a", 0, np.zeros((4, D), np.float32), np.array([0, 1, 2, -1], np.int64),
+                 np.array([1, 2, 3, 0], np.float32), np.full((4, A), 0.2, np.float32),
+                 np.array([10, 20, 30, np.nan], np.float32), complete=True, terminated=True)
+    g = GAMMA
+    buf = ReplayBuffer(10_000, (D,), np.float32, A, policy_entries=A, frame_stack=1,
+                       terminal_reward=-100.0)
+    write_interleaved(buf, [ep], np.random.default_rng(0))
+    z, m = nstep_value_targets(buf, ep.rows, 2, GAMMA)
+    np.testing.assert_allclose(z, [1 + g * 2 + g * g * 30, 2 + g * (3 - 100), 3 - 100, 0])
+    np.testing.assert_array_equal(m, [1, 1, 1, 1])
+    np.testing.assert_array_equal(buf.reward[ep.rows[:3]], [1, 2, 3])
+    b = buf.sample(3, 2, 2, GAMMA, np.random.default_rng(1), rows=ep.rows[:3])
+    np.testing.assert_allclose(b.reward_target, [[1, 2], [2, 3 - 100], [3 - 100, 0]])
+    np.testing.assert_allclose(b.value_target[:, 0], z[:3], rtol=1e-6)
+    ep.terminated = False
+    buf = ReplayBuffer(10_000, (D,), np.float32, A, policy_entries=A, frame_stack=1,
+                       terminal_reward=-100.0)
+    write_interleaved(buf, [ep], np.random.default_rng(0))
+    b = buf.sample(3, 2, 2, GAMMA, np.random.default_rng(1), rows=ep.rows[:3])
+    np.testing.assert_allclose(b.reward_target[:, 0], [1, 2, 3])
+    z, m = nstep_value_targets(buf, ep.rows, 1, GAMMA)
+    np.testing.assert_allclose(z[:2], [1 + g * 20, 2 + g * 30])
+
+
 def test_nstep_targets_missing_rows_and_shapes():
     rng = np.random.default_rng(4)
     episodes = _random_episodes(rng, 4)

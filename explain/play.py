@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 from actor.self_play import SelfPlay
-from explain.common import Loaded, StateRenderer, explain_dir, write_json
+from explain.common import ExplainError, Loaded, StateRenderer, explain_dir, write_json
 from explain.video import Mp4Writer
 from shared.config import RunConfig
 from shared.envs import EnvSpec
@@ -73,6 +73,7 @@ class PlayStep:
     candidates: np.ndarray  # int64 [k] root candidates, most visited first
     shares: np.ndarray  # float64 [k] their share of the root's visits
     num_candidates: int  # root slots in use
+    obs: np.ndarray | None = None  # the stacked observation the move was chosen at
 
 
 @dataclass
@@ -177,7 +178,8 @@ def record_play(p: Player, episodes: int = 1, seed: int = 0, max_steps: int = 0,
                 actuators=np.asarray(spec.action_values(a), np.float32), reward=r["reward"],
                 pred_reward=float(pred_r[0]), root_value=root_value,
                 net_value=float(value[0]), q_value=q_value, policy_mode=a == mode_move,
-                candidates=cands, shares=shares, num_candidates=used_n))
+                candidates=cands, shares=shares, num_candidates=used_n,
+                obs=obs[0].numpy().copy()))
             done += 1
             prog.update(done, f"episode {len(out)}/{episodes}")
             ep = out[-1]
@@ -392,6 +394,39 @@ def value_summary(ep: PlayedEpisode) -> dict[str, float]:
     return out
 
 
+def values_of(episodes: list[PlayedEpisode], player: Loaded, other: Loaded
+              ) -> list[dict[str, float]]:
+    """What another run's value head says along the episodes `player` played: for each
+    episode the mean of other's f(h(o_t)) over its steps and its ratio to the real discounted
+    return (as value_summary's network / real). Whether a run that falls rates a balance
+    another run plays as the balancing run does tells whether the two differ in what their
+    values know or in what their searches do with it. The observations must be the same kind:
+    the same env id, observation mode and frame stack, else ExplainError names the mismatch."""
+    a, b = player.spec, other.spec
+    for what, x, y in (("env id", a.env_id, b.env_id), ("observation mode", a.obs_mode,
+                       b.obs_mode), ("frame stack", a.frame_stack, b.frame_stack),
+                       ("observation shape", tuple(a.frame_shape), tuple(b.frame_shape))):
+        if x != y:
+            raise ExplainError(f"--values-of {other.run_dir}: its {what} is {y!r}, the played "
+                               f"run's {x!r}: its value head cannot read these observations")
+    out = []
+    for ep in episodes:
+        if not ep.length:
+            out.append({"value_mean": math.nan, "to_real": math.nan})
+            continue
+        obs = np.stack([s.obs for s in ep.steps])
+        vals = []
+        with torch.inference_mode():
+            for i in range(0, len(obs), 256):
+                _, _, v = other.model.initial_inference(torch.as_tensor(obs[i:i + 256]))
+                vals.append(v.float().numpy())
+        mean = float(np.mean(np.concatenate(vals)))
+        real = float(np.mean(ep.real_values)) if ep.real_values is not None else math.nan
+        ok = math.isfinite(real) and abs(real) > 1e-9
+        out.append({"value_mean": mean, "to_real": mean / real if ok else math.nan})
+    return out
+
+
 def summary_of(episodes: list[PlayedEpisode]) -> dict[str, Any]:
     """Returns, lengths and value calibration of played episodes (what `play` prints and writes
     as JSON)."""
@@ -410,15 +445,19 @@ def player_of(loaded: Loaded) -> Player:
 
 def run_play(loaded: Loaded, episodes: int = 1, seed: int = 0, video: str | Path | None = None,
              max_steps: int = 0, fps: float = 30.0, mode: str = "eval",
-             search_overrides: dict[str, str] | None = None
-             ) -> tuple[Path, Path, dict[str, Any]]:
+             search_overrides: dict[str, str] | None = None,
+             readers: list[Loaded] | None = None) -> tuple[Path, Path, dict[str, Any]]:
     """Play, write the MP4 (default <run_dir>/explain/play.mp4) and the JSON beside it (same
     name, .json); (video path, JSON path, summary). search_overrides: the `--set` pairs
-    already applied to loaded.cfg, recorded in the JSON."""
+    already applied to loaded.cfg, recorded in the JSON. readers: other runs whose value heads
+    read the episodes (values_of), each episode's `values_of` in the JSON, keyed by run dir."""
     p = player_of(loaded)
     path = Path(video) if video is not None else explain_dir(loaded.run_dir) / "play.mp4"
     played = record_play(p, episodes, seed, max_steps, mode=mode)
     summary = summary_of(played)
+    for other in readers or []:
+        for ep, v in zip(summary["episodes"], values_of(played, loaded, other), strict=True):
+            ep.setdefault("values_of", {})[str(other.run_dir)] = v
     n = summary["steps"]
     drawer = FrameDrawer(p)
     prog = Progress(n, "play: writing video")

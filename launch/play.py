@@ -3,7 +3,7 @@ believes and weighs (explain/play.py draws the panels).
 
     lucidzero play --run-dir D [--checkpoint F] [--episodes N] [--video out.mp4]
                    [--max-steps S] [--seed K] [--fps 30] [--mode eval|train|prior]
-                   [--set search.FIELD=VALUE ...]
+                   [--set search.FIELD=VALUE ...] [--values-of RUN_DIR ...]
 
 `--mode train` plays with the training play's noise (root noise, temperature, actuator epsilon,
 as the run's config sets them) instead of greedily: the policy whose moves fill the replay and
@@ -13,6 +13,13 @@ search adds; each episode's line also says at what share of its moves the move p
 policy's most probable one (1 for `prior`), and the mean of the network's value, of the
 search's root value and of the real discounted return from each step: a ratio well below 1
 says the values underestimate what the agent collects.
+
+`--values-of RUN_DIR` (repeatable) reads the episodes played with another run's value head
+(its latest checkpoint): each episode's line adds that head's mean value over the episode and
+its ratio to the real discounted return, and the JSON each episode's `values_of`. Set a run that
+falls beside one that balances: if the falling run's head rates the balance as the balancing
+run's does, the two differ in what their searches do, not in what their values know. The other
+run must share the env id, observation mode and frame stack.
 
 `--set search.FIELD=VALUE` (repeatable) plays the checkpoint with another search than the one it
 was trained with (more simulations, another root, the mixture-mean latent): a test-time question
@@ -52,6 +59,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mode", choices=("eval", "train", "prior"), default="eval",
                    help="eval: greedy (the evaluation's episodes); train: the training play's "
                         "noise; prior: no search, the policy head's most probable actions")
+    p.add_argument("--values-of", dest="values_of", action="append", default=[],
+                   metavar="RUN_DIR",
+                   help="also read the episodes with this run's value head (its latest "
+                        "checkpoint; repeatable): its mean value and its ratio to the real "
+                        "discounted return on each episode's line")
     p.add_argument("--set", dest="sets", action="append", default=[],
                    metavar="search.FIELD=VALUE",
                    help="play with this search setting instead of the run's (repeatable)")
@@ -65,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from explain.common import ExplainError, load_run
-    from explain.play import run_play
+    from explain.play import run_play, values_of
 
     torch.set_num_threads(1)  # several processes share the cores (launch.cli caps the others)
     bad = [f"--{name} {v}: must be at least {lo}" for name, v, lo in
@@ -92,11 +104,15 @@ def run(args: argparse.Namespace) -> int:
         loaded = load_run(args.run_dir, args.checkpoint)
         if overrides:
             loaded = replace(loaded, cfg=apply_overrides(loaded.cfg, overrides))
+        readers = [load_run(d) for d in args.values_of]
+        for r in readers:  # refused before the episodes are played
+            values_of([], loaded, r)
     except (ExplainError, ConfigError) as e:
         print(f"lucidzero play: {e}", file=sys.stderr)
         return 2
     video, js, summary = run_play(loaded, args.episodes, args.seed, args.video, args.max_steps,
-                                  args.fps, args.mode, search_overrides=overrides)
+                                  args.fps, args.mode, search_overrides=overrides,
+                                  readers=readers)
     for i, ep in enumerate(summary["episodes"]):
         print(f"[play] episode {i + 1}: return {ep['return']:.2f}, length {ep['length']}"
               f"{'' if ep['ended'] else ' (cut by --max-steps)'}; values (mean over its steps):"
@@ -104,7 +120,10 @@ def run(args: argparse.Namespace) -> int:
               + (f", Q head {ep['q_value_mean']:.1f}" if "q_value_mean" in ep else "") +
               f", real discounted return {ep['real_value_mean']:.1f}"
               f" (network / real {ep['net_to_real']:.2f}); the policy's most probable action"
-              f" played at {100 * ep['policy_mode_frac']:.0f}% of moves", flush=True)
+              f" played at {100 * ep['policy_mode_frac']:.0f}% of moves"
+              + "".join(f"; {d}'s value head on it {v['value_mean']:.1f}"
+                        f" ({d} / real {v['to_real']:.2f})"
+                        for d, v in ep.get("values_of", {}).items()), flush=True)
     print(f"[play] mean return {summary['return_mean']:.2f}, mean length "
           f"{summary['length_mean']:.1f}; {summary['frames']} frames "
           f"{summary['frame_width']}x{summary['frame_height']} ({summary['codec']}, "

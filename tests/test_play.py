@@ -470,3 +470,23 @@ def test_evaluations_carry_the_no_search_return(runs):
     prior = evaluate(loaded.cfg, loaded.spec, loaded.model, 2, seed=eval_seed(len(rows) - 1),
                      mode="prior")
     assert rows[-1].prior_return_mean == pytest.approx(np.mean(prior))
+
+
+def test_values_of_reads_the_episodes_with_another_runs_value_head(runs, capsys, tmp_path):
+    # read with the player's own head, the episode's mean is the network's mean of its line,
+    # got once per move in play and here in batches afterwards
+    run = str(runs["ip-state"])
+    rc, out, err = cli(capsys, "play", "--run-dir", run, "--max-steps", "20", "--seed", "3",
+                       "--values-of", run, "--video", str(tmp_path / "v.mp4"))
+    assert rc == 0, err
+    e = json.loads((tmp_path / "v.json").read_text())["episodes"][0]
+    v = e["values_of"][run]
+    assert v["value_mean"] == pytest.approx(e["net_value_mean"], rel=1e-4, abs=1e-4)
+    assert v["to_real"] == pytest.approx(e["net_to_real"], rel=1e-4, abs=1e-4)
+    assert f"{run}'s value head on it {v['value_mean']:.1f}" in out
+    # another run's head on observations it cannot read is refused before anything is played
+    for other, what in ((runs["ip-pixels"], "observation mode"), (runs["hopper-state"], "env id")):
+        rc, out, err = cli(capsys, "play", "--run-dir", run, "--max-steps", "5",
+                           "--values-of", str(other), "--video", str(tmp_path / "x.mp4"))
+        assert rc == 2 and what in err and str(other) in err, err
+        assert not (tmp_path / "x.mp4").exists()

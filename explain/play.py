@@ -380,18 +380,26 @@ def value_summary(ep: PlayedEpisode) -> dict[str, float]:
         return {}
     net = float(np.mean([s.net_value for s in ep.steps]))
     root = float(np.mean([s.root_value for s in ep.steps]))
-    real = float(np.mean(ep.real_values)) if ep.real_values is not None else math.nan
-    ok = math.isfinite(real) and abs(real) > 1e-9
+    real = _real_mean(ep)
     out = {"net_value_mean": net, "root_value_mean": root, "real_value_mean": real,
-           "net_to_real": net / real if ok else math.nan,
-           "root_to_real": root / real if ok else math.nan,
+           "net_to_real": _to_real(net, real), "root_to_real": _to_real(root, real),
            # how often the move played was the policy's own choice: 1 for mode prior; near 1
            # in mode eval, the search changed little of what the policy head would have done
            "policy_mode_frac": float(np.mean([s.policy_mode for s in ep.steps]))}
     if ep.steps[0].q_value is not None:  # a Q head: its Q of each move played, likewise
         q = float(np.mean([s.q_value for s in ep.steps]))
-        out.update(q_value_mean=q, q_to_real=q / real if ok else math.nan)
+        out.update(q_value_mean=q, q_to_real=_to_real(q, real))
     return out
+
+
+def _real_mean(ep: PlayedEpisode) -> float:
+    """The mean over an episode's steps of the real discounted return from each (NaN: none)."""
+    return float(np.mean(ep.real_values)) if ep.real_values is not None else math.nan
+
+
+def _to_real(value: float, real: float) -> float:
+    """value / real, NaN where the real mean is missing or 0."""
+    return value / real if math.isfinite(real) and abs(real) > 1e-9 else math.nan
 
 
 def values_of(episodes: list[PlayedEpisode], player: Loaded, other: Loaded
@@ -401,14 +409,9 @@ def values_of(episodes: list[PlayedEpisode], player: Loaded, other: Loaded
     return (as value_summary's network / real). Whether a run that falls rates a balance
     another run plays as the balancing run does tells whether the two differ in what their
     values know or in what their searches do with it. The observations must be the same kind:
-    the same env id, observation mode and frame stack, else ExplainError names the mismatch."""
-    a, b = player.spec, other.spec
-    for what, x, y in (("env id", a.env_id, b.env_id), ("observation mode", a.obs_mode,
-                       b.obs_mode), ("frame stack", a.frame_stack, b.frame_stack),
-                       ("observation shape", tuple(a.frame_shape), tuple(b.frame_shape))):
-        if x != y:
-            raise ExplainError(f"--values-of {other.run_dir}: its {what} is {y!r}, the played "
-                               f"run's {x!r}: its value head cannot read these observations")
+    the same env id, observation mode and frame stack, else ExplainError names the mismatch
+    (check_readable)."""
+    check_readable(player, other)
     out = []
     for ep in episodes:
         if not ep.length:
@@ -421,10 +424,20 @@ def values_of(episodes: list[PlayedEpisode], player: Loaded, other: Loaded
                 _, _, v = other.model.initial_inference(torch.as_tensor(obs[i:i + 256]))
                 vals.append(v.float().numpy())
         mean = float(np.mean(np.concatenate(vals)))
-        real = float(np.mean(ep.real_values)) if ep.real_values is not None else math.nan
-        ok = math.isfinite(real) and abs(real) > 1e-9
-        out.append({"value_mean": mean, "to_real": mean / real if ok else math.nan})
+        out.append({"value_mean": mean, "to_real": _to_real(mean, _real_mean(ep))})
     return out
+
+
+def check_readable(player: Loaded, other: Loaded) -> None:
+    """ExplainError unless other's value head reads the observations player's episodes hold:
+    the same env id, observation mode, frame stack and frame shape."""
+    a, b = player.spec, other.spec
+    for what, x, y in (("env id", a.env_id, b.env_id), ("observation mode", a.obs_mode,
+                       b.obs_mode), ("frame stack", a.frame_stack, b.frame_stack),
+                       ("observation shape", tuple(a.frame_shape), tuple(b.frame_shape))):
+        if x != y:
+            raise ExplainError(f"--values-of {other.run_dir}: its {what} is {y!r}, the played "
+                               f"run's {x!r}: its value head cannot read these observations")
 
 
 def summary_of(episodes: list[PlayedEpisode]) -> dict[str, Any]:

@@ -77,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from explain.common import ExplainError, load_run
-    from explain.play import run_play, values_of
+    from explain.play import check_readable, run_play
 
     torch.set_num_threads(1)  # several processes share the cores (launch.cli caps the others)
     bad = [f"--{name} {v}: must be at least {lo}" for name, v, lo in
@@ -106,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
             loaded = replace(loaded, cfg=apply_overrides(loaded.cfg, overrides))
         readers = [load_run(d) for d in args.values_of]
         for r in readers:  # refused before the episodes are played
-            values_of([], loaded, r)
+            check_readable(loaded, r)
     except (ExplainError, ConfigError) as e:
         print(f"lucidzero play: {e}", file=sys.stderr)
         return 2
